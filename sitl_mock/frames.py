@@ -1,0 +1,133 @@
+"""Frame conversions at the MAVLink boundary, and only there.
+
+Inside the world everything is ENU (x east, y north, z up) with FLU bodies (x forward,
+y left, z up). MAVLink speaks geodetic positions (GLOBAL_POSITION_INT), NED local frames
+(LOCAL_POSITION_NED) and NED/FRD attitudes (ATTITUDE, SET_ATTITUDE_TARGET). The mock SITL
+and the bridge both convert with these functions, so a round trip is exact by
+construction and tested.
+
+Geodesy is pymap3d's (WGS-84), never hand-written.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pymap3d
+import torch
+
+from sitl_mock.scenario import OriginConfig
+
+__all__ = [
+    "body_axes_from_q_ned",
+    "enu_to_geodetic",
+    "enu_to_ned",
+    "euler_ned_from_q",
+    "geodetic_to_enu",
+    "q_ned_from_body_axes",
+    "q_ned_from_thrust_dir",
+    "thrust_dir_yaw_from_q_ned",
+]
+
+# ENU <-> NED swaps x and y and flips z; FLU <-> FRD flips y and z. Both are involutions.
+_W = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_B = torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def enu_to_ned(v: torch.Tensor) -> torch.Tensor:
+    """A vector ``(..., 3)`` in ENU as NED (and, the map being its own inverse, back)."""
+    return torch.stack((v[..., 1], v[..., 0], -v[..., 2]), dim=-1)
+
+
+def enu_to_geodetic(
+    east_m: float, north_m: float, up_m: float, origin: OriginConfig
+) -> tuple[float, float, float]:
+    """Latitude, longitude (degrees) and ellipsoid height (m) of an ENU point."""
+    lat, lon, alt = pymap3d.enu2geodetic(
+        east_m, north_m, up_m, origin.lat_deg, origin.lon_deg, origin.alt_m
+    )
+    return float(lat), float(lon), float(alt)
+
+
+def geodetic_to_enu(
+    lat_deg: float, lon_deg: float, alt_m: float, origin: OriginConfig
+) -> tuple[float, float, float]:
+    """ENU coordinates (m) of a geodetic point, relative to ``origin``."""
+    e, n, u = pymap3d.geodetic2enu(
+        lat_deg, lon_deg, alt_m, origin.lat_deg, origin.lon_deg, origin.alt_m
+    )
+    return float(e), float(n), float(u)
+
+
+def _rot_to_q(r: torch.Tensor) -> torch.Tensor:
+    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix ``(..., 3, 3)`` (Shepperd)."""
+    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
+    trace = m00 + m11 + m22
+    cands = torch.stack(
+        (
+            torch.stack((1 + trace, r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]), -1),
+            torch.stack((r[..., 2, 1] - r[..., 1, 2], 1 + m00 - m11 - m22, r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0]), -1),
+            torch.stack((r[..., 0, 2] - r[..., 2, 0], r[..., 0, 1] + r[..., 1, 0], 1 - m00 + m11 - m22, r[..., 1, 2] + r[..., 2, 1]), -1),
+            torch.stack((r[..., 1, 0] - r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], 1 - m00 - m11 + m22), -1),
+        ),
+        dim=-2,
+    )  # (..., 4 candidates, 4)
+    pick = torch.stack((trace, m00, m11, m22), dim=-1).argmax(dim=-1)
+    q = torch.gather(cands, -2, pick[..., None, None].expand(*pick.shape, 1, 4)).squeeze(-2)
+    q = q / q.norm(dim=-1, keepdim=True)
+    return q * torch.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def _q_to_rot(q: torch.Tensor) -> torch.Tensor:
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        (
+            torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)), -1),
+            torch.stack((2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)), -1),
+            torch.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1),
+        ),
+        dim=-2,
+    )
+
+
+def q_ned_from_body_axes(r_enu_flu: torch.Tensor) -> torch.Tensor:
+    """Attitude quaternion NED <- FRD ``(w, x, y, z)`` of a rotation ENU <- FLU."""
+    w = _W.to(r_enu_flu)
+    b = _B.to(r_enu_flu)
+    return _rot_to_q(w @ r_enu_flu @ b)
+
+
+def body_axes_from_q_ned(q_ned_frd: torch.Tensor) -> torch.Tensor:
+    """Rotation ENU <- FLU ``(..., 3, 3)`` of an attitude quaternion NED <- FRD."""
+    r = _q_to_rot(q_ned_frd)
+    return _W.to(r) @ r @ _B.to(r)
+
+
+def q_ned_from_thrust_dir(thrust_dir_enu: torch.Tensor, yaw_enu_rad: torch.Tensor) -> torch.Tensor:
+    """The SET_ATTITUDE_TARGET quaternion that puts body z along ``thrust_dir_enu``."""
+    from sitl_mock.kinematics import body_axes
+
+    return q_ned_from_body_axes(body_axes(thrust_dir_enu, yaw_enu_rad))
+
+
+def thrust_dir_yaw_from_q_ned(q_ned_frd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Thrust direction (ENU, body z up) and heading (ENU yaw) of an attitude quaternion."""
+    r = body_axes_from_q_ned(q_ned_frd)
+    thrust_dir = r[..., :, 2]
+    yaw = torch.atan2(r[..., 1, 0], r[..., 0, 0])
+    return thrust_dir, yaw
+
+
+def euler_ned_from_q(q_ned_frd: torch.Tensor) -> torch.Tensor:
+    """``(roll, pitch, yaw)`` NED/FRD ZYX Euler angles (radians), as ATTITUDE reports them."""
+    r = _q_to_rot(q_ned_frd)
+    pitch = torch.asin((-r[..., 2, 0]).clamp(-1.0, 1.0))
+    roll = torch.atan2(r[..., 2, 1], r[..., 2, 2])
+    yaw = torch.atan2(r[..., 1, 0], r[..., 0, 0])
+    return torch.stack((roll, pitch, yaw), dim=-1)
+
+
+def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
+    """ENU yaw (counter-clockwise from east) as NED yaw (clockwise from north)."""
+    return (math.pi / 2 - yaw_enu_rad + math.pi) % (2 * math.pi) - math.pi
