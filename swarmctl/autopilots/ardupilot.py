@@ -1,0 +1,67 @@
+"""ArduPilot Copter: plain mode numbers; attitude setpoints in GUIDED and GUIDED_NOGPS.
+
+Copter reads SET_ATTITUDE_TARGET ``thrust`` as a climb rate unless GUID_OPTIONS bit 3
+(value 8) is set, so the bridge sets and verifies that bit before engaging, or refuses.
+GUID_TIMEOUT (3 s by default) is its setpoint-loss timeout. Hold is LOITER (BRAKE is
+the alternative without a position estimate). Hover thrust: MOT_THST_HOVER.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from swarmctl.autopilots.base import MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Autopilot, ModeCommand
+
+__all__ = ["COPTER_MODES", "GUID_OPTIONS_THRUST_AS_THRUST", "ArduPilotCopter"]
+
+COPTER_MODES = {
+    0: "STABILIZE",
+    1: "ACRO",
+    2: "ALT_HOLD",
+    3: "AUTO",
+    4: "GUIDED",
+    5: "LOITER",
+    6: "RTL",
+    7: "CIRCLE",
+    9: "LAND",
+    16: "POSHOLD",
+    17: "BRAKE",
+    20: "GUIDED_NOGPS",
+}
+GUIDED = 4
+LOITER = 5
+BRAKE = 17
+GUIDED_NOGPS = 20
+#: GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
+GUID_OPTIONS_THRUST_AS_THRUST = 8
+
+
+class ArduPilotCopter(Autopilot):
+    name: ClassVar[str] = "ardupilot"
+    hover_param: ClassVar[str] = "MOT_THST_HOVER"
+    options_param: ClassVar[str] = "GUID_OPTIONS"
+
+    def _mode(self, number: int) -> ModeCommand:
+        return ModeCommand(
+            COPTER_MODES[number],
+            float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+            float(number),
+            0.0,
+            number,
+        )
+
+    def offboard_mode(self) -> ModeCommand:
+        # GUIDED rather than GUIDED_NOGPS: the engagement needs positions anyway.
+        return self._mode(GUIDED)
+
+    def hold_mode(self) -> ModeCommand:
+        return self._mode(LOITER)
+
+    def mode_name(self, custom_mode: int) -> str:
+        return COPTER_MODES.get(custom_mode, f"MODE{custom_mode}")
+
+    def is_offboard(self, custom_mode: int) -> bool:
+        return custom_mode in (GUIDED, GUIDED_NOGPS)
+
+    def is_hold(self, custom_mode: int) -> bool:
+        return custom_mode in (LOITER, BRAKE)

@@ -1,0 +1,55 @@
+"""What every autopilot profile tells the bridge."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+__all__ = [
+    "MAV_MODE_FLAG_CUSTOM_MODE_ENABLED",
+    "MAV_MODE_FLAG_SAFETY_ARMED",
+    "Autopilot",
+    "ModeCommand",
+]
+
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+
+@dataclass(frozen=True)
+class ModeCommand:
+    """MAV_CMD_DO_SET_MODE parameters and the heartbeat ``custom_mode`` that confirms it."""
+
+    name: str
+    param1_base_mode: float
+    param2: float
+    param3: float
+    custom_mode: int
+
+
+class Autopilot:
+    """A vehicle's protocol profile; subclasses fill in the numbers."""
+
+    name: ClassVar[str] = "generic"
+    #: Parameter holding the normalised collective thrust that hovers.
+    hover_param: ClassVar[str] = ""
+
+    def offboard_mode(self) -> ModeCommand:
+        raise NotImplementedError
+
+    def hold_mode(self) -> ModeCommand:
+        raise NotImplementedError
+
+    def mode_name(self, custom_mode: int) -> str:
+        raise NotImplementedError
+
+    def is_offboard(self, custom_mode: int) -> bool:
+        """True in a mode where the vehicle follows SET_ATTITUDE_TARGET."""
+        raise NotImplementedError
+
+    def is_hold(self, custom_mode: int) -> bool:
+        return custom_mode == self.hold_mode().custom_mode
+
+    @staticmethod
+    def is_armed(base_mode: int) -> bool:
+        return bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)

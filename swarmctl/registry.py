@@ -1,0 +1,260 @@
+"""The vehicle registry: who is who, keyed by MAVLink system id.
+
+The first heartbeat from an autopilot binds its system id to the link and address it
+came from; later packets claiming that id from another address are dropped and counted
+(a second vehicle misconfigured with the same id, or a spoof). The heartbeat's
+``autopilot`` field picks the protocol profile (PX4 or ArduPilot). Which ids are
+pursuers and which are targets comes from the scenario (pursuers 1..N, targets 101..,
+as the mock numbers them) or from the operator (``--pursuers 2,3,4 --targets 101``).
+
+Inbound messages go through a dispatch table keyed by message type; types the bridge
+does not use map to a no-op.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from sitl_mock.clock import ScaledClock
+from sitl_mock.scenario import Scenario
+from swarmctl.autopilots import Autopilot, autopilot_for
+from swarmctl.link import Address, MavLink
+from swarmctl.telemetry import TelemetryStore
+
+__all__ = ["Registry", "RegistryStats", "Vehicle", "default_roster", "parse_id_list"]
+
+log = logging.getLogger(__name__)
+
+Role = Literal["pursuer", "target"]
+MAV_AUTOPILOT_INVALID = 8
+TARGET_SYSID_BASE = 101
+
+
+def default_roster(scenario: Scenario) -> tuple[list[int], list[int]]:
+    """Pursuers 1..N and targets 101.., as the mock SITL numbers them."""
+    return (
+        list(range(1, scenario.n_pursuers + 1)),
+        list(range(TARGET_SYSID_BASE, TARGET_SYSID_BASE + scenario.n_evaders)),
+    )
+
+
+def parse_id_list(text: str, what: str) -> list[int]:
+    """``"2,3,4"`` -> [2, 3, 4]; each a MAVLink system id 1..254, no duplicates."""
+    ids: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if not part.isdigit() or not 1 <= int(part) <= 254:
+            raise ValueError(f"{what}: {part!r} is not a system id (1..254)")
+        if int(part) in ids:
+            raise ValueError(f"{what}: system id {part} is listed twice")
+        ids.append(int(part))
+    if not ids:
+        raise ValueError(f"{what}: no system id given")
+    return ids
+
+
+@dataclass
+class Vehicle:
+    """One bound vehicle: where to reach it and what its heartbeat last said."""
+
+    sysid: int
+    compid: int
+    role: Role
+    link: MavLink
+    addr: Address
+    autopilot: Autopilot | None
+    mav_autopilot: int
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    t_heartbeat_s: float = 0.0
+    hover_thrust: float | None = None
+    released: bool = False  # a pilot took over: the bridge never commands it again
+
+    def send(self, msg: Any) -> None:
+        self.link.send(msg, self.addr)
+
+    @property
+    def armed(self) -> bool:
+        return Autopilot.is_armed(self.base_mode)
+
+    @property
+    def mode_name(self) -> str:
+        return (
+            self.autopilot.mode_name(self.custom_mode) if self.autopilot else str(self.custom_mode)
+        )
+
+
+@dataclass
+class RegistryStats:
+    wrong_address: int = 0
+    unknown_sysid: int = 0
+    unsupported_autopilot: int = 0
+    unknown_sysid_set: set[int] = field(default_factory=set)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "wrong_address": self.wrong_address,
+            "unknown_sysid": self.unknown_sysid,
+            "unsupported_autopilot": self.unsupported_autopilot,
+            "unknown_sysids": sorted(self.unknown_sysid_set),
+        }
+
+
+#: ``on_mode(vehicle, old_custom_mode, new_custom_mode)`` after a heartbeat changed the mode.
+ModeListener = Callable[[Vehicle, int, int], None]
+
+
+class Registry:
+    """Binds system ids to addresses and routes each message to its consumer."""
+
+    def __init__(
+        self,
+        pursuer_ids: Iterable[int],
+        target_ids: Iterable[int],
+        *,
+        clock: ScaledClock,
+        telemetry: TelemetryStore,
+    ) -> None:
+        self.pursuer_ids = list(pursuer_ids)
+        self.target_ids = list(target_ids)
+        overlap = set(self.pursuer_ids) & set(self.target_ids)
+        if overlap:
+            raise ValueError(f"system id(s) {sorted(overlap)} are both pursuer and target")
+        self._roles: dict[int, Role] = {s: "pursuer" for s in self.pursuer_ids}
+        self._roles.update({s: "target" for s in self.target_ids})
+        self.clock = clock
+        self.telemetry = telemetry
+        self.vehicles: dict[int, Vehicle] = {}
+        self.stats = RegistryStats()
+        self.mode_listeners: list[ModeListener] = []
+        self.changed = asyncio.Event()  # pulsed on every heartbeat, for waiters
+        # Replies the command layer registered before sending.
+        self.ack_waiters: dict[tuple[int, int], asyncio.Future[Any]] = {}
+        self.param_waiters: dict[tuple[int, str], list[asyncio.Future[Any]]] = {}
+        self._dispatch: dict[str, Callable[[Vehicle, Any], None]] = {
+            "HEARTBEAT": self._on_heartbeat,
+            "GLOBAL_POSITION_INT": self._on_telemetry,
+            "ATTITUDE": self._on_telemetry,
+            "COMMAND_ACK": self._on_ack,
+            "PARAM_VALUE": self._on_param,
+            "STATUSTEXT": self._on_statustext,
+        }
+
+    # ------------------------------------------------------------------ inbound
+    def handle(self, msg: Any, link: MavLink, addr: Address) -> None:
+        """The link's message handler."""
+        sysid = msg.get_srcSystem()
+        role = self._roles.get(sysid)
+        if role is None:
+            if sysid not in self.stats.unknown_sysid_set and sysid != 255:
+                log.warning("ignoring system id %d: neither a pursuer nor a target", sysid)
+            self.stats.unknown_sysid += 1
+            self.stats.unknown_sysid_set.add(sysid)
+            return
+        vehicle = self.vehicles.get(sysid)
+        mtype = msg.get_type()
+        if vehicle is None:
+            if mtype != "HEARTBEAT":
+                return  # only a heartbeat binds
+            if role == "pursuer" and msg.autopilot == MAV_AUTOPILOT_INVALID:
+                return  # a pursuer binds on its autopilot, not a camera or companion
+            # A target's heartbeat may say MAV_AUTOPILOT_INVALID: a tracked intruder.
+            vehicle = self._bind(msg, role, link, addr)
+            if vehicle is None:
+                return
+        elif vehicle.link is not link or vehicle.addr != addr:
+            self.stats.wrong_address += 1
+            link.stats.dropped += 1
+            return
+        if msg.get_srcComponent() != vehicle.compid and mtype == "HEARTBEAT":
+            return  # a camera or gimbal of the same system: not the autopilot's mode
+        handler = self._dispatch.get(mtype)
+        if handler is not None:
+            handler(vehicle, msg)
+
+    def _bind(self, msg: Any, role: Role, link: MavLink, addr: Address) -> Vehicle | None:
+        sysid = msg.get_srcSystem()
+        profile = autopilot_for(msg.autopilot)
+        if profile is None and role == "pursuer":
+            self.stats.unsupported_autopilot += 1
+            log.warning(
+                "system id %d: autopilot type %d is neither PX4 nor ArduPilot", sysid, msg.autopilot
+            )
+        vehicle = Vehicle(
+            sysid,
+            msg.get_srcComponent(),
+            role,
+            link,
+            addr,
+            profile,
+            msg.autopilot,
+            base_mode=msg.base_mode,
+            custom_mode=msg.custom_mode,
+        )
+        self.vehicles[sysid] = vehicle
+        log.info(
+            "bound %s %d (%s) at %s via %s",
+            role,
+            sysid,
+            profile.name if profile else "?",
+            addr,
+            link.url,
+        )
+        return vehicle
+
+    def _on_heartbeat(self, v: Vehicle, msg: Any) -> None:
+        old = v.custom_mode
+        v.base_mode = msg.base_mode
+        v.custom_mode = msg.custom_mode
+        v.system_status = msg.system_status
+        v.t_heartbeat_s = self.clock.now()
+        self.telemetry.on_heartbeat(v.sysid, v.t_heartbeat_s)
+        if old != v.custom_mode:
+            for listener in self.mode_listeners:
+                listener(v, old, v.custom_mode)
+        self.changed.set()
+        self.changed = asyncio.Event()
+
+    def _on_telemetry(self, v: Vehicle, msg: Any) -> None:
+        self.telemetry.handle(v.sysid, msg, self.clock.now())
+
+    def _on_ack(self, v: Vehicle, msg: Any) -> None:
+        fut = self.ack_waiters.get((v.sysid, msg.command))
+        if fut is not None and not fut.done():
+            fut.set_result(msg)
+
+    def _on_param(self, v: Vehicle, msg: Any) -> None:
+        name = msg.param_id
+        if isinstance(name, bytes):
+            name = name.decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        for fut in self.param_waiters.pop((v.sysid, name), []):
+            if not fut.done():
+                fut.set_result(msg)
+
+    def _on_statustext(self, v: Vehicle, msg: Any) -> None:
+        log.info("vehicle %d says: %s", v.sysid, msg.text)
+
+    # ------------------------------------------------------------------ queries
+    def missing(self, ids: Iterable[int] | None = None) -> list[int]:
+        wanted = list(ids) if ids is not None else self.pursuer_ids + self.target_ids
+        return [s for s in wanted if s not in self.vehicles]
+
+    def pursuers(self) -> list[Vehicle]:
+        return [self.vehicles[s] for s in self.pursuer_ids if s in self.vehicles]
+
+    async def wait_change(self, timeout_wall_s: float) -> None:
+        """Return after the next heartbeat (or after ``timeout_wall_s``)."""
+        ev = self.changed
+        try:
+            async with asyncio.timeout(timeout_wall_s):
+                await ev.wait()
+        except TimeoutError:
+            pass

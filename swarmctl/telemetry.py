@@ -1,0 +1,181 @@
+"""Telemetry: the latest position, velocity and attitude of every vehicle, in ENU.
+
+GLOBAL_POSITION_INT (geodetic, NED velocities in cm/s) and ATTITUDE (NED/FRD Euler
+angles) are converted once, on receipt, into the world frame the policy was trained in:
+ENU positions relative to the scenario's geodetic origin (``sitl_mock.frames``, pymap3d),
+ENU velocities and ENU/FLU roll-pitch-yaw. Values that are not finite or not physically
+plausible are rejected and counted, never stored. A vehicle whose position is older
+than ``stale_after_s`` (simulated seconds) is stale and leaves the team.
+
+``team_state`` builds the very :class:`~sitl_mock.world.TeamState` the policy consumes
+in training, with a batch dimension of 1.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from sitl_mock.frames import geodetic_to_enu
+from sitl_mock.scenario import OriginConfig
+from sitl_mock.world import TeamState
+
+__all__ = ["TelemetryStats", "TelemetryStore", "rpy_enu_from_ned"]
+
+log = logging.getLogger(__name__)
+
+#: Plausibility limits: anything beyond is a sensor fault or a corrupted packet.
+MAX_RANGE_M = 100_000.0
+MAX_SPEED_M_S = 150.0
+ALT_RANGE_M = (-1_000.0, 20_000.0)
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def rpy_enu_from_ned(roll: float, pitch: float, yaw: float) -> tuple[float, float, float]:
+    """NED/FRD ZYX Euler angles as ENU/FLU ZYX Euler angles.
+
+    Flipping the body y and z axes and swapping the world's x and y keeps roll, negates
+    pitch and turns a clockwise-from-north heading into counter-clockwise-from-east.
+    """
+    return roll, -pitch, _wrap_pi(math.pi / 2 - yaw)
+
+
+@dataclass
+class TelemetryStats:
+    positions: int = 0
+    attitudes: int = 0
+    rejected: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return {"positions": self.positions, "attitudes": self.attitudes, "rejected": self.rejected}
+
+
+class TelemetryStore:
+    """Per-role arrays (pursuers, targets) of the latest converted telemetry."""
+
+    def __init__(
+        self,
+        origin: OriginConfig,
+        pursuer_ids: Iterable[int],
+        target_ids: Iterable[int],
+        *,
+        stale_after_s: float = 1.0,
+    ) -> None:
+        self.origin = origin
+        self.pursuer_ids = list(pursuer_ids)
+        self.target_ids = list(target_ids)
+        self.stale_after_s = stale_after_s
+        self.stats = TelemetryStats()
+        self._slot: dict[int, tuple[int, int]] = {}
+        for i, s in enumerate(self.pursuer_ids):
+            self._slot[s] = (0, i)
+        for i, s in enumerate(self.target_ids):
+            self._slot[s] = (1, i)
+        n = (len(self.pursuer_ids), len(self.target_ids))
+        self.pos_enu_m = [np.zeros((k, 3)) for k in n]
+        self.vel_enu_m_s = [np.zeros((k, 3)) for k in n]
+        self.rpy_enu_rad = [np.zeros((k, 3)) for k in n]
+        # Simulated receive times; -inf = never.
+        self.t_pos_s = [np.full(k, -math.inf) for k in n]
+        self.t_att_s = [np.full(k, -math.inf) for k in n]
+        self.t_hb_s = [np.full(k, -math.inf) for k in n]
+
+    # ------------------------------------------------------------------ updates
+    def on_heartbeat(self, sysid: int, now_s: float) -> None:
+        slot = self._slot.get(sysid)
+        if slot is not None:
+            self.t_hb_s[slot[0]][slot[1]] = now_s
+
+    def handle(self, sysid: int, msg: Any, now_s: float) -> bool:
+        """Store a GLOBAL_POSITION_INT or ATTITUDE; False when it was rejected."""
+        slot = self._slot.get(sysid)
+        if slot is None:
+            return False
+        mtype = msg.get_type()
+        if mtype == "GLOBAL_POSITION_INT":
+            return self._position(sysid, slot, msg, now_s)
+        if mtype == "ATTITUDE":
+            return self._attitude(sysid, slot, msg, now_s)
+        return False
+
+    def _reject(self, sysid: int, why: str) -> bool:
+        self.stats.rejected += 1
+        if self.stats.rejected <= 10 or self.stats.rejected % 1000 == 0:
+            log.warning(
+                "vehicle %d: telemetry rejected (%s); %d rejected so far",
+                sysid,
+                why,
+                self.stats.rejected,
+            )
+        return False
+
+    def _position(self, sysid: int, slot: tuple[int, int], msg: Any, now_s: float) -> bool:
+        lat_deg, lon_deg = msg.lat * 1e-7, msg.lon * 1e-7
+        alt_m = msg.alt * 1e-3
+        if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
+            return self._reject(sysid, f"lat/lon {lat_deg}, {lon_deg} out of range")
+        if msg.lat == 0 and msg.lon == 0:
+            return self._reject(sysid, "no position fix (0, 0)")
+        e, n, u = geodetic_to_enu(lat_deg, lon_deg, alt_m, self.origin)
+        if not (math.hypot(e, n) <= MAX_RANGE_M and ALT_RANGE_M[0] <= u <= ALT_RANGE_M[1]):
+            return self._reject(sysid, f"position {e:.0f}, {n:.0f}, {u:.0f} m ENU is absurd")
+        # NED cm/s -> ENU m/s.
+        ve, vn, vu = msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01
+        if math.sqrt(ve * ve + vn * vn + vu * vu) > MAX_SPEED_M_S:
+            return self._reject(sysid, f"speed {math.sqrt(ve * ve + vn * vn + vu * vu):.0f} m/s")
+        role, i = slot
+        self.pos_enu_m[role][i] = (e, n, u)
+        self.vel_enu_m_s[role][i] = (ve, vn, vu)
+        self.t_pos_s[role][i] = now_s
+        self.stats.positions += 1
+        return True
+
+    def _attitude(self, sysid: int, slot: tuple[int, int], msg: Any, now_s: float) -> bool:
+        r, p, y = msg.roll, msg.pitch, msg.yaw
+        if not all(math.isfinite(a) and abs(a) <= 2 * math.pi for a in (r, p, y)):
+            return self._reject(sysid, f"attitude {r}, {p}, {y} rad")
+        role, i = slot
+        self.rpy_enu_rad[role][i] = rpy_enu_from_ned(r, p, y)
+        self.t_att_s[role][i] = now_s
+        self.stats.attitudes += 1
+        return True
+
+    # ------------------------------------------------------------------ queries
+    def fresh(self, role: int, now_s: float) -> np.ndarray:
+        """Bool per vehicle of ``role`` (0 pursuers, 1 targets): a recent position."""
+        return (now_s - self.t_pos_s[role]) <= self.stale_after_s
+
+    def fresh_one(self, sysid: int, now_s: float) -> bool:
+        role, i = self._slot[sysid]
+        return bool(now_s - self.t_pos_s[role][i] <= self.stale_after_s)
+
+    def has_position(self, sysid: int) -> bool:
+        role, i = self._slot[sysid]
+        return bool(math.isfinite(self.t_pos_s[role][i]))
+
+    def position_age_s(self, sysid: int, now_s: float) -> float:
+        role, i = self._slot[sysid]
+        return float(now_s - self.t_pos_s[role][i])
+
+    def team_state(self, p_active: np.ndarray, e_active: np.ndarray, t_s: float) -> TeamState:
+        """A batch-1 TeamState; ``p_active``/``e_active`` are the caller's masks."""
+        f = torch.float32
+        return TeamState(
+            p_pos=torch.from_numpy(self.pos_enu_m[0]).to(f).unsqueeze(0),
+            p_vel=torch.from_numpy(self.vel_enu_m_s[0]).to(f).unsqueeze(0),
+            p_rpy=torch.from_numpy(self.rpy_enu_rad[0]).to(f).unsqueeze(0),
+            p_active=torch.from_numpy(np.asarray(p_active, dtype=bool).copy()).unsqueeze(0),
+            e_pos=torch.from_numpy(self.pos_enu_m[1]).to(f).unsqueeze(0),
+            e_vel=torch.from_numpy(self.vel_enu_m_s[1]).to(f).unsqueeze(0),
+            e_active=torch.from_numpy(np.asarray(e_active, dtype=bool).copy()).unsqueeze(0),
+            t_s=torch.tensor([t_s], dtype=f),
+        )
