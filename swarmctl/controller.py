@@ -1,0 +1,220 @@
+"""The fixed-rate control loop: snapshot, policy, clamp, SET_ATTITUDE_TARGET, send.
+
+Deadlines are absolute (``t0 + k * period`` on the injected clock, the one the embedded
+mock shares under ``--speedup``), so the loop does not drift; a tick that wakes more than
+one period late counts the deadlines it missed and rejoins the schedule instead of
+bursting. The rate defaults to the scenario's ``timing.dt_s``: the rate the policy was
+trained at.
+
+Each tick builds the policy's :class:`~sitl_mock.world.TeamState` from telemetry, runs
+``policy.act`` under ``torch.inference_mode``, clamps to the pursuer's action bounds and
+encodes one SET_ATTITUDE_TARGET per streaming pursuer: quaternion NED <- FRD with body z
+along the commanded thrust direction and yaw = ``a_psi``, collective thrust =
+``a_n * hover_thrust`` clamped to 0..1, body rates ignored by the type mask. A policy that
+raises or returns non-finite actions is replaced for that tick by the rule-based pursuer.
+
+``swap_policy`` takes effect at the next tick boundary (the REST hot-swap builds on it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from policy.base import Policy
+from policy.heuristic import HeuristicPursuer
+from sitl_mock.clock import ScaledClock
+from sitl_mock.frames import q_ned_from_thrust_dir
+from sitl_mock.kinematics import thrust_direction
+from sitl_mock.scenario import Scenario
+from sitl_mock.world import TeamState, limits_of
+from swarmctl.registry import Registry
+from swarmctl.telemetry import TelemetryStore
+
+__all__ = ["ATTITUDE_TYPE_MASK", "Controller", "ControllerStats", "TickListener"]
+
+log = logging.getLogger(__name__)
+
+#: SET_ATTITUDE_TARGET type_mask: ignore the three body rates, use attitude and thrust.
+ATTITUDE_TYPE_MASK = 0b0000_0111
+
+#: ``listener(state, actions, t_s)`` after every tick's sends (capture judging, records).
+TickListener = Callable[[TeamState, torch.Tensor, float], None]
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+@dataclass
+class ControllerStats:
+    """Loop figures; latencies and jitter in wall-clock milliseconds."""
+
+    rate_hz: float
+    ticks: int = 0
+    deadline_misses: int = 0
+    policy_errors: int = 0
+    setpoints_sent: int = 0
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    jitter_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+
+    def summary(self) -> dict[str, Any]:
+        lat = list(self.latency_ms)
+        jit = list(self.jitter_ms)
+        return {
+            "rate_hz": self.rate_hz,
+            "ticks": self.ticks,
+            "deadline_misses": self.deadline_misses,
+            "latency_ms_p50": round(_pct(lat, 50), 3) if lat else None,
+            "latency_ms_p99": round(_pct(lat, 99), 3) if lat else None,
+            "jitter_ms_p99": round(_pct(jit, 99), 3) if jit else None,
+            "policy_errors": self.policy_errors,
+            "setpoints_sent": self.setpoints_sent,
+        }
+
+
+class Controller:
+    """Streams setpoints to the pursuers in ``streaming`` at a fixed rate."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        policy: Policy,
+        *,
+        registry: Registry,
+        telemetry: TelemetryStore,
+        clock: ScaledClock,
+        rate_hz: float | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.policy = policy
+        self._pending: Policy | None = None
+        self.fallback = HeuristicPursuer(scenario)
+        self.registry = registry
+        self.telemetry = telemetry
+        self.clock = clock
+        self.rate_hz = float(rate_hz) if rate_hz else 1.0 / scenario.timing.dt_s
+        if not (0 < self.rate_hz <= 1000):
+            raise ValueError(f"control rate must be in (0, 1000] Hz, got {self.rate_hz}")
+        self.period_s = 1.0 / self.rate_hz
+        self.bounds = limits_of(scenario.pursuer).bounds
+        self.stats = ControllerStats(rate_hz=self.rate_hz)
+        n_p, n_e = len(telemetry.pursuer_ids), len(telemetry.target_ids)
+        #: pursuers that receive setpoints (sysids); the engagement manages it
+        self.streaming: set[int] = set()
+        #: pursuers flying with the team (TeamState.p_active), by slot
+        self.team_mask = np.zeros(n_p, dtype=bool)
+        #: evaders still to be captured, by slot
+        self.e_active = np.ones(n_e, dtype=bool)
+        #: False: level hover setpoints (before the engagement starts); True: the policy
+        self.engaged = False
+        self.t_engage_s: float | None = None
+        self.listeners: list[TickListener] = []
+        self._stop = asyncio.Event()
+        self._hover_default = scenario.pursuer.hover_thrust
+        self._hover = np.full(n_p, self._hover_default)
+
+    # ------------------------------------------------------------------ control
+    def swap_policy(self, policy: Policy) -> None:
+        """Fly ``policy`` from the next tick on."""
+        self._pending = policy
+
+    def set_hover_thrust(self, sysid: int, hover_thrust: float) -> None:
+        self._hover[self.telemetry.pursuer_ids.index(sysid)] = hover_thrust
+
+    def engage(self) -> None:
+        self.engaged = True
+        self.t_engage_s = self.clock.now()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    @property
+    def t_engagement_s(self) -> float:
+        return 0.0 if self.t_engage_s is None else self.clock.now() - self.t_engage_s
+
+    async def run(self) -> None:
+        """The loop; returns after :meth:`stop`."""
+        clock = self.clock
+        t0 = clock.now()
+        k = 0
+        while not self._stop.is_set():
+            deadline = t0 + k * self.period_s
+            await clock.sleep_until(deadline)
+            if self._stop.is_set():
+                break
+            late_s = clock.now() - deadline
+            if late_s > self.period_s:
+                missed = int(late_s // self.period_s)
+                self.stats.deadline_misses += missed
+                k += missed
+            self.stats.jitter_ms.append(max(late_s, 0.0) / clock.speedup * 1e3)
+            self.tick()
+            k += 1
+
+    # ------------------------------------------------------------------ one tick
+    def _actions(self, state: TeamState) -> torch.Tensor:
+        if self._pending is not None:
+            log.info("policy swapped: %s -> %s", self.policy.name, self._pending.name)
+            self.policy, self._pending = self._pending, None
+        try:
+            with torch.inference_mode():
+                act = self.policy.act(state)
+            if tuple(act.shape) != tuple(state.p_pos.shape) or not bool(torch.isfinite(act).all()):
+                raise ValueError(f"bad actions: shape {tuple(act.shape)} or non-finite")
+        except Exception:
+            self.stats.policy_errors += 1
+            if self.stats.policy_errors <= 5:
+                log.exception(
+                    "policy %s failed; the rule-based pursuer flies this tick", self.policy.name
+                )
+            with torch.inference_mode():
+                act = self.fallback.act(state)
+        return self.bounds.clamp(act)
+
+    def tick(self) -> None:
+        t_wall = time.perf_counter()
+        now = self.clock.now()
+        fresh = self.telemetry.fresh(0, now)
+        state = self.telemetry.team_state(
+            self.team_mask & fresh, self.e_active, self.t_engagement_s
+        )
+        if self.engaged:
+            act = self._actions(state)[0]
+        else:
+            # Level, heading held, hover thrust: a safe setpoint to stream before OFFBOARD.
+            yaw = state.p_rpy[0, :, 2]
+            act = torch.stack((torch.full_like(yaw, math.pi / 2), yaw, torch.ones_like(yaw)), -1)
+        self._send(act)
+        self.stats.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
+        self.stats.ticks += 1
+        for listener in self.listeners:
+            listener(state, act, now)
+
+    def _send(self, act: torch.Tensor) -> None:
+        if not self.streaming:
+            return
+        q = q_ned_from_thrust_dir(thrust_direction(act[:, 0], act[:, 1]), act[:, 1]).tolist()
+        thrust = np.clip(act[:, 2].numpy() * self._hover, 0.0, 1.0).tolist()
+        boot_ms = int(self.clock.now() * 1e3) & 0xFFFFFFFF
+        vehicles = self.registry.vehicles
+        for i, sysid in enumerate(self.telemetry.pursuer_ids):
+            if sysid not in self.streaming:
+                continue
+            v = vehicles.get(sysid)
+            if v is None or v.released:
+                continue
+            msg = v.link.mav.set_attitude_target_encode(
+                boot_ms, sysid, v.compid, ATTITUDE_TYPE_MASK, q[i], 0.0, 0.0, 0.0, thrust[i]
+            )
+            v.send(msg)
+            self.stats.setpoints_sent += 1

@@ -1,0 +1,178 @@
+"""The control tick: what goes on the wire for a policy's actions, policy swap, fallback,
+and the fixed-rate schedule on a scaled clock; real UDP to a pymavlink peer."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+from typing import Any
+
+import pytest
+import torch
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from sitl_mock.clock import ScaledClock
+from sitl_mock.frames import enu_to_geodetic, thrust_dir_yaw_from_q_ned
+from sitl_mock.scenario import load_scenario
+from sitl_mock.world import TeamState
+from swarmctl.controller import ATTITUDE_TYPE_MASK, Controller
+from swarmctl.link import MavLink
+from swarmctl.registry import Registry
+from swarmctl.telemetry import TelemetryStore
+
+torch.set_num_threads(1)
+SC = load_scenario("3v1-fan")
+
+
+class Fixed:
+    def __init__(self, action: list[float], name: str = "fixed") -> None:
+        self.action = torch.tensor(action)
+        self.name = name
+        self.seen: list[TeamState] = []
+
+    def act(self, state: TeamState) -> torch.Tensor:
+        self.seen.append(state)
+        return self.action.expand(1, state.p_pos.shape[1], 3).clone()
+
+
+class Broken:
+    name = "broken"
+
+    def act(self, state: TeamState) -> torch.Tensor:
+        raise RuntimeError("weights on fire")
+
+
+def _frame(enc: Any, msg: Any) -> bytes:
+    buf = bytes(msg.pack(enc))
+    enc.seq = (enc.seq + 1) % 256
+    return buf
+
+
+async def _rig(policy: Any, clock: ScaledClock) -> tuple[Any, ...]:
+    ids = [1, 2, 3]
+    tel = TelemetryStore(SC.origin, ids, [101])
+    reg = Registry(ids, [101], clock=clock, telemetry=tel)
+    link = MavLink("udpin:127.0.0.1:0", reg.handle)
+    await link.__aenter__()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    for sysid in [*ids, 101]:
+        enc = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        sock.sendto(_frame(enc, enc.heartbeat_encode(2, 12, 129, 6 << 16, 4)), link.local_address)
+        lat, lon, alt = enu_to_geodetic(10.0 * sysid, 0.0, 100.0, SC.origin)
+        sock.sendto(
+            _frame(
+                enc,
+                enc.global_position_int_encode(
+                    0, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), 0, 0, 0, 0, 0
+                ),
+            ),
+            link.local_address,
+        )
+    async with asyncio.timeout(3):
+        while tel.stats.positions < 4:
+            await asyncio.sleep(0.01)
+    ctl = Controller(SC, policy, registry=reg, telemetry=tel, clock=clock)
+    return ctl, link, sock, tel
+
+
+async def _recv_setpoints(sock: socket.socket, n: int) -> list[Any]:
+    loop = asyncio.get_running_loop()
+    parser = mavlink2.MAVLink(None)
+    out: list[Any] = []
+    async with asyncio.timeout(3):
+        while len(out) < n:
+            data = await loop.sock_recv(sock, 4096)
+            out += [
+                m for m in parser.parse_buffer(data) or [] if m.get_type() == "SET_ATTITUDE_TARGET"
+            ]
+    return out
+
+
+async def test_tick_encodes_attitude_and_thrust_per_streaming_pursuer() -> None:
+    theta, psi, n = 1.1, -2.0, 1.6
+    pol = Fixed([theta, psi, n])
+    ctl, link, sock, _ = await _rig(pol, ScaledClock(1.0))
+    try:
+        ctl.set_hover_thrust(2, 0.4)
+        ctl.streaming = {1, 2}  # 3 is not streamed
+        ctl.team_mask[:] = [True, True, False]
+        ctl.engage()
+        ctl.tick()
+        sps = await _recv_setpoints(sock, 2)
+        assert sorted(m.target_system for m in sps) == [1, 2]
+        by_id = {m.target_system: m for m in sps}
+        for m in sps:
+            assert m.type_mask == ATTITUDE_TYPE_MASK
+            d, yaw = thrust_dir_yaw_from_q_ned(torch.tensor(m.q))
+            want = [
+                math.cos(theta) * math.cos(psi),
+                math.cos(theta) * math.sin(psi),
+                math.sin(theta),
+            ]
+            assert d.tolist() == pytest.approx(want, abs=1e-5)
+            assert float(yaw) == pytest.approx(psi, abs=1e-5)
+        assert by_id[1].thrust == pytest.approx(n * SC.pursuer.hover_thrust)
+        assert by_id[2].thrust == pytest.approx(n * 0.4)
+        st = pol.seen[0]
+        assert st.p_active.tolist() == [[True, True, False]]
+        assert st.p_pos[0, :, 0].tolist() == pytest.approx([10.0, 20.0, 30.0], abs=0.05)
+        assert ctl.stats.ticks == 1 and ctl.stats.setpoints_sent == 2
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
+
+
+async def test_out_of_bounds_actions_are_clamped_and_thrust_saturates() -> None:
+    ctl, link, sock, _ = await _rig(Fixed([0.0, 0.5, 9.0]), ScaledClock(1.0))
+    try:
+        ctl.streaming = {1}
+        ctl.team_mask[:] = True
+        ctl.engage()
+        ctl.tick()
+        (m,) = await _recv_setpoints(sock, 1)
+        d, _ = thrust_dir_yaw_from_q_ned(torch.tensor(m.q))
+        tilt = math.degrees(math.acos(float(d[2])))
+        assert tilt == pytest.approx(SC.pursuer.tilt_max_deg, abs=1e-3)
+        assert m.thrust == pytest.approx(min(1.0, SC.pursuer.n_max * SC.pursuer.hover_thrust))
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
+
+
+async def test_swap_at_tick_boundary_and_fallback_on_failure() -> None:
+    first, second = Fixed([1.5, 0.0, 1.0], "first"), Fixed([1.5, 0.0, 1.0], "second")
+    ctl, link, sock, _ = await _rig(first, ScaledClock(1.0))
+    try:
+        ctl.team_mask[:] = True
+        ctl.engage()
+        ctl.tick()
+        ctl.swap_policy(second)
+        assert ctl.policy is first  # not before the next tick
+        ctl.tick()
+        assert ctl.policy is second and len(first.seen) == 1 and len(second.seen) == 1
+        ctl.swap_policy(Broken())
+        ctl.tick()
+        assert ctl.stats.policy_errors == 1  # the rule-based pursuer flew that tick
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
+
+
+async def test_fixed_rate_loop_on_a_scaled_clock() -> None:
+    clock = ScaledClock(20.0)
+    ctl, link, sock, _ = await _rig(Fixed([1.5, 0.0, 1.0]), clock)
+    try:
+        task = asyncio.create_task(ctl.run())
+        await clock.sleep(3.0)  # 3 simulated seconds at 10 Hz
+        ctl.stop()
+        await task
+        # Absolute deadlines: ticks + misses account for every period (no drift).
+        assert 28 <= ctl.stats.ticks + ctl.stats.deadline_misses <= 32
+        summary = ctl.stats.summary()
+        assert summary["rate_hz"] == pytest.approx(10.0) and summary["latency_ms_p50"] > 0
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
