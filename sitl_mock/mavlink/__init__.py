@@ -1,0 +1,36 @@
+"""The mock SITL: every vehicle of a scenario as a MAVLink 2 system that real clients
+(MAVSDK, pymavlink's mavutil, MAVProxy, QGroundControl) accept.
+
+- ``sitl``: :class:`MockSitl`, the runner (links, world stepping, telemetry schedule);
+- ``vehicle``: one system's protocol behaviour (PX4 / ArduPilot multicopter, evader);
+- ``autopilots``: the per-autopilot tables (modes, parameters, refusals);
+- ``telemetry``: messages built from the world, frames converted at this boundary;
+- ``endpoints``: asyncio UDP sockets that count and drop bad input;
+- ``params``: the parameter store and its wire encoding.
+"""
+
+from sitl_mock.mavlink.autopilots import ARDUPILOT, PX4, AutopilotProfile, FlightMode, ModeKind
+from sitl_mock.mavlink.errors import SitlConfigError, SitlError
+from sitl_mock.mavlink.sitl import (
+    DEFAULT_EVADER_RATES_HZ,
+    DEFAULT_PURSUER_RATES_HZ,
+    EVADER_SYSID_BASE,
+    MockSitl,
+)
+from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle
+
+__all__ = [
+    "ARDUPILOT",
+    "DEFAULT_EVADER_RATES_HZ",
+    "DEFAULT_PURSUER_RATES_HZ",
+    "EVADER_SYSID_BASE",
+    "PX4",
+    "AutopilotProfile",
+    "EvaderVehicle",
+    "FlightMode",
+    "MockSitl",
+    "ModeKind",
+    "PursuerVehicle",
+    "SitlConfigError",
+    "SitlError",
+]

@@ -1,0 +1,162 @@
+"""What differs between PX4 and ArduPilot Copter, as the mock emulates them.
+
+Each profile names its flight modes (how they are encoded in HEARTBEAT.custom_mode and
+requested with MAV_CMD_DO_SET_MODE), what each mode makes the mock vehicle do, its
+parameters, and how it answers what it refuses. The vehicle logic in ``vehicle.py`` is
+shared; only these tables differ.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from sitl_mock.mavlink.dialect import mavlink
+from sitl_mock.mavlink.params import INT32, ParamSpec
+
+__all__ = ["ARDUPILOT", "PX4", "AutopilotProfile", "FlightMode", "ModeKind", "profile_named"]
+
+
+class ModeKind(enum.Enum):
+    HOLD = "hold"  # position hold where the mode was entered (PX4 AUTO.LOITER, Copter LOITER)
+    EXTERNAL = "external"  # attitude setpoints from a companion / GCS (OFFBOARD, GUIDED)
+    RTL = "rtl"  # back above home at the current altitude, then hold
+    LAND = "land"  # straight down to the floor
+    REFUSED = "refused"  # a real mode that the mock (no RC, no mission) must refuse in flight
+
+
+@dataclass(frozen=True)
+class FlightMode:
+    name: str
+    custom_mode: int
+    kind: ModeKind
+
+
+def _px4(main: int, sub: int = 0) -> int:
+    # PX4 packs main mode and sub mode into the upper bytes of custom_mode.
+    return (main << 16) | (sub << 24)
+
+
+@dataclass(frozen=True)
+class AutopilotProfile:
+    name: Literal["px4", "ardupilot"]
+    autopilot_id: int
+    modes: tuple[FlightMode, ...]
+    initial_mode: str
+    hold_mode: str  # where a setpoint-loss failsafe goes (PX4) / what BRAKE-like holds use
+    hover_param: str
+    setpoint_timeout_param: str
+    flight_sw_version: int
+    # PX4 refuses an OFFBOARD switch unless setpoints arrived within the last 0.5 s.
+    external_needs_stream: bool
+    # PX4 leaves OFFBOARD on setpoint loss; ArduPilot stays in GUIDED and levels off.
+    loss_switches_to_hold: bool
+    mode_refused_result: int
+    disarm_in_air_result: int
+    bytewise_int_params: bool
+
+    def mode_named(self, name: str) -> FlightMode:
+        for m in self.modes:
+            if m.name == name:
+                return m
+        raise KeyError(name)
+
+    def mode_from_command(self, base_mode: float, p2: float, p3: float) -> FlightMode | None:
+        """The mode a MAV_CMD_DO_SET_MODE asks for, or None if it names no mode."""
+        if not all(math.isfinite(v) for v in (base_mode, p2, p3)):
+            return None
+        if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        custom = _px4(int(p2), int(p3)) if self.name == "px4" else int(p2)
+        for m in self.modes:
+            if m.custom_mode == custom:
+                return m
+        return None
+
+    def params(self, system_id: int, hover_thrust: float) -> list[ParamSpec]:
+        if self.name == "px4":
+            return [
+                ParamSpec("MPC_THR_HOVER", hover_thrust, 0.1, 0.8),
+                ParamSpec("COM_OF_LOSS_T", 1.0, 0.0, 60.0),
+                ParamSpec("MAV_SYS_ID", system_id, 1, 255, INT32, read_only=True),
+                ParamSpec("MAV_TYPE", mavlink.MAV_TYPE_QUADROTOR, 0, 255, INT32, read_only=True),
+            ]
+        return [
+            ParamSpec("MOT_THST_HOVER", hover_thrust, 0.125, 0.6875),
+            ParamSpec("GUID_TIMEOUT", 3.0, 0.1, 5.0),
+            # Bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
+            ParamSpec("GUID_OPTIONS", 0, 0, 4095, INT32),
+            ParamSpec("WPNAV_SPEED_UP", 250.0, 10.0, 1000.0),
+            ParamSpec("WPNAV_SPEED_DN", 150.0, 10.0, 500.0),
+            ParamSpec("SYSID_THISMAV", system_id, 1, 255, INT32, read_only=True),
+        ]
+
+
+PX4 = AutopilotProfile(
+    name="px4",
+    autopilot_id=mavlink.MAV_AUTOPILOT_PX4,
+    modes=(
+        FlightMode("MANUAL", _px4(1), ModeKind.REFUSED),
+        FlightMode("ALTCTL", _px4(2), ModeKind.REFUSED),
+        FlightMode("POSCTL", _px4(3), ModeKind.REFUSED),
+        FlightMode("AUTO.TAKEOFF", _px4(4, 2), ModeKind.REFUSED),
+        FlightMode("AUTO.LOITER", _px4(4, 3), ModeKind.HOLD),
+        FlightMode("AUTO.MISSION", _px4(4, 4), ModeKind.REFUSED),
+        FlightMode("AUTO.RTL", _px4(4, 5), ModeKind.RTL),
+        FlightMode("AUTO.LAND", _px4(4, 6), ModeKind.LAND),
+        FlightMode("ACRO", _px4(5), ModeKind.REFUSED),
+        FlightMode("OFFBOARD", _px4(6), ModeKind.EXTERNAL),
+        FlightMode("STABILIZED", _px4(7), ModeKind.REFUSED),
+    ),
+    initial_mode="AUTO.LOITER",
+    hold_mode="AUTO.LOITER",
+    hover_param="MPC_THR_HOVER",
+    setpoint_timeout_param="COM_OF_LOSS_T",
+    flight_sw_version=(1 << 24) | (15 << 16) | (0 << 8) | 255,
+    external_needs_stream=True,
+    loss_switches_to_hold=True,
+    # PX4's commander answers a denied mode transition with TEMPORARILY_REJECTED.
+    mode_refused_result=mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+    disarm_in_air_result=mavlink.MAV_RESULT_DENIED,
+    bytewise_int_params=True,
+)
+
+ARDUPILOT = AutopilotProfile(
+    name="ardupilot",
+    autopilot_id=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+    modes=(
+        FlightMode("STABILIZE", 0, ModeKind.REFUSED),
+        FlightMode("ACRO", 1, ModeKind.REFUSED),
+        FlightMode("ALT_HOLD", 2, ModeKind.REFUSED),
+        FlightMode("AUTO", 3, ModeKind.REFUSED),
+        FlightMode("GUIDED", 4, ModeKind.EXTERNAL),
+        FlightMode("LOITER", 5, ModeKind.HOLD),
+        FlightMode("RTL", 6, ModeKind.RTL),
+        FlightMode("LAND", 9, ModeKind.LAND),
+        FlightMode("POSHOLD", 16, ModeKind.HOLD),
+        FlightMode("BRAKE", 17, ModeKind.HOLD),
+        FlightMode("GUIDED_NOGPS", 20, ModeKind.EXTERNAL),
+        FlightMode("SMART_RTL", 21, ModeKind.RTL),
+    ),
+    initial_mode="LOITER",
+    hold_mode="BRAKE",
+    hover_param="MOT_THST_HOVER",
+    setpoint_timeout_param="GUID_TIMEOUT",
+    flight_sw_version=(4 << 24) | (5 << 16) | (7 << 8) | 255,
+    external_needs_stream=False,
+    loss_switches_to_hold=False,
+    # ArduPilot answers any failed mode change or arming change with FAILED.
+    mode_refused_result=mavlink.MAV_RESULT_FAILED,
+    disarm_in_air_result=mavlink.MAV_RESULT_FAILED,
+    bytewise_int_params=False,
+)
+
+
+def profile_named(name: str) -> AutopilotProfile:
+    if name == "px4":
+        return PX4
+    if name == "ardupilot":
+        return ARDUPILOT
+    raise KeyError(name)

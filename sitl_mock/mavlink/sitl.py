@@ -1,0 +1,510 @@
+"""``MockSitl``: every vehicle of a scenario as its own MAVLink 2 system, in one loop.
+
+Usage (the bridge embeds it exactly like this in ``swarmctl engage``)::
+
+    async with MockSitl(scenario, seed=0, speedup=10.0, gcs=("127.0.0.1", 14550),
+                        api_base_port=14540, clock=clock) as sitl:
+        sitl.gcs_local_port        # where the shared GCS link listens (reply here)
+        sitl.api_local_ports       # {pursuer sysid: port of its own API link}
+        sitl.pursuer_ids, sitl.evader_ids
+        sitl.truth()               # the world's true TeamState (batch of 1)
+
+Pursuers are system ids 1..N, evaders 101... Each pursuer is a PX4 (or ArduPilot
+Copter) multicopter: it answers on the shared link (sending to ``gcs``) and, with
+``api_base_port``, on its own link that sends to ``127.0.0.1:api_base_port + i`` (PX4's
+multi-vehicle SITL layout: instance i's API link goes to 14540 + i). Evaders publish on
+the shared link only.
+
+One task steps the world at ``scenario.timing.dt_s`` of simulated time on absolute
+deadlines of the ``ScaledClock`` and sends every telemetry stream on its own absolute
+schedule; incoming datagrams are handled as they arrive. Nothing blocks the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import torch
+
+from sitl_mock.clock import ScaledClock
+from sitl_mock.frames import (
+    enu_to_geodetic,
+    euler_ned_from_q,
+    q_ned_from_thrust_dir,
+    thrust_dir_yaw_from_q_ned,
+)
+from sitl_mock.kinematics import GRAVITY_M_S2, step_point_mass, velocity_to_action
+from sitl_mock.mavlink.autopilots import profile_named
+from sitl_mock.mavlink.dialect import mavlink
+from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
+from sitl_mock.mavlink.errors import SitlConfigError
+from sitl_mock.mavlink.telemetry import Snapshot
+from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, SimVehicle
+from sitl_mock.scenario import Scenario
+from sitl_mock.world import BatchedWorld, Outcome, TeamState
+
+__all__ = ["DEFAULT_EVADER_RATES_HZ", "DEFAULT_PURSUER_RATES_HZ", "EVADER_SYSID_BASE", "MockSitl"]
+
+log = logging.getLogger(__name__)
+
+EVADER_SYSID_BASE = 101
+# Simulated rates, as PX4's default "onboard"/"normal" link profiles roughly stream them.
+DEFAULT_PURSUER_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "ATTITUDE": 10.0,
+    "LOCAL_POSITION_NED": 10.0,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+}
+DEFAULT_EVADER_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "ATTITUDE": 10.0,
+}
+# The hold (AUTO.LOITER / LOITER / BRAKE) position loop of the mock autopilot.
+HOLD_POS_GAIN_1_S = 0.8
+HOLD_VEL_GAIN_1_S = 2.0
+HOLD_SPEED_MAX_M_S = 8.0
+CLIMB_GAIN_1_S = 2.0
+MAX_CATCHUP_STEPS = 50  # after a stall, run at most this many world steps back to back
+
+
+def _rates_by_id(names: Mapping[str, float], option: str) -> dict[int, float]:
+    out: dict[int, float] = {}
+    for name, hz in names.items():
+        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+        if msg_id is None:
+            raise SitlConfigError(option, name, "not a MAVLink message name")
+        if not (math.isfinite(hz) and 0 <= hz <= 100):
+            raise SitlConfigError(option, {name: hz}, "a rate must be between 0 and 100 Hz")
+        out[msg_id] = float(hz)
+    return out
+
+
+class MockSitl:
+    """The whole simulated fleet of one scenario; an async context manager (not reentrant)."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        seed: int = 0,
+        speedup: float = 1.0,
+        gcs: Address | None = ("127.0.0.1", 14550),
+        api_base_port: int | None = None,
+        clock: ScaledClock | None = None,
+        autopilot: Literal["px4", "ardupilot"] = "px4",
+        bind_host: str = "127.0.0.1",
+        gcs_bind_port: int = 0,
+        pursuer_rates_hz: Mapping[str, float] | None = None,
+        evader_rates_hz: Mapping[str, float] | None = None,
+        keep_flying: bool = True,
+    ) -> None:
+        """
+        ``gcs``: where the shared link sends (None: only to peers that wrote to it).
+        ``api_base_port``: pursuer i (sysid i+1) sends its own link to
+        ``127.0.0.1:api_base_port + i``; None: no per-vehicle links.
+        ``clock``: share a clock with an embedding bridge (then ``speedup`` must match
+        or be left at 1.0). ``gcs_bind_port``: the shared link's local port (0: any).
+        ``*_rates_hz``: stream rates by message name, simulated Hz, over the defaults.
+        ``keep_flying``: after the episode ends (capture, escape, timeout) the world
+        freezes; with this, pursuers keep flying their autopilot's demands.
+        """
+        if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
+            raise SitlConfigError("speedup", speedup, "must be a positive number")
+        if clock is not None and speedup not in (1.0, clock.speedup):
+            raise SitlConfigError(
+                "speedup", speedup, f"differs from the shared clock's {clock.speedup}"
+            )
+        try:
+            self.profile = profile_named(autopilot)
+        except KeyError:
+            raise SitlConfigError("autopilot", autopilot, "must be 'px4' or 'ardupilot'") from None
+        n_p = scenario.n_pursuers
+        if n_p > EVADER_SYSID_BASE - 1 or scenario.n_evaders > 255 - EVADER_SYSID_BASE + 1:
+            raise SitlConfigError(
+                "scenario", scenario.name, "too many vehicles for MAVLink system ids"
+            )
+        if api_base_port is not None and not 1 <= api_base_port <= 65535 - n_p:
+            raise SitlConfigError(
+                "api_base_port", api_base_port, f"ports up to +{n_p - 1} must be valid"
+            )
+        if not 0 <= gcs_bind_port <= 65535:
+            raise SitlConfigError("gcs_bind_port", gcs_bind_port, "not a UDP port")
+        p_rates = _rates_by_id(
+            {**DEFAULT_PURSUER_RATES_HZ, **(pursuer_rates_hz or {})}, "pursuer_rates_hz"
+        )
+        e_rates = _rates_by_id(
+            {**DEFAULT_EVADER_RATES_HZ, **(evader_rates_hz or {})}, "evader_rates_hz"
+        )
+
+        self.scenario = scenario
+        self.seed = seed
+        self.clock = clock if clock is not None else ScaledClock(speedup)
+        self.gcs = gcs
+        self.api_base_port = api_base_port
+        self.keep_flying = keep_flying
+        self._bind_host = bind_host
+        self._gcs_bind_port = gcs_bind_port
+        self.world = BatchedWorld(scenario, 1, seed=seed)
+        floor = scenario.arena.alt_min_m
+        hover = scenario.pursuer.hover_thrust
+        self.pursuers = [
+            PursuerVehicle(i + 1, i, self.profile, hover, p_rates, floor) for i in range(n_p)
+        ]
+        self.evaders = [
+            EvaderVehicle(EVADER_SYSID_BASE + j, j, e_rates) for j in range(scenario.n_evaders)
+        ]
+        self.vehicles: list[SimVehicle] = [*self.pursuers, *self.evaders]
+        self._by_id: dict[int, SimVehicle] = {v.system_id: v for v in self.vehicles}
+        self._shared: UdpLink | None = None
+        self._api: dict[int, UdpLink] = {}
+        self._link_vehicles: dict[int, dict[int, SimVehicle]] = {}
+        self._task: asyncio.Task[None] | None = None
+        self._t0_s = 0.0
+        self._next_step_s = 0.0
+        self._prev_rpy: torch.Tensor | None = None
+        self.sim_steps = 0
+        self.free_flight_steps = 0
+        self.late_steps = 0  # world steps run late by more than one step
+        self.skipped_steps = 0  # world steps dropped after a stall
+        self.missed_stream_slots = 0
+        self.step_errors = 0
+        self.echo_dropped = 0
+        self.not_for_us = 0
+        self._entered = False
+
+    # ------------------------------------------------------------ public views
+    @property
+    def pursuer_ids(self) -> list[int]:
+        return [v.system_id for v in self.pursuers]
+
+    @property
+    def evader_ids(self) -> list[int]:
+        return [v.system_id for v in self.evaders]
+
+    @property
+    def gcs_local_port(self) -> int:
+        """Local port of the shared link (every vehicle answers there, by system id)."""
+        return self._require(self._shared).local_address[1]
+
+    @property
+    def api_local_ports(self) -> dict[int, int]:
+        """Pursuer sysid -> local port of its own link (empty without ``api_base_port``)."""
+        return {sid: link.local_address[1] for sid, link in self._api.items()}
+
+    @property
+    def api_target_ports(self) -> dict[int, int]:
+        """Pursuer sysid -> the port its own link sends to (``api_base_port + i``)."""
+        if self.api_base_port is None:
+            return {}
+        return {v.system_id: self.api_base_port + v.index for v in self.pursuers}
+
+    def vehicle(self, system_id: int) -> SimVehicle:
+        return self._by_id[system_id]
+
+    def truth(self) -> TeamState:
+        """The world's true state (batch of 1): what tests compare telemetry against."""
+        return self.world.team_state()
+
+    @property
+    def outcome(self) -> Outcome:
+        return Outcome(int(self.world.outcome[0]))
+
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated seconds since the mock started (HEARTBEAT time_boot_ms / 1000)."""
+        return self.clock.now() - self._t0_s
+
+    def link_counters(self) -> dict[str, LinkCounters]:
+        out = {}
+        if self._shared is not None:
+            out["gcs"] = self._shared.counters
+        for sid, link in self._api.items():
+            out[f"api{sid}"] = link.counters
+        return out
+
+    def counters(self) -> dict[str, Any]:
+        """Totals over every link and vehicle: bad input, handler errors, timing misses."""
+        total = LinkCounters()
+        for c in self.link_counters().values():
+            total.add(c)
+        out: dict[str, Any] = total.as_dict()
+        unhandled: dict[str, int] = {}
+        for v in self.vehicles:
+            for k, n in v.counters.unhandled.items():
+                unhandled[k] = unhandled.get(k, 0) + n
+        out.update(
+            unhandled=unhandled,
+            handler_errors=sum(v.counters.handler_errors for v in self.vehicles),
+            commands=sum(v.counters.commands for v in self.vehicles),
+            commands_rejected=sum(v.counters.commands_rejected for v in self.vehicles),
+            setpoints=sum(v.counters.setpoints for v in self.vehicles),
+            setpoints_invalid=sum(v.counters.setpoints_invalid for v in self.vehicles),
+            failsafes=sum(v.counters.failsafes for v in self.vehicles),
+            step_errors=self.step_errors,
+            late_steps=self.late_steps,
+            skipped_steps=self.skipped_steps,
+            missed_stream_slots=self.missed_stream_slots,
+            echo_dropped=self.echo_dropped,
+            not_for_us=self.not_for_us,
+        )
+        return out
+
+    def status(self) -> dict[str, Any]:
+        """A compact live status (the ``swarmctl sitl`` status line)."""
+        return {
+            "sim_time_s": round(self.sim_time_s, 2),
+            "world_time_s": round(float(self.world.t_s[0]), 2),
+            "outcome": self.outcome.name,
+            "pursuers": {
+                v.system_id: f"{v.mode.name}{'' if v.armed else '/disarmed'}" for v in self.pursuers
+            },
+            "rx": sum(c.messages_rx for c in self.link_counters().values()),
+            "tx": sum(c.datagrams_tx for c in self.link_counters().values()),
+            "lag_s": round(max(0.0, self.clock.now() - self._next_step_s), 3),
+        }
+
+    @staticmethod
+    def _require(link: UdpLink | None) -> UdpLink:
+        if link is None:
+            raise RuntimeError("MockSitl is not running: use it as `async with MockSitl(...)`")
+        return link
+
+    # ------------------------------------------------------------ lifecycle
+    async def __aenter__(self) -> MockSitl:
+        if self._entered:
+            raise RuntimeError("MockSitl is not reentrant")
+        self._entered = True
+        try:
+            self._shared = await UdpLink.open(
+                "gcs", (self._bind_host, self._gcs_bind_port), self.gcs, self._on_message
+            )
+            self._link_vehicles[id(self._shared)] = dict(self._by_id)
+            for v in self.vehicles:
+                v.outputs.append(self._shared.broadcast)
+            if self.api_base_port is not None:
+                for p in self.pursuers:
+                    link = await UdpLink.open(
+                        f"api{p.system_id}",
+                        (self._bind_host, 0),
+                        ("127.0.0.1", self.api_base_port + p.index),
+                        self._on_message,
+                    )
+                    self._api[p.system_id] = link
+                    self._link_vehicles[id(link)] = {p.system_id: p}
+                    p.outputs.append(link.broadcast)
+        except OSError as exc:
+            self._close_links()
+            raise SitlConfigError("bind", (self._bind_host, self._gcs_bind_port), str(exc)) from exc
+        self._t0_s = self.clock.now()
+        self._start_episode()
+        self._task = asyncio.create_task(self._run(), name=f"mock-sitl-{self.scenario.name}")
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            # A loop that died on its own re-raises its error here.
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self._close_links()
+
+    def _close_links(self) -> None:
+        for link in [self._shared, *self._api.values()]:
+            if link is not None:
+                link.close()
+
+    def reset_episode(self) -> None:
+        """A new deployment (next draw of the seeded world): every pursuer armed, holding."""
+        self.world.reset()
+        self._start_episode()
+
+    def _start_episode(self) -> None:
+        now = self.clock.now()
+        pos = self.world.p_pos[0].tolist()
+        for p in self.pursuers:
+            p.armed = True
+            p.mode = self.profile.mode_named(self.profile.initial_mode)
+            p.mode_entered_s = now
+            p.target_enu_m = tuple(pos[p.index])  # type: ignore[assignment]
+            p.setpoint_t_s = None
+        self._prev_rpy = None
+        self._snapshot()
+        self._next_step_s = now + self.world.dt_s
+        n = len(self.vehicles)
+        for k, v in enumerate(self.vehicles):
+            for s in v.streams.values():
+                # Heartbeats at once; other streams phase-shifted per vehicle (no bursts).
+                phase = 0.0 if s.msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT else k / n
+                s.next_due_s = now + (phase * s.period_s if s.period_s else 0.0)
+
+    # ------------------------------------------------------------ inbound
+    def _on_message(self, link: UdpLink, msg: mavlink.MAVLink_message, addr: Address) -> None:
+        if msg.get_srcSystem() in self._by_id:
+            self.echo_dropped += 1  # our own traffic looped back: never act on it
+            return
+        vehicles = self._link_vehicles.get(id(link), {})
+        target = getattr(msg, "target_system", 0)
+        now = self.clock.now()
+        if target == 0:
+            chosen = list(vehicles.values())
+        elif target in vehicles:
+            chosen = [vehicles[target]]
+        else:
+            self.not_for_us += 1
+            return
+        for v in chosen:
+            v.handle(msg, lambda m, v=v: link.send_to(v.encoder.pack(m), addr), now)
+
+    # ------------------------------------------------------------ the loop
+    async def _run(self) -> None:
+        clock = self.clock
+        dt = self.world.dt_s
+        while True:
+            now = clock.now()
+            steps = 0
+            while self._next_step_s <= now:
+                if steps == MAX_CATCHUP_STEPS:
+                    missed = int((now - self._next_step_s) / dt) + 1
+                    self.skipped_steps += missed
+                    self._next_step_s += missed * dt
+                    break
+                if now - self._next_step_s > dt:
+                    self.late_steps += 1
+                self._guarded_step()
+                self._next_step_s += dt
+                steps += 1
+            wake = self._next_step_s
+            t = clock.now()
+            boot_s = t - self._t0_s
+            for v in self.vehicles:
+                for s in v.streams.values():
+                    period = s.period_s
+                    if period is None:
+                        continue
+                    if s.next_due_s <= t:
+                        msg = v.stream_message(s.msg_id, boot_s)
+                        if msg is not None:
+                            v.emit(msg)
+                            s.sent += 1
+                        s.next_due_s += period
+                        if s.next_due_s <= t:
+                            missed = int((t - s.next_due_s) / period) + 1
+                            self.missed_stream_slots += missed
+                            s.next_due_s += missed * period
+                    wake = min(wake, s.next_due_s)
+            await clock.sleep_until(wake)
+
+    def _guarded_step(self) -> None:
+        try:
+            self._step()
+        except Exception:
+            self.step_errors += 1
+            if self.step_errors == 1 or self.step_errors % 1000 == 0:
+                log.exception("mock SITL world step failed (%d so far)", self.step_errors)
+
+    def _step(self) -> None:
+        world = self.world
+        now = self.clock.now()
+        action = self._actions(now)
+        if bool(world.running[0]):
+            world.step(action.unsqueeze(0))
+            self.sim_steps += 1
+        elif self.keep_flying:
+            self._free_flight(action.unsqueeze(0))
+            self.free_flight_steps += 1
+        self._snapshot()
+
+    def _actions(self, now_s: float) -> torch.Tensor:
+        """``(Np, 3)`` world actions from every pursuer's autopilot demand."""
+        world = self.world
+        limits = world.p_limits
+        demands = [p.demand(now_s) for p in self.pursuers]
+        pos, vel, yaw = world.p_pos[0], world.p_vel[0], world.p_yaw[0]
+        dtype = pos.dtype
+        targets = torch.tensor([d.target_enu_m for d in demands], dtype=dtype)
+        holding = torch.tensor([d.kind == "hold" for d in demands])
+        err = (targets - pos) * HOLD_POS_GAIN_1_S
+        vmax = min(HOLD_SPEED_MAX_M_S, limits.v_max_m_s)
+        speed = err.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        vel_des = torch.where(
+            holding.unsqueeze(-1), err * (vmax / speed).clamp(max=1.0), torch.zeros_like(err)
+        )
+        loop_action = velocity_to_action(vel, vel_des, HOLD_VEL_GAIN_1_S, limits)
+
+        q = torch.tensor([d.q_ned for d in demands], dtype=dtype)
+        thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned(q)
+        theta = torch.asin(thrust_dir[:, 2].clamp(-1.0, 1.0))
+        horiz = thrust_dir[:, :2].norm(dim=-1)
+        # A level setpoint has no thrust azimuth; the world's azimuth is then the heading.
+        psi = torch.where(horiz > 1e-6, torch.atan2(thrust_dir[:, 1], thrust_dir[:, 0]), sp_yaw)
+        n_att = torch.tensor([d.load_factor for d in demands], dtype=dtype)
+        climb = torch.tensor([d.climb_m_s for d in demands], dtype=dtype)
+        n_climb = (1.0 + CLIMB_GAIN_1_S * (climb - vel[:, 2]) / GRAVITY_M_S2) / torch.sin(
+            theta
+        ).clamp_min(0.1)
+        att_action = torch.stack((theta, psi, n_att), dim=-1)
+        climb_action = torch.stack((theta, psi, n_climb), dim=-1)
+        off_action = torch.stack(
+            (torch.full_like(yaw, math.pi / 2), yaw, torch.zeros_like(yaw)), dim=-1
+        )
+
+        rows = []
+        for i, d in enumerate(demands):
+            if d.kind in ("hold", "level"):
+                rows.append(loop_action[i])
+            elif d.kind == "attitude":
+                rows.append(att_action[i])
+            elif d.kind == "attitude_climb":
+                rows.append(climb_action[i])
+            else:
+                rows.append(off_action[i])
+        return torch.stack(rows)
+
+    def _free_flight(self, action: torch.Tensor) -> None:
+        w = self.world
+        band = (self.scenario.arena.alt_min_m, self.scenario.arena.alt_max_m)
+        w.p_pos, w.p_vel, w.p_dir, w.p_yaw = step_point_mass(
+            w.p_pos, w.p_vel, w.p_dir, w.p_yaw, action, w.p_limits, w.dt_s, band, None
+        )
+
+    def _snapshot(self) -> None:
+        w = self.world
+        origin = self.scenario.origin
+        dirs = torch.cat((w.p_dir[0], w.e_dir[0]))
+        yaws = torch.cat((w.p_yaw[0], w.e_yaw[0]))
+        q = q_ned_from_thrust_dir(dirs, yaws)
+        rpy = euler_ned_from_q(q)
+        if self._prev_rpy is None:
+            rates = torch.zeros_like(rpy)
+        else:
+            d = rpy - self._prev_rpy
+            rates = (torch.remainder(d + math.pi, 2 * math.pi) - math.pi) / w.dt_s
+        self._prev_rpy = rpy
+        pos = torch.cat((w.p_pos[0], w.e_pos[0])).tolist()
+        vel = torch.cat((w.p_vel[0], w.e_vel[0])).tolist()
+        q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
+        for k, v in enumerate(self.vehicles):
+            e, n, u = pos[k]
+            lat, lon, alt = enu_to_geodetic(e, n, u, origin)
+            v.snapshot = Snapshot(
+                pos_enu_m=(e, n, u),
+                vel_enu_m_s=tuple(vel[k]),  # type: ignore[arg-type]
+                rpy_ned_rad=tuple(rpy_l[k]),  # type: ignore[arg-type]
+                rates_frd_rad_s=tuple(rates_l[k]),  # type: ignore[arg-type]
+                q_ned=tuple(q_l[k]),  # type: ignore[arg-type]
+                lat_deg=lat,
+                lon_deg=lon,
+                alt_m=alt,
+                home_lat_deg=origin.lat_deg,
+                home_lon_deg=origin.lon_deg,
+                home_alt_m=origin.alt_m,
+            )

@@ -1,0 +1,603 @@
+"""One simulated MAVLink system: a PX4 / ArduPilot multicopter pursuer, or an evader.
+
+A vehicle owns its protocol state (armed flag, flight mode, parameters, the last
+attitude setpoint, stream rates) and answers the messages routed to it through a
+dispatch table keyed by message type. It never touches the world: each world step the
+runner asks a pursuer for its :class:`Demand` (what the autopilot's controller wants:
+hold a point, follow an attitude setpoint, ...) and hands back a :class:`Snapshot` of
+where the world put it. All times are simulated seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+from sitl_mock.mavlink.autopilots import AutopilotProfile, FlightMode, ModeKind
+from sitl_mock.mavlink.dialect import Encoder, mavlink
+from sitl_mock.mavlink.params import ParamStore
+from sitl_mock.mavlink.telemetry import STREAMABLE, Snapshot, build_stream_message
+
+__all__ = ["Demand", "EvaderVehicle", "PursuerVehicle", "SimVehicle", "Stream"]
+
+log = logging.getLogger(__name__)
+
+Reply = Callable[[mavlink.MAVLink_message], None]
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force, even in flight
+MAX_STREAM_HZ = 100.0
+# PX4 accepts OFFBOARD only while offboard setpoints are fresher than this.
+OFFBOARD_STREAM_FRESH_S = 0.5
+
+# Messages a GCS or MAVSDK sends routinely that need no answer: handled as no-ops.
+_IGNORED = frozenset(
+    {
+        "HEARTBEAT",
+        "REQUEST_DATA_STREAM",
+        "SYSTEM_TIME",
+        "COMMAND_ACK",
+        "MANUAL_CONTROL",
+        "RC_CHANNELS_OVERRIDE",
+        "MISSION_ACK",
+        "STATUSTEXT",
+        "PARAM_VALUE",
+        "GPS_RTCM_DATA",
+    }
+)
+
+
+@dataclass
+class Stream:
+    """A periodic message: ``period_s`` None when off; ``next_due_s`` simulated."""
+
+    msg_id: int
+    default_period_s: float | None
+    period_s: float | None
+    next_due_s: float = 0.0
+    sent: int = 0
+
+
+@dataclass(frozen=True)
+class Demand:
+    """What a pursuer's autopilot commands for the next world step.
+
+    ``off``: disarmed, no thrust. ``hold``: position loop to ``target_enu_m``.
+    ``level``: velocity loop to rest. ``attitude``: thrust direction from ``q_ned`` with
+    load factor ``load_factor``. ``attitude_climb``: thrust direction from ``q_ned``,
+    vertical thrust chosen to climb at ``climb_m_s`` (ArduPilot's default reading).
+    """
+
+    kind: Literal["off", "hold", "level", "attitude", "attitude_climb"]
+    target_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    q_ned: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    load_factor: float = 1.0
+    climb_m_s: float = 0.0
+
+
+@dataclass
+class VehicleCounters:
+    handled: int = 0
+    ignored: int = 0
+    unhandled: Counter[str] = field(default_factory=Counter)
+    handler_errors: int = 0
+    commands: int = 0
+    commands_rejected: int = 0
+    setpoints: int = 0
+    setpoints_invalid: int = 0
+    failsafes: int = 0
+
+
+class SimVehicle:
+    """The protocol part every simulated system shares."""
+
+    kind: Literal["pursuer", "evader"]
+
+    def __init__(self, system_id: int, index: int, stream_rates_hz: Mapping[int, float]) -> None:
+        self.system_id = system_id
+        self.index = index  # position in the world's pursuer or evader tensors
+        self.encoder = Encoder(system_id)
+        self.outputs: list[Callable[[bytes], None]] = []
+        self.counters = VehicleCounters()
+        self.snapshot: Snapshot | None = None
+        self.streams: dict[int, Stream] = {}
+        for msg_id, hz in stream_rates_hz.items():
+            period = 1.0 / hz if hz > 0 else None
+            self.streams[msg_id] = Stream(msg_id, period, period)
+        self._warned: set[str] = set()
+        self._dispatch: dict[str, Callable[[mavlink.MAVLink_message, Reply, float], None]] = {}
+
+    # ------------------------------------------------------------ outgoing
+    def emit(self, msg: mavlink.MAVLink_message) -> None:
+        """Pack once, send on every link of this vehicle."""
+        buf = self.encoder.pack(msg)
+        for out in self.outputs:
+            out(buf)
+
+    def heartbeat(self) -> mavlink.MAVLink_message:
+        raise NotImplementedError
+
+    def stream_message(self, msg_id: int, t_s: float) -> mavlink.MAVLink_message | None:
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self.heartbeat()
+        if self.snapshot is None:
+            return None
+        return build_stream_message(msg_id, self.snapshot, t_s)
+
+    # ------------------------------------------------------------ incoming
+    def handle(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        """Dispatch one message addressed to this system; a failing handler is counted
+        and logged, never raised into the link."""
+        name = msg.get_type()
+        handler = self._dispatch.get(name)
+        if handler is None:
+            if name in _IGNORED:
+                self.counters.ignored += 1
+            else:
+                self.counters.unhandled[name] += 1
+                if name not in self._warned:
+                    self._warned.add(name)
+                    log.info("system %d ignores %s (not emulated)", self.system_id, name)
+            return
+        try:
+            handler(msg, reply, now_s)
+            self.counters.handled += 1
+        except Exception:
+            self.counters.handler_errors += 1
+            log.exception("system %d: handler for %s failed", self.system_id, name)
+
+
+class EvaderVehicle(SimVehicle):
+    """An intruder: it flies the world's evasion strategy and only publishes telemetry.
+
+    Its heartbeat says MAV_AUTOPILOT_INVALID (a tracked target, not an autopilot), so a
+    client looking for "the first autopilot" never picks an evader.
+    """
+
+    kind = "evader"
+
+    def heartbeat(self) -> mavlink.MAVLink_message:
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR,
+            mavlink.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mavlink.MAV_STATE_ACTIVE,
+            3,
+        )
+
+
+class PursuerVehicle(SimVehicle):
+    """A multicopter autopilot as PX4 (or ArduPilot Copter) presents itself over MAVLink."""
+
+    kind = "pursuer"
+
+    def __init__(
+        self,
+        system_id: int,
+        index: int,
+        profile: AutopilotProfile,
+        hover_thrust: float,
+        stream_rates_hz: Mapping[int, float],
+        floor_m: float,
+    ) -> None:
+        super().__init__(system_id, index, stream_rates_hz)
+        self.profile = profile
+        self.params = ParamStore(
+            profile.params(system_id, hover_thrust), bytewise_ints=profile.bytewise_int_params
+        )
+        self.armed = True  # pursuers start in flight, and a flying vehicle is armed
+        self.mode: FlightMode = profile.mode_named(profile.initial_mode)
+        self.mode_entered_s = 0.0
+        self.target_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._floor_m = floor_m
+        self.setpoint_q_ned: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self.setpoint_thrust = 0.0
+        self.setpoint_t_s: float | None = None
+        self._loss_reported = False
+        self._commands: dict[
+            int, Callable[[list[float], float], tuple[int, list[mavlink.MAVLink_message]]]
+        ] = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
+            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
+        }
+        self._dispatch = {
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "PING": self._on_ping,
+            "TIMESYNC": self._on_timesync,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+        }
+
+    # ------------------------------------------------------------ state
+    @property
+    def hover_thrust(self) -> float:
+        return self.params.get(self.profile.hover_param)
+
+    @property
+    def setpoint_timeout_s(self) -> float:
+        return self.params.get(self.profile.setpoint_timeout_param)
+
+    def _pos(self) -> tuple[float, float, float]:
+        return self.snapshot.pos_enu_m if self.snapshot is not None else self.target_enu_m
+
+    def set_mode(self, mode: FlightMode, now_s: float) -> None:
+        """Enter ``mode`` and fix the point it holds (where the vehicle is now)."""
+        e, n, u = self._pos()
+        if mode.kind is ModeKind.RTL:
+            self.target_enu_m = (0.0, 0.0, u)
+        elif mode.kind is ModeKind.LAND:
+            self.target_enu_m = (e, n, self._floor_m)
+        elif mode != self.mode or mode.kind is not ModeKind.HOLD:
+            self.target_enu_m = (e, n, u)
+        self.mode = mode
+        self.mode_entered_s = now_s
+        self.emit(self.heartbeat())  # let clients see the change at once (MAVSDK waits for it)
+
+    def demand(self, now_s: float) -> Demand:
+        """The controller's demand for the next step; runs the setpoint-loss failsafe."""
+        if not self.armed:
+            return Demand("off")
+        kind = self.mode.kind
+        if kind is ModeKind.EXTERNAL:
+            fresh_since = (
+                self.setpoint_t_s is not None
+                and self.setpoint_t_s >= self.mode_entered_s - OFFBOARD_STREAM_FRESH_S
+            )
+            stale = self.setpoint_t_s is None or now_s - self.setpoint_t_s > self.setpoint_timeout_s
+            if stale and self.profile.loss_switches_to_hold:
+                # PX4 COM_OF_LOSS_T: offboard lost -> failsafe into hold at the current position.
+                self.counters.failsafes += 1
+                log.info("system %d: offboard setpoints lost, holding", self.system_id)
+                self.set_mode(self.profile.mode_named(self.profile.hold_mode), now_s)
+                return Demand("hold", target_enu_m=self.target_enu_m)
+            if not fresh_since:
+                return Demand("hold", target_enu_m=self.target_enu_m)  # GUIDED before any setpoint
+            if stale:
+                if not self._loss_reported:
+                    self._loss_reported = True
+                    self.counters.failsafes += 1
+                return Demand("level")
+            self._loss_reported = False  # ArduPilot GUID_TIMEOUT: level off, stop climbing
+            return self._attitude_demand()
+        return Demand("hold", target_enu_m=self.target_enu_m)
+
+    def _attitude_demand(self) -> Demand:
+        q, thrust = self.setpoint_q_ned, self.setpoint_thrust
+        if self.profile.name == "ardupilot" and not int(self.params.get("GUID_OPTIONS")) & 8:
+            # ArduPilot reads thrust as a climb rate: 0.5 holds altitude, 1 / 0 full up / down.
+            up = (thrust - 0.5) * 2.0
+            speed = self.params.get("WPNAV_SPEED_UP" if up > 0 else "WPNAV_SPEED_DN") / 100.0
+            return Demand("attitude_climb", q_ned=q, climb_m_s=up * speed)
+        return Demand("attitude", q_ned=q, load_factor=thrust / self.hover_thrust)
+
+    # ------------------------------------------------------------ messages out
+    def heartbeat(self) -> mavlink.MAVLink_message:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode.kind in (ModeKind.EXTERNAL, ModeKind.HOLD, ModeKind.RTL, ModeKind.LAND):
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR,
+            self.profile.autopilot_id,
+            base,
+            self.mode.custom_mode,
+            state,
+            3,
+        )
+
+    def autopilot_version(self) -> mavlink.MAVLink_message:
+        caps = (
+            mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+            | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+        )
+        caps |= (
+            mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            if self.params.bytewise_ints
+            else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        )
+        return mavlink.MAVLink_autopilot_version_message(
+            caps,
+            self.profile.flight_sw_version,
+            0,
+            0,
+            0,
+            [0] * 8,
+            [0] * 8,
+            [0] * 8,
+            0,
+            0,
+            0x5157_0000_0000 + self.system_id,
+            [0] * 18,
+        )
+
+    # ------------------------------------------------------------ commands
+    def _on_command_long(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        if msg.target_component not in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            self.counters.ignored += 1
+            return
+        params = [
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+        ]
+        self._command(msg, msg.command, params, reply, now_s)
+
+    def _on_command_int(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        if msg.target_component not in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            self.counters.ignored += 1
+            return
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        self._command(msg, msg.command, params, reply, now_s)
+
+    def _command(
+        self,
+        msg: mavlink.MAVLink_message,
+        command: int,
+        params: list[float],
+        reply: Reply,
+        now_s: float,
+    ) -> None:
+        self.counters.commands += 1
+        handler = self._commands.get(command)
+        followups: list[mavlink.MAVLink_message] = []
+        if handler is None:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        else:
+            result, followups = handler(params, now_s)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            self.counters.commands_rejected += 1
+        reply(
+            mavlink.MAVLink_command_ack_message(
+                command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+        for extra in followups:
+            reply(extra)
+
+    def _cmd_arm_disarm(
+        self, p: list[float], now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        # Unused parameters may be NaN (MAVSDK sends NaN for "reserved"); only param1
+        # must be a valid arm (1) or disarm (0).
+        if not math.isfinite(p[0]) or p[0] not in (0.0, 1.0):
+            return mavlink.MAV_RESULT_DENIED, []
+        arm = p[0] == 1.0
+        if arm == self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED, []
+        if arm:
+            self.armed = True
+            self.set_mode(self.profile.mode_named(self.profile.hold_mode), now_s)
+            return mavlink.MAV_RESULT_ACCEPTED, []
+        in_air = self.snapshot is None or self.snapshot.pos_enu_m[2] > self._floor_m + 0.5
+        forced = math.isfinite(p[1]) and round(p[1]) == FORCE_MAGIC
+        if in_air and not forced:
+            return self.profile.disarm_in_air_result, []
+        self.armed = False
+        self.emit(self.heartbeat())
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_set_mode(
+        self, p: list[float], now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        sub = p[2] if math.isfinite(p[2]) else 0.0  # a NaN sub mode means none
+        mode = self.profile.mode_from_command(p[0], p[1], sub)
+        if mode is None:
+            return mavlink.MAV_RESULT_DENIED, []
+        if mode.kind is ModeKind.REFUSED or not self.armed:
+            return self.profile.mode_refused_result, []
+        if (
+            mode.kind is ModeKind.EXTERNAL
+            and self.profile.external_needs_stream
+            and mode != self.mode
+        ):
+            fresh = (
+                self.setpoint_t_s is not None
+                and now_s - self.setpoint_t_s <= OFFBOARD_STREAM_FRESH_S
+            )
+            if not fresh:
+                return self.profile.mode_refused_result, []
+        if mode != self.mode:
+            self.set_mode(mode, now_s)
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_rtl(self, p: list[float], now_s: float) -> tuple[int, list[mavlink.MAVLink_message]]:
+        return self._enter_kind(ModeKind.RTL, now_s)
+
+    def _cmd_land(self, p: list[float], now_s: float) -> tuple[int, list[mavlink.MAVLink_message]]:
+        return self._enter_kind(ModeKind.LAND, now_s)
+
+    def _enter_kind(
+        self, kind: ModeKind, now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        if not self.armed:
+            return self.profile.mode_refused_result, []
+        mode = next(m for m in self.profile.modes if m.kind is kind)
+        if mode != self.mode:
+            self.set_mode(mode, now_s)
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _one_shot(self, msg_id: int, now_s: float) -> mavlink.MAVLink_message | None:
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self.autopilot_version()
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT or msg_id in STREAMABLE:
+            return self.stream_message(msg_id, now_s)
+        return None
+
+    def _cmd_request_message(
+        self, p: list[float], now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        if not math.isfinite(p[0]) or p[0] < 0 or p[0] != int(p[0]):
+            return mavlink.MAV_RESULT_DENIED, []
+        msg = self._one_shot(int(p[0]), now_s)
+        if msg is None:
+            return mavlink.MAV_RESULT_DENIED, []
+        return mavlink.MAV_RESULT_ACCEPTED, [msg]
+
+    def _cmd_capabilities(
+        self, p: list[float], now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        return mavlink.MAV_RESULT_ACCEPTED, [self.autopilot_version()]
+
+    def _cmd_set_interval(
+        self, p: list[float], now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        msg_id, interval_us = p[0], p[1]
+        if not (math.isfinite(msg_id) and math.isfinite(interval_us)) or interval_us < -1:
+            return mavlink.MAV_RESULT_DENIED, []
+        stream = self.streams.get(int(msg_id))
+        if stream is None:
+            if int(msg_id) not in STREAMABLE:
+                return mavlink.MAV_RESULT_DENIED, []
+            stream = self.streams[int(msg_id)] = Stream(int(msg_id), None, None)
+        if interval_us == -1:
+            stream.period_s = None
+        elif interval_us == 0:
+            stream.period_s = stream.default_period_s
+        else:
+            stream.period_s = max(interval_us * 1e-6, 1.0 / MAX_STREAM_HZ)
+        stream.next_due_s = now_s
+        return mavlink.MAV_RESULT_ACCEPTED, []
+
+    def _cmd_get_interval(
+        self, p: list[float], now_s: float
+    ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        if not math.isfinite(p[0]):
+            return mavlink.MAV_RESULT_DENIED, []
+        stream = self.streams.get(int(p[0]))
+        interval = -1 if stream is None or stream.period_s is None else round(stream.period_s * 1e6)
+        return mavlink.MAV_RESULT_ACCEPTED, [
+            mavlink.MAVLink_message_interval_message(int(p[0]), interval)
+        ]
+
+    # ------------------------------------------------------------ setpoints
+    def _on_set_attitude_target(
+        self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float
+    ) -> None:
+        q = tuple(float(v) for v in msg.q)
+        thrust = float(msg.thrust)
+        mask = int(msg.type_mask)
+        use_q = not mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+        use_thrust = not mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+        norm = math.sqrt(sum(v * v for v in q))
+        if (use_q and (not all(math.isfinite(v) for v in q) or not 0.5 < norm < 1.5)) or (
+            use_thrust and not math.isfinite(thrust)
+        ):
+            self.counters.setpoints_invalid += 1
+            return
+        if use_q:
+            self.setpoint_q_ned = (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+        if use_thrust:
+            self.setpoint_thrust = min(1.0, max(0.0, thrust))
+        self.setpoint_t_s = now_s
+        self.counters.setpoints += 1
+
+    # ------------------------------------------------------------ parameters
+    def _param_value(self, name: str) -> mavlink.MAVLink_message:
+        value, ptype = self.params.encode_wire(name)
+        return mavlink.MAVLink_param_value_message(
+            name.encode(), value, ptype, len(self.params), self.params.index_of(name)
+        )
+
+    def _on_param_request_list(
+        self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float
+    ) -> None:
+        for name in self.params.names():
+            reply(self._param_value(name))
+
+    def _on_param_request_read(
+        self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float
+    ) -> None:
+        name = (
+            _param_name(msg.param_id)
+            if msg.param_index < 0
+            else self.params.name_at(msg.param_index)
+        )
+        if name is not None and name in self.params:
+            reply(self._param_value(name))
+        else:
+            self.counters.unhandled["PARAM_REQUEST_READ(unknown)"] += 1
+
+    def _on_param_set(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        name = _param_name(msg.param_id)
+        if name not in self.params:
+            self.counters.unhandled["PARAM_SET(unknown)"] += 1
+            return
+        value = self.params.decode_wire(name, float(msg.param_value), int(msg.param_type))
+        if value is not None:
+            self.params.set(name, value)
+        reply(self._param_value(name))  # the value now held: unchanged when refused
+
+    # ------------------------------------------------------------ misc protocol
+    def _on_ping(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        if msg.target_system != 0:
+            return  # a response to someone's ping, not a request
+        reply(
+            mavlink.MAVLink_ping_message(
+                msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()
+            )
+        )
+
+    def _on_timesync(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        if msg.tc1 == 0:
+            reply(mavlink.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1))
+
+    def _on_mission_request_list(
+        self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float
+    ) -> None:
+        mission_type = getattr(msg, "mission_type", 0)
+        reply(
+            mavlink.MAVLink_mission_count_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, mission_type
+            )
+        )
+
+    def _on_ftp(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        payload = bytes(msg.payload)
+        if len(payload) < 12:
+            self.counters.unhandled["FILE_TRANSFER_PROTOCOL(short)"] += 1
+            return
+        seq = payload[0] | payload[1] << 8
+        opcode = payload[3]
+        # No file system: NAK everything. Opens and listings get FileNotFound (10), so
+        # MAVProxy falls back to the ordinary parameter protocol; the rest Fail (1).
+        err = 10 if opcode in (3, 4, 6, 11) else 1
+        out = bytearray(251)
+        out[0], out[1] = (seq + 1) & 0xFF, ((seq + 1) >> 8) & 0xFF
+        out[2] = payload[2]
+        out[3] = 129  # NAK
+        out[4] = 1
+        out[5] = opcode
+        out[12] = err
+        reply(
+            mavlink.MAVLink_file_transfer_protocol_message(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), list(out)
+            )
+        )
+
+
+def _param_name(raw: bytes | str) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return raw.split("\x00", 1)[0]
