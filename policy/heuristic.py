@@ -17,7 +17,7 @@ from sitl_mock.kinematics import velocity_to_action
 from sitl_mock.scenario import Scenario
 from sitl_mock.world import TeamState, limits_of
 
-__all__ = ["HeuristicPursuer", "nearest_evader"]
+__all__ = ["HeuristicPursuer", "InterceptPursuer", "nearest_evader"]
 
 #: Velocity-loop gain of the rule-based pursuer [1/s]; the evaders fly with theirs.
 HEURISTIC_GAIN_1_S = 1.5
@@ -50,3 +50,41 @@ class HeuristicPursuer:
         los = target - state.p_pos
         los = los / los.norm(dim=-1, keepdim=True).clamp_min(1e-9)
         return velocity_to_action(state.p_vel, self.limits.v_max_m_s * los, self.gain_1_s, self.limits)
+
+
+class InterceptPursuer:
+    """A stronger scripted reference: lead pursuit of the nearest evader.
+
+    Each pursuer flies at full speed toward the point where it would meet its nearest
+    evader if that evader kept its velocity (the positive root of
+    ``|r + v_e τ| = v_max τ``, time-to-go capped at ``horizon_s``). Not the paper's
+    baseline: it is shipped to show how much a policy that uses the evaders' velocities
+    can gain over pure pursuit in the frozen world, before any learning.
+    """
+
+    name = "intercept"
+
+    def __init__(
+        self, scenario: Scenario, *, gain_1_s: float = HEURISTIC_GAIN_1_S, horizon_s: float = 8.0
+    ) -> None:
+        self.limits = limits_of(scenario.pursuer)
+        self.gain_1_s = gain_1_s
+        self.horizon_s = horizon_s
+
+    def act(self, state: TeamState) -> torch.Tensor:
+        idx, _ = nearest_evader(state)
+        gather = idx.unsqueeze(-1).expand(-1, -1, 3)
+        e_pos = torch.gather(state.e_pos, 1, gather)
+        e_vel = torch.gather(state.e_vel, 1, gather)
+        r = e_pos - state.p_pos
+        v_p = self.limits.v_max_m_s
+        a = (e_vel * e_vel).sum(-1) - v_p * v_p
+        b = 2.0 * (r * e_vel).sum(-1)
+        c = (r * r).sum(-1)
+        disc = (b * b - 4.0 * a * c).clamp_min(0.0)
+        # a < 0 when the pursuer is faster: the positive root is (-b - sqrt(disc)) / (2a).
+        tau = torch.where(a < -1e-6, (-b - disc.sqrt()) / (2.0 * a).clamp(max=-1e-6), c.sqrt() / v_p)
+        tau = tau.clamp(0.0, self.horizon_s)
+        aim = r + e_vel * tau.unsqueeze(-1)
+        aim = aim / aim.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        return velocity_to_action(state.p_vel, v_p * aim, self.gain_1_s, self.limits)

@@ -1,0 +1,144 @@
+"""Evaluation: N seeded episodes per policy, batched, every policy on the same seeds.
+
+Every method (rule-based, BRNN, MADDPG, a checkpoint file) goes through this one module.
+Episode ``k`` of an evaluation with seed ``S`` is fixed by ``S`` alone: the world draws
+its deployments and its noise from its own generator for the whole batch at every step,
+whatever the policy does, so two policies meet identical deployments and identical
+perturbations. Episodes are never reset mid-evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from policy.base import Policy
+from sitl_mock.scenario import Scenario
+from sitl_mock.world import BatchedWorld, Outcome
+
+__all__ = ["EvalResult", "evaluate", "mean_ci95", "wilson_interval"]
+
+#: Episodes stepped together; larger evaluations run in chunks of this many.
+MAX_BATCH = 2048
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mean_ci95(values: Sequence[float]) -> tuple[float | None, tuple[float, float] | None]:
+    """Mean and normal-approximation 95 % interval of the mean (None when empty)."""
+    n = len(values)
+    if n == 0:
+        return None, None
+    mean = sum(values) / n
+    if n == 1:
+        return mean, (mean, mean)
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    half = 1.959964 * math.sqrt(var / n)
+    return mean, (mean - half, mean + half)
+
+
+@dataclass
+class EvalResult:
+    """One policy on one scenario: the figures of the paper's Tables 2-4."""
+
+    scenario: str
+    scenario_version: int
+    policy: str
+    episodes: int
+    seed: int
+    successes: int
+    success_rate: float
+    success_ci95: tuple[float, float]
+    escape_rate: float
+    timeout_rate: float
+    capture_time_s_mean: float | None
+    capture_time_s_ci95: tuple[float, float] | None
+    paper_success: float | None = None
+    paper_capture_time_s: float | None = None
+    capture_times_s: list[float] = field(default_factory=list, repr=False)
+
+    def to_json(self) -> dict[str, object]:
+        out = asdict(self)
+        out.pop("capture_times_s")
+        return out
+
+
+def _run_chunk(
+    scenario: Scenario, policy: Policy, batch: int, seed: int, device: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    world = BatchedWorld(scenario, batch, seed=seed, device=device)
+    with torch.inference_mode():
+        for _ in range(world.max_steps):
+            world.step(policy.act(world.team_state()))
+            if not bool(world.running.any()):
+                break
+    return world.outcome.cpu(), world.capture_time_s().cpu()
+
+
+def evaluate(
+    scenario: Scenario,
+    policies: Sequence[Policy],
+    *,
+    episodes: int,
+    seed: int = 0,
+    device: str = "cpu",
+    on_chunk: Callable[[str, int], None] | None = None,
+) -> list[EvalResult]:
+    """Run ``episodes`` episodes of ``scenario`` for each policy, on the same seeds.
+
+    ``on_chunk(policy_name, episodes_done)`` is called after each chunk (progress).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    results = []
+    for policy in policies:
+        outcomes, times = [], []
+        done = 0
+        chunk_index = 0
+        while done < episodes:
+            n = min(MAX_BATCH, episodes - done)
+            o, t = _run_chunk(scenario, policy, n, seed + 1_000_003 * chunk_index, device)
+            outcomes.append(o)
+            times.append(t)
+            done += n
+            chunk_index += 1
+            if on_chunk is not None:
+                on_chunk(policy.name, done)
+        outcome = torch.cat(outcomes)
+        time_s = torch.cat(times)
+        succ = int((outcome == int(Outcome.CAPTURED)).sum())
+        ct = time_s[~torch.isnan(time_s)].tolist()
+        mean, ci = mean_ci95(ct)
+        paper = scenario.paper
+        results.append(
+            EvalResult(
+                scenario=scenario.name,
+                scenario_version=scenario.version,
+                policy=policy.name,
+                episodes=episodes,
+                seed=seed,
+                successes=succ,
+                success_rate=succ / episodes,
+                success_ci95=wilson_interval(succ, episodes),
+                escape_rate=int((outcome == int(Outcome.ESCAPED)).sum()) / episodes,
+                timeout_rate=int((outcome == int(Outcome.TIMEOUT)).sum()) / episodes,
+                capture_time_s_mean=mean,
+                capture_time_s_ci95=ci,
+                paper_success=paper.get(f"{policy.name}_success"),
+                paper_capture_time_s=paper.get(f"{policy.name}_capture_time_s"),
+                capture_times_s=ct,
+            )
+        )
+    return results

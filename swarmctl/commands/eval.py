@@ -1,0 +1,106 @@
+"""``swarmctl eval``: success rate and capture time of policies, on the same seeds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from swarmctl.commands._common import SCENARIO_HELP, fail, scenarios_or_exit
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def _sec(x: float | None) -> str:
+    return "—" if x is None else f"{x:.1f} s"
+
+
+def markdown_table(results: list) -> str:
+    """The results as a Markdown table, the paper's figures beside ours."""
+    lines = [
+        "| scenario | policy | episodes | success (95 % CI) | paper | capture time (95 % CI) | paper |",
+        "|---|---|---:|---|---:|---|---:|",
+    ]
+    for r in results:
+        lo, hi = r.success_ci95
+        ct = "—"
+        if r.capture_time_s_mean is not None:
+            c_lo, c_hi = r.capture_time_s_ci95
+            ct = f"{r.capture_time_s_mean:.1f} s ({c_lo:.1f}–{c_hi:.1f})"
+        lines.append(
+            f"| {r.scenario} v{r.scenario_version} | {r.policy} | {r.episodes} | "
+            f"{100 * r.success_rate:.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) | {_pct(r.paper_success)} "
+            f"| {ct} | {_sec(r.paper_capture_time_s)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def eval_cmd(
+    scenario: str = typer.Option("all", "--scenario", "-s", help=SCENARIO_HELP + " Or `all`."),
+    policy: str = typer.Option(
+        "heuristic",
+        "--policy",
+        "-p",
+        help="Comma-separated policies, all run on the same seeds: heuristic (the paper's "
+        "rule-based pursuer), intercept (scripted lead pursuit), brnn, maddpg (the shipped "
+        "checkpoints for the scenario) or the path of a checkpoint file.",
+    ),
+    episodes: int = typer.Option(1000, "--episodes", "-n", min=1, help="Episodes per policy."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the evaluation episodes."),
+    device: str = typer.Option("cpu", "--device", help="torch device (cpu or cuda)."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON object per scenario and policy."),
+    markdown: Path | None = typer.Option(
+        None, "--markdown", help="Also write the table as Markdown to this file."
+    ),
+) -> None:
+    """Evaluate policies over seeded episodes: success rate with its 95 % Wilson interval
+    and mean capture time of the successful episodes, beside the paper's figures."""
+    from policy.evaluate import evaluate
+    from policy.registry import PolicySpecError, resolve_policy
+
+    all_results = []
+    console = Console(stderr=True)
+    for sc in scenarios_or_exit(scenario):
+        try:
+            policies = [resolve_policy(p.strip(), sc) for p in policy.split(",") if p.strip()]
+        except PolicySpecError as exc:
+            fail(str(exc))
+        except Exception as exc:  # a checkpoint that cannot be loaded: say why and stop
+            fail(f"{sc.name}: {exc}")
+        if not policies:
+            fail("no policy given")
+        with console.status(f"{sc.name}: {episodes} episodes x {len(policies)} policies"):
+            results = evaluate(sc, policies, episodes=episodes, seed=seed, device=device)
+        all_results.extend(results)
+        if as_json:
+            for r in results:
+                print(json.dumps(r.to_json()))
+    if markdown is not None:
+        markdown.parent.mkdir(parents=True, exist_ok=True)
+        markdown.write_text(markdown_table(all_results), encoding="utf-8")
+    if as_json:
+        return
+    table = Table(title=f"evaluation: {episodes} episodes per policy, seed {seed}")
+    for col in ("scenario", "policy", "success", "95 % CI", "paper", "capture time", "95 % CI", "paper", "escaped", "timeout"):
+        table.add_column(col, justify="right" if col not in ("scenario", "policy") else "left")
+    for r in all_results:
+        lo, hi = r.success_ci95
+        ci_t = "—"
+        if r.capture_time_s_ci95 is not None:
+            ci_t = f"{r.capture_time_s_ci95[0]:.1f}–{r.capture_time_s_ci95[1]:.1f}"
+        table.add_row(
+            f"{r.scenario} v{r.scenario_version}", r.policy, _pct(r.success_rate),
+            f"{100 * lo:.1f}–{100 * hi:.1f}", _pct(r.paper_success), _sec(r.capture_time_s_mean),
+            ci_t, _sec(r.paper_capture_time_s), _pct(r.escape_rate), _pct(r.timeout_rate),
+        )
+    Console().print(table)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(eval_cmd)
