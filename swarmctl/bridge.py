@@ -1,0 +1,111 @@
+"""The bridge's wiring: links, registry, telemetry and controller for one scenario.
+
+:class:`Bridge` is an async context manager (not reentrant): it opens every link, sends
+the ground station's heartbeat at 1 Hz on each (PX4 and ArduPilot drop a GCS they stop
+hearing), and runs the control loop in a named task group. The engagement lifecycle
+(:mod:`swarmctl.engagement`) and the service (``swarmctl serve``) drive it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+from policy.base import Policy
+from sitl_mock.clock import ScaledClock
+from sitl_mock.scenario import Scenario
+from swarmctl.controller import Controller
+from swarmctl.link import FrameRecorder, MavLink, mavlink2
+from swarmctl.registry import Registry, default_roster
+from swarmctl.telemetry import TelemetryStore
+
+__all__ = ["Bridge"]
+
+log = logging.getLogger(__name__)
+
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_INVALID = 8
+
+
+class Bridge:
+    """Everything between the policy and the vehicles' MAVLink streams."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        urls: Sequence[str],
+        policy: Policy,
+        *,
+        clock: ScaledClock | None = None,
+        pursuer_ids: Sequence[int] | None = None,
+        target_ids: Sequence[int] | None = None,
+        rate_hz: float | None = None,
+        stale_after_s: float = 1.0,
+        recorder: FrameRecorder | None = None,
+    ) -> None:
+        if not urls:
+            raise ValueError("at least one connection URL is needed")
+        self.scenario = scenario
+        self.clock = clock or ScaledClock(1.0)
+        default_p, default_t = default_roster(scenario)
+        self.pursuer_ids = list(pursuer_ids) if pursuer_ids else default_p
+        self.target_ids = list(target_ids) if target_ids else default_t
+        self.telemetry = TelemetryStore(
+            scenario.origin, self.pursuer_ids, self.target_ids, stale_after_s=stale_after_s
+        )
+        self.registry = Registry(
+            self.pursuer_ids, self.target_ids, clock=self.clock, telemetry=self.telemetry
+        )
+        self.links = [MavLink(u, self.registry.handle, recorder=recorder) for u in urls]
+        self.controller = Controller(
+            scenario,
+            policy,
+            registry=self.registry,
+            telemetry=self.telemetry,
+            clock=self.clock,
+            rate_hz=rate_hz,
+        )
+        self._stack: contextlib.AsyncExitStack | None = None
+        self._tasks: list[asyncio.Task[Any]] = []
+
+    async def __aenter__(self) -> Bridge:
+        if self._stack is not None:
+            raise RuntimeError("a Bridge is not reentrant")
+        stack = contextlib.AsyncExitStack()
+        try:
+            for link in self.links:
+                await stack.enter_async_context(link)
+        except BaseException:
+            await stack.aclose()
+            raise
+        self._stack = stack
+        self._tasks = [
+            asyncio.create_task(self._heartbeats(), name="bridge-gcs-heartbeat"),
+            asyncio.create_task(self.controller.run(), name="bridge-controller"),
+        ]
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.controller.stop()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        if self._stack is not None:
+            await self._stack.aclose()
+        self._stack = None
+
+    async def _heartbeats(self) -> None:
+        hb = mavlink2.MAVLink_heartbeat_message(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+        while True:
+            for link in self.links:
+                link.send(hb)
+            # Simulated time: the mock's GCS-loss timers run on the shared clock too.
+            await self.clock.sleep(1.0)
+
+    def link_stats(self) -> dict[str, dict[str, int]]:
+        return {str(link.url): link.stats.as_dict() for link in self.links}

@@ -1,0 +1,55 @@
+"""The embedded default: fly an engagement against the mock SITL on free loopback ports.
+
+The bridge opens its ``udpin`` link on an ephemeral 127.0.0.1 port first, then starts
+:class:`~sitl_mock.mavlink.MockSitl` sending to it; both share one
+:class:`~sitl_mock.clock.ScaledClock`, so ``--speedup`` scales vehicles and bridge alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+from policy.base import Policy
+from sitl_mock.clock import ScaledClock
+from sitl_mock.mavlink import MockSitl
+from sitl_mock.scenario import Scenario
+from swarmctl.bridge import Bridge
+from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
+from swarmctl.link import FrameRecorder
+
+__all__ = ["fly_embedded"]
+
+
+async def fly_embedded(
+    scenario: Scenario,
+    policy: Policy,
+    *,
+    seed: int = 0,
+    speedup: float = 1.0,
+    rate_hz: float | None = None,
+    autopilot: Literal["px4", "ardupilot"] = "px4",
+    config: EngagementConfig | None = None,
+    recorder: FrameRecorder | None = None,
+    on_event: Callable[[Event], None] | None = None,
+    on_start: Callable[[Bridge, MockSitl], Any] | None = None,
+    pursuer_ids: Sequence[int] | None = None,
+    target_ids: Sequence[int] | None = None,
+) -> EngagementResult:
+    """One engagement against a freshly started mock SITL.
+
+    ``on_start(bridge, sitl)`` runs once both are up (tests use it to inject faults).
+    """
+    clock = ScaledClock(speedup)
+    bridge = Bridge(scenario, ["udpin:127.0.0.1:0"], policy, clock=clock, rate_hz=rate_hz,
+                    recorder=recorder, pursuer_ids=pursuer_ids, target_ids=target_ids)
+    async with bridge:
+        local = bridge.links[0].local_address
+        assert local is not None  # set by __aenter__ of a bound datagram endpoint
+        async with MockSitl(scenario, seed=seed, clock=clock, gcs=("127.0.0.1", local[1]),
+                            autopilot=autopilot) as sitl:
+            if on_start is not None:
+                res = on_start(bridge, sitl)
+                if hasattr(res, "__await__"):
+                    await res
+            return await run_engagement(bridge, config, on_event=on_event)
