@@ -41,13 +41,22 @@ async def fly_embedded(
     ``on_start(bridge, sitl)`` runs once both are up (tests use it to inject faults).
     """
     clock = ScaledClock(speedup)
-    bridge = Bridge(scenario, ["udpin:127.0.0.1:0"], policy, clock=clock, rate_hz=rate_hz,
-                    recorder=recorder, pursuer_ids=pursuer_ids, target_ids=target_ids)
+    bridge = Bridge(
+        scenario,
+        ["udpin:127.0.0.1:0"],
+        policy,
+        clock=clock,
+        rate_hz=rate_hz,
+        recorder=recorder,
+        pursuer_ids=pursuer_ids,
+        target_ids=target_ids,
+    )
     async with bridge:
         local = bridge.links[0].local_address
         assert local is not None  # set by __aenter__ of a bound datagram endpoint
-        async with MockSitl(scenario, seed=seed, clock=clock, gcs=("127.0.0.1", local[1]),
-                            autopilot=autopilot) as sitl:
+        async with MockSitl(
+            scenario, seed=seed, clock=clock, gcs=("127.0.0.1", local[1]), autopilot=autopilot
+        ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)
                 if hasattr(res, "__await__"):

@@ -1,0 +1,282 @@
+"""``swarmctl engage``: fly one engagement with a policy over MAVLink.
+
+With no ``--connect`` it starts the bundled mock SITL on free loopback ports and flies
+against it; with ``--connect URL ...`` it flies whatever answers there, and arms or
+switches modes only with ``--live``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from swarmctl.commands._common import SCENARIO_HELP, fail, scenario_or_exit
+
+log = logging.getLogger(__name__)
+
+
+def _default_policy(scenario_name: str) -> tuple[str, str]:
+    """``brnn`` when a checkpoint ships for the scenario, else ``heuristic`` (and why)."""
+    try:
+        from policy.learned import shipped_checkpoint
+
+        if shipped_checkpoint("brnn", scenario_name) is not None:
+            return "brnn", "the shipped brnn checkpoint"
+    except ImportError:
+        pass
+    return (
+        "heuristic",
+        f"no brnn checkpoint ships for {scenario_name}: flying the rule-based pursuer",
+    )
+
+
+class _View:
+    """The live table: per pursuer target, distance, mode and link age; recent events."""
+
+    def __init__(self) -> None:
+        self.events: deque[str] = deque(maxlen=8)
+        self.bridge: Any = None
+
+    def on_event(self, ev: Any) -> None:
+        who = f" {ev.sysid}" if ev.sysid is not None else ""
+        self.events.append(f"[dim]{ev.t_s:6.1f}s[/] {ev.kind}{who}: {ev.text}")
+
+    def render(self) -> Group:
+        table = Table(title="pursuers", expand=False)
+        for col in ("id", "target", "distance m", "mode", "link age s", "team"):
+            table.add_column(col, justify="right" if col != "mode" else "left")
+        b = self.bridge
+        if b is not None:
+            tel, reg, ctl = b.telemetry, b.registry, b.controller
+            now = b.clock.now()
+            e_pos = tel.pos_enu_m[1]
+            for i, sysid in enumerate(b.pursuer_ids):
+                v = reg.vehicles.get(sysid)
+                target, dist = "-", math.inf
+                for j, tid in enumerate(b.target_ids):
+                    if ctl.e_active[j]:
+                        d = float(((tel.pos_enu_m[0][i] - e_pos[j]) ** 2).sum() ** 0.5)
+                        if d < dist:
+                            target, dist = str(tid), d
+                age = tel.position_age_s(sysid, now)
+                table.add_row(
+                    str(sysid),
+                    target,
+                    f"{dist:.0f}" if math.isfinite(dist) else "-",
+                    v.mode_name if v else "(not seen)",
+                    f"{age:.1f}" if math.isfinite(age) else "-",
+                    "released" if v and v.released else ("yes" if ctl.team_mask[i] else "no"),
+                )
+        return Group(table, *self.events)
+
+
+async def _fly(
+    args: dict[str, Any], scenario: Any, policy: Any, view: _View | None, recorder: Any
+) -> Any:
+    from sitl_mock.clock import ScaledClock
+    from swarmctl.bridge import Bridge
+    from swarmctl.embedded import fly_embedded
+    from swarmctl.engagement import EngagementConfig, run_engagement
+
+    cfg = EngagementConfig(allow_arm=args["live"] or not args["connect"], takeoff=args["takeoff"])
+    on_event = view.on_event if view else None
+    live_ctx: Any = contextlib.nullcontext()
+    refresher: asyncio.Task[None] | None = None
+
+    async def refresh(live: Live) -> None:
+        while True:
+            live.update(view.render())  # type: ignore[union-attr]
+            await asyncio.sleep(0.25)
+
+    def start(bridge: Any, _sitl: Any = None) -> None:
+        nonlocal refresher
+        if view is not None:
+            view.bridge = bridge
+            refresher = asyncio.create_task(refresh(live_ctx))
+
+    if view is not None:
+        live_ctx = Live(view.render(), console=Console(stderr=True), refresh_per_second=4)
+    with live_ctx:
+        try:
+            if not args["connect"]:
+                return await fly_embedded(
+                    scenario,
+                    policy,
+                    seed=args["seed"],
+                    speedup=args["speedup"],
+                    rate_hz=args["rate"],
+                    config=cfg,
+                    recorder=recorder,
+                    on_event=on_event,
+                    on_start=start,
+                    pursuer_ids=args["pursuers"],
+                    target_ids=args["targets"],
+                )
+            bridge = Bridge(
+                scenario,
+                args["connect"],
+                policy,
+                clock=ScaledClock(1.0),
+                rate_hz=args["rate"],
+                recorder=recorder,
+                pursuer_ids=args["pursuers"],
+                target_ids=args["targets"],
+            )
+            async with bridge:
+                start(bridge)
+                return await run_engagement(bridge, cfg, on_event=on_event)
+        finally:
+            if refresher is not None:
+                refresher.cancel()
+
+
+def engage(
+    scenario: str = typer.Option("5v2", "--scenario", "-s", help=SCENARIO_HELP),
+    policy: str = typer.Option(
+        None,
+        "--policy",
+        "-p",
+        help="heuristic, intercept, brnn, maddpg or a .safetensors checkpoint "
+        "(default: brnn when shipped for the scenario, else heuristic).",
+    ),
+    connect: list[str] = typer.Option(
+        None,
+        "--connect",
+        "-c",
+        help="MAVLink URL (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT); repeat for one "
+        "link per vehicle. Default: start the embedded mock SITL on loopback.",
+    ),
+    speedup: float = typer.Option(1.0, "--speedup", help="Simulated-time factor (mock only)."),
+    rate: float = typer.Option(None, "--rate", help="Control rate in Hz (default: 1/dt_s)."),
+    seed: int = typer.Option(0, "--seed", help="Mock SITL deployment seed."),
+    record: Path = typer.Option(None, "--record", help="Write .tlog, result.json, trajectory.png."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
+    live: bool = typer.Option(
+        False, "--live", help="Allow arming and mode changes of real vehicles."
+    ),
+    pursuers: str = typer.Option(None, "--pursuers", help="Pursuer system ids, e.g. 2,3,4."),
+    targets: str = typer.Option(None, "--targets", help="Target system ids, e.g. 101."),
+    takeoff: bool = typer.Option(False, "--takeoff", help="Arm and take off grounded pursuers."),
+) -> None:
+    """Fly one engagement: the policy at the control rate, SET_ATTITUDE_TARGET over MAVLink."""
+    import torch
+
+    from policy.registry import PolicySpecError, resolve_policy
+    from swarmctl.errors import LinkError
+    from swarmctl.link import parse_link_url
+    from swarmctl.record import TlogWriter, write_record
+    from swarmctl.registry import default_roster, parse_id_list
+
+    torch.set_num_threads(1)  # one small batch per tick: threads only add jitter
+    sc = scenario_or_exit(scenario)
+    err = Console(stderr=True)
+    if connect:
+        for url in connect:
+            try:
+                parse_link_url(url)
+            except LinkError as exc:
+                fail(str(exc))
+        if speedup != 1.0:
+            fail("--speedup only applies to the embedded mock SITL; real vehicles fly in real time")
+    if not (math.isfinite(speedup) and 0 < speedup <= 1000):
+        fail(f"--speedup must be in (0, 1000], got {speedup}")
+    if rate is not None and not (0 < rate <= 1000):
+        fail(f"--rate must be in (0, 1000] Hz, got {rate}")
+    try:
+        p_ids = parse_id_list(pursuers, "--pursuers") if pursuers else None
+        t_ids = parse_id_list(targets, "--targets") if targets else None
+    except ValueError as exc:
+        fail(str(exc))
+    if not connect and (p_ids or t_ids):
+        fail(
+            "--pursuers/--targets renumber real vehicles; the embedded mock numbers its own "
+            "(pursuers 1..N, targets 101..)"
+        )
+    d_p, d_t = default_roster(sc)
+    p_ids, t_ids = p_ids or d_p, t_ids or d_t
+    if len(p_ids) != sc.n_pursuers or len(t_ids) != sc.n_evaders:
+        fail(
+            f"scenario {sc.name} flies {sc.n_pursuers} pursuers and {sc.n_evaders} targets; "
+            f"got {len(p_ids)} pursuer id(s) and {len(t_ids)} target id(s)"
+        )
+    if policy is None:
+        policy, why = _default_policy(sc.name)
+        err.print(f"policy: {policy} ({why})")
+    try:
+        pol = resolve_policy(policy, sc)
+    except PolicySpecError as exc:
+        fail(str(exc))
+    if connect and not live:
+        err.print(
+            "[yellow]--connect without --live:[/] the bridge will discover the vehicles and "
+            "check their telemetry, but refuses to arm or switch modes of real vehicles."
+        )
+    tlog = None
+    if record is not None:
+        record.mkdir(parents=True, exist_ok=True)
+        tlog = TlogWriter(record / "engagement.tlog")
+    view = None if as_json or not err.is_terminal else _View()
+    args = {
+        "connect": connect or [],
+        "live": live,
+        "takeoff": takeoff,
+        "seed": seed,
+        "speedup": speedup,
+        "rate": rate,
+        "pursuers": p_ids,
+        "targets": t_ids,
+    }
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        result = asyncio.run(_fly(args, sc, pol, view, tlog))
+    except LinkError as exc:
+        fail(str(exc))
+    finally:
+        if tlog is not None:
+            tlog.close()
+    paths = write_record(record, result, p_ids, t_ids) if record is not None else {}
+    if as_json:
+        print(json.dumps(result.as_dict() | ({"record": paths} if paths else {})))
+    else:
+        _summary(result, paths)
+    raise typer.Exit(0 if result.outcome != "aborted" else 1)
+
+
+def _summary(result: Any, paths: dict[str, str]) -> None:
+    out = Console()
+    lp = result.loop
+    out.print(
+        f"[bold]{result.scenario}[/] with [bold]{result.policy}[/]: "
+        f"[bold]{result.outcome}[/] ({result.reason}) after {result.duration_s:.1f} s"
+    )
+    for e in result.evaders:
+        t = e["captured_at_s"]
+        out.print(
+            f"  evader {e['id']}: "
+            + (f"captured at {t:.1f} s" if t is not None else "not captured")
+        )
+    out.print(
+        f"  loop: {lp.get('ticks', 0)} ticks at {lp.get('rate_hz', 0):.1f} Hz, latency p50 "
+        f"{lp.get('latency_ms_p50')} ms, p99 {lp.get('latency_ms_p99')} ms, "
+        f"{lp.get('deadline_misses', 0)} deadline misses"
+    )
+    if result.released:
+        out.print(f"  released (pilot took over): {result.released}")
+    out.print(f"  held at the end: {result.held}")
+    for name, path in paths.items():
+        out.print(f"  {name}: {path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("engage")(engage)
