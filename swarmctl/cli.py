@@ -27,7 +27,7 @@ def _root() -> None:
 
 
 # Command modules, in the order --help lists them.
-_COMMANDS = ("scenarios", "eval",)
+_COMMANDS = ("scenarios", "eval", "engage",)
 
 for _name in _COMMANDS:
     importlib.import_module(f"swarmctl.commands.{_name}").register(app)

@@ -14,7 +14,7 @@ import logging
 import math
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console, Group
@@ -150,17 +150,22 @@ def engage(
         help="heuristic, intercept, brnn, maddpg or a .safetensors checkpoint "
         "(default: brnn when shipped for the scenario, else heuristic).",
     ),
-    connect: list[str] = typer.Option(
-        None,
-        "--connect",
-        "-c",
-        help="MAVLink URL (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT); repeat for one "
-        "link per vehicle. Default: start the embedded mock SITL on loopback.",
-    ),
+    connect: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--connect",
+            "-c",
+            help="MAVLink URL (udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT); repeat for "
+            "one link per vehicle. Default: start the embedded mock SITL on loopback.",
+        ),
+    ] = None,
     speedup: float = typer.Option(1.0, "--speedup", help="Simulated-time factor (mock only)."),
     rate: float = typer.Option(None, "--rate", help="Control rate in Hz (default: 1/dt_s)."),
     seed: int = typer.Option(0, "--seed", help="Mock SITL deployment seed."),
-    record: Path = typer.Option(None, "--record", help="Write .tlog, result.json, trajectory.png."),
+    record: Annotated[
+        Path | None,
+        typer.Option("--record", help="Write engagement.tlog, result.json, trajectory.png here."),
+    ] = None,
     as_json: bool = typer.Option(False, "--json", help="Print the result as one JSON object."),
     live: bool = typer.Option(
         False, "--live", help="Allow arming and mode changes of real vehicles."
