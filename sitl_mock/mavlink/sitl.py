@@ -438,7 +438,15 @@ class MockSitl:
         vel_des = torch.where(
             holding.unsqueeze(-1), err * (vmax / speed).clamp(max=1.0), torch.zeros_like(err)
         )
-        loop_action = velocity_to_action(vel, vel_des, HOLD_VEL_GAIN_1_S, limits)
+        # Limit the demanded acceleration so the tilt never saturates: a saturated tilt
+        # with the attitude lag would trade altitude for braking.
+        acc = HOLD_VEL_GAIN_1_S * (vel_des - vel)
+        acc_h_max = 0.6 * GRAVITY_M_S2 * math.tan(limits.tilt_max_rad)
+        acc_h = acc[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        acc_xy = acc[:, :2] * (acc_h_max / acc_h).clamp(max=1.0)
+        acc_z = acc[:, 2:].clamp(-0.5 * GRAVITY_M_S2, 0.5 * GRAVITY_M_S2)
+        vel_cmd = vel + torch.cat((acc_xy, acc_z), dim=-1) / HOLD_VEL_GAIN_1_S
+        loop_action = velocity_to_action(vel, vel_cmd, HOLD_VEL_GAIN_1_S, limits)
 
         q = torch.tensor([d.q_ned for d in demands], dtype=dtype)
         thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned(q)

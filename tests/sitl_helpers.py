@@ -1,0 +1,109 @@
+"""Helpers of the mock SITL tests: free loopback ports and a pymavlink GCS in asyncio.
+
+The GCS is pymavlink's own ``mavutil`` connection (a real client), polled without
+blocking so the mock, running in the same event loop, keeps flying while a test waits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import socket
+import time
+from collections.abc import Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+PX4_LOITER = (4 << 16) | (3 << 24)
+PX4_OFFBOARD = 6 << 16
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Gcs:
+    """A ``mavutil`` ``udpin`` connection on a free loopback port."""
+
+    def __init__(self, port: int | None = None) -> None:
+        self.port = port or free_udp_port()
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=255)
+        self.mav = self.conn.mav
+        # The machine is shared: a stalled test process must not lose datagrams.
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+
+    def close(self) -> None:
+        self.conn.close()
+
+    async def recv_until(self, pred: Callable[[object], bool], timeout_s: float = 5.0) -> object:
+        """The first message for which ``pred`` holds, within ``timeout_s`` wall seconds."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.conn.recv_match(blocking=False)
+            if msg is None:
+                await asyncio.sleep(0.002)
+                continue
+            if msg.get_type() != "BAD_DATA" and pred(msg):
+                return msg
+        raise AssertionError(f"no matching message within {timeout_s} s")
+
+    async def collect(self, wall_s: float) -> list[object]:
+        """Every message received during ``wall_s`` seconds."""
+        out = []
+        deadline = time.monotonic() + wall_s
+        while time.monotonic() < deadline:
+            msg = self.conn.recv_match(blocking=False)
+            if msg is None:
+                await asyncio.sleep(0.002)
+            elif msg.get_type() != "BAD_DATA":
+                out.append(msg)
+        return out
+
+    async def command(
+        self, sysid: int, command: int, *params: float, timeout_s: float = 5.0
+    ) -> int:
+        """Send a COMMAND_LONG and return the COMMAND_ACK's result."""
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.mav.command_long_send(sysid, 1, command, 0, *p)
+        ack = await self.recv_until(
+            lambda m: (
+                m.get_type() == "COMMAND_ACK"
+                and m.get_srcSystem() == sysid
+                and m.command == command
+            ),
+            timeout_s,
+        )
+        return int(ack.result)  # type: ignore[attr-defined]
+
+    async def wait_heartbeat(self, sysid: int, timeout_s: float = 5.0) -> object:
+        return await self.recv_until(
+            lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s
+        )
+
+
+def q_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
+    """ZYX Euler angles (NED/FRD) to a (w, x, y, z) quaternion: written here, not
+    taken from ``sitl_mock.frames``, so the frame test checks the mock independently."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+
+
+async def stream_attitude(
+    gcs: Gcs, sysid: int, q: list[float], thrust: float, period_s: float = 0.02
+) -> None:
+    """Send SET_ATTITUDE_TARGET (body rates ignored) until cancelled."""
+    while True:
+        gcs.mav.set_attitude_target_send(0, sysid, 1, 0b0000_0111, q, 0.0, 0.0, 0.0, thrust)
+        await asyncio.sleep(period_s)
