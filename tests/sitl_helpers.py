@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 PX4_LOITER = (4 << 16) | (3 << 24)
 PX4_OFFBOARD = 6 << 16

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import statistics
 import struct
@@ -151,7 +152,7 @@ async def test_requested_messages_arrive(fleet: tuple[MockSitl, Gcs]) -> None:
 async def test_set_message_interval_changes_the_simulated_rate(
     fleet: tuple[MockSitl, Gcs],
 ) -> None:
-    sitl, gcs = fleet
+    _, gcs = fleet
     interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
     gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
     assert await gcs.command(2, interval, gpi, 500_000) == 0  # 2 Hz
@@ -164,7 +165,7 @@ async def test_set_message_interval_changes_the_simulated_rate(
 
     def mean_gap_ms(ts: list[int]) -> float:
         # The median gap: robust to a datagram lost on a loaded machine.
-        return statistics.median(b - a for a, b in zip(ts, ts[1:], strict=False))
+        return statistics.median(b - a for a, b in itertools.pairwise(ts))
 
     assert mean_gap_ms(stamps[1]) == pytest.approx(100, abs=10)  # the 10 Hz default
     assert mean_gap_ms(stamps[2]) == pytest.approx(500, abs=30)
