@@ -139,6 +139,7 @@ class _Engagement:
         self.done = asyncio.Event()
         self.outcome: Outcome | None = None
         self._stale_reported: set[int] = set()
+        self._undermanned_since: float | None = None
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, sysid: int | None, text: str) -> None:
@@ -384,7 +385,16 @@ class _Engagement:
         # A stale vehicle stays counted in the team until it is released; the capture rule
         # only counts fresh ones (TeamState.p_active).
         n_fresh = len(self.team) - len(self._stale_reported & self.team)
-        if n_fresh < self.sc.capture.count and self.outcome is None:
+        if n_fresh >= self.sc.capture.count:
+            self._undermanned_since = None
+            return
+        # Telemetry gaps come and go (a radio fade, a stalled host): give up only when too
+        # few pursuers have had live telemetry for a whole heartbeat timeout.
+        if self._undermanned_since is None:
+            self._undermanned_since = now_s
+        elif (
+            now_s - self._undermanned_since > self.cfg.heartbeat_timeout_s and self.outcome is None
+        ):
             self.finish(
                 "aborted",
                 f"only {n_fresh} pursuer(s) with live telemetry; the capture "
