@@ -158,6 +158,10 @@ class EvaderVehicle(SimVehicle):
 
     kind = "evader"
 
+    def handle(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
+        # A target takes no commands: everything sent to it is ignored, by design.
+        self.counters.ignored += 1
+
     def heartbeat(self) -> mavlink.MAVLink_message:
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR,
