@@ -143,7 +143,7 @@ class _Engagement:
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, sysid: int | None, text: str) -> None:
-        ev = Event(self.ctl.t_engagement_s if self.ctl.engaged else 0.0, kind, sysid, text)
+        ev = Event(self.ctl.t_engagement_s, kind, sysid, text)
         self.result.events.append(ev)
         log.info("%s %s: %s", kind, sysid if sysid is not None else "-", text)
         if self.on_event is not None:
