@@ -139,6 +139,7 @@ async def _fly(
         finally:
             if refresher is not None:
                 refresher.cancel()
+                live_ctx.update(view.render())  # type: ignore[union-attr]  # the final state
 
 
 def engage(
