@@ -48,8 +48,10 @@ class HeuristicPursuer:
         idx, _ = nearest_evader(state)
         target = torch.gather(state.e_pos, 1, idx.unsqueeze(-1).expand(-1, -1, 3))
         los = target - state.p_pos
-        los = los / los.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        return velocity_to_action(state.p_vel, self.limits.v_max_m_s * los, self.gain_1_s, self.limits)
+        los = los / torch.linalg.vector_norm(los, dim=-1, keepdim=True).clamp_min(1e-9)
+        return velocity_to_action(
+            state.p_vel, self.limits.v_max_m_s * los, self.gain_1_s, self.limits
+        )
 
 
 class InterceptPursuer:
@@ -83,8 +85,10 @@ class InterceptPursuer:
         c = (r * r).sum(-1)
         disc = (b * b - 4.0 * a * c).clamp_min(0.0)
         # a < 0 when the pursuer is faster: the positive root is (-b - sqrt(disc)) / (2a).
-        tau = torch.where(a < -1e-6, (-b - disc.sqrt()) / (2.0 * a).clamp(max=-1e-6), c.sqrt() / v_p)
+        tau = torch.where(
+            a < -1e-6, (-b - disc.sqrt()) / (2.0 * a).clamp(max=-1e-6), c.sqrt() / v_p
+        )
         tau = tau.clamp(0.0, self.horizon_s)
         aim = r + e_vel * tau.unsqueeze(-1)
-        aim = aim / aim.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        aim = aim / torch.linalg.vector_norm(aim, dim=-1, keepdim=True).clamp_min(1e-9)
         return velocity_to_action(state.p_vel, v_p * aim, self.gain_1_s, self.limits)

@@ -26,7 +26,7 @@ THREAT_LOW, THREAT_MEDIUM, THREAT_HIGH = 0, 1, 2
 
 
 def _unit(v: torch.Tensor) -> torch.Tensor:
-    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-9)
 
 
 def evader_actions(
@@ -46,7 +46,7 @@ def evader_actions(
     ``e_phase`` ``(B, Ne)`` de-synchronises the jinks; ``t_s`` ``(B,)`` is episode time.
     """
     rel = e_pos.unsqueeze(2) - p_pos.unsqueeze(1)  # (B, Ne, Np, 3): pursuer -> evader
-    dist = rel.norm(dim=-1)
+    dist = torch.linalg.vector_norm(rel, dim=-1)
     dist = torch.where(p_active.unsqueeze(1), dist, torch.full_like(dist, math.inf))
     n_p = p_pos.shape[1]
     k = min(2, n_p)
@@ -87,7 +87,9 @@ def evader_actions(
         torch.where(d1 <= cfg.threat_medium_m, THREAT_MEDIUM, THREAT_LOW),
     )
     t3 = threat.unsqueeze(-1)
-    direction = torch.where(t3 == THREAT_HIGH, brk_dir, torch.where(t3 == THREAT_MEDIUM, flee, to_exit))
+    direction = torch.where(
+        t3 == THREAT_HIGH, brk_dir, torch.where(t3 == THREAT_MEDIUM, flee, to_exit)
+    )
     speed = torch.where(t3 == THREAT_LOW, cfg.cruise_speed_m_s, cfg.v_max_m_s)
     # At high threat the loop gain is multiplied so the break turn saturates the overload.
     gain = torch.where(t3 == THREAT_HIGH, 4.0 * cfg.velocity_gain_1_s, cfg.velocity_gain_1_s)

@@ -120,7 +120,7 @@ def step_point_mass(
     u_cmd = thrust_direction(action[..., 0], action[..., 1])
     alpha = 1.0 - math.exp(-dt_s / limits.attitude_tau_s)
     new_dir = thrust_dir + alpha * (u_cmd - thrust_dir)
-    new_dir = new_dir / new_dir.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    new_dir = new_dir / torch.linalg.vector_norm(new_dir, dim=-1, keepdim=True).clamp_min(1e-9)
     new_yaw = _wrap(yaw + alpha * _wrap(action[..., 1] - yaw))
 
     acc = GRAVITY_M_S2 * action[..., 2:3] * new_dir
@@ -128,7 +128,7 @@ def step_point_mass(
     if noise is not None and limits.accel_sigma_m_s2 > 0:
         acc = acc + limits.accel_sigma_m_s2 * noise
     new_vel = vel + acc * dt_s
-    speed = new_vel.norm(dim=-1, keepdim=True)
+    speed = torch.linalg.vector_norm(new_vel, dim=-1, keepdim=True)
     new_vel = new_vel * (limits.v_max_m_s / speed.clamp_min(limits.v_max_m_s))
     new_pos = pos + new_vel * dt_s
 
@@ -138,7 +138,9 @@ def step_point_mass(
     above = z > alt_band_m[1]
     new_pos[..., 2] = z.clamp(alt_band_m[0], alt_band_m[1])
     vz = new_vel[..., 2]
-    new_vel[..., 2] = torch.where(below, vz.clamp_min(0.0), torch.where(above, vz.clamp_max(0.0), vz))
+    new_vel[..., 2] = torch.where(
+        below, vz.clamp_min(0.0), torch.where(above, vz.clamp_max(0.0), vz)
+    )
     return new_pos, new_vel, new_dir, new_yaw
 
 
@@ -153,7 +155,7 @@ def velocity_to_action(
     """
     thrust = gain_1_s * (vel_des - vel) / GRAVITY_M_S2
     thrust[..., 2] += 1.0
-    norm = thrust.norm(dim=-1).clamp_min(1e-9)
+    norm = torch.linalg.vector_norm(thrust, dim=-1).clamp_min(1e-9)
     theta = torch.asin((thrust[..., 2] / norm).clamp(-1.0, 1.0))
     psi = torch.atan2(thrust[..., 1], thrust[..., 0])
     bounds = limits.bounds
@@ -174,7 +176,7 @@ def body_axes(thrust_dir: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     z_b = thrust_dir
     heading = torch.stack((torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw)), dim=-1)
     x_b = heading - (heading * z_b).sum(-1, keepdim=True) * z_b
-    x_b = x_b / x_b.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    x_b = x_b / torch.linalg.vector_norm(x_b, dim=-1, keepdim=True).clamp_min(1e-9)
     y_b = torch.linalg.cross(z_b, x_b, dim=-1)
     return torch.stack((x_b, y_b, z_b), dim=-1)
 

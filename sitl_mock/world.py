@@ -169,7 +169,9 @@ class BatchedWorld:
             dim=-1,
         )
         e_heading = e_exit - e_pos
-        e_heading = e_heading / e_heading.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        e_heading = e_heading / torch.linalg.vector_norm(e_heading, dim=-1, keepdim=True).clamp_min(
+            1e-9
+        )
         e_vel = sc.evader.cruise_speed_m_s * e_heading
         e_phase = 2 * math.pi * self._rand(b, n_e)
 
@@ -182,10 +184,12 @@ class BatchedWorld:
         else:  # encircle
             rot = 2 * math.pi * self._rand(b)
             ang = rot.unsqueeze(1) + 2 * math.pi * j / n_p
-        p_xy = centroid.unsqueeze(1) + dep.range_m * torch.stack((torch.cos(ang), torch.sin(ang)), -1)
+        p_xy = centroid.unsqueeze(1) + dep.range_m * torch.stack(
+            (torch.cos(ang), torch.sin(ang)), -1
+        )
         p_xy = p_xy + dep.position_jitter_m * self._randn(b, n_p, 2)
         # Keep every pursuer inside the arena (a deployment on the rim would be outside it).
-        rad = p_xy.norm(dim=-1, keepdim=True)
+        rad = torch.linalg.vector_norm(p_xy, dim=-1, keepdim=True)
         p_xy = p_xy * ((0.95 * sc.arena.radius_m) / rad.clamp_min(0.95 * sc.arena.radius_m))
         p_z = dep.pursuer_alt_m + dep.alt_jitter_m * self._randn(b, n_p)
         p_pos = torch.cat((p_xy, p_z.unsqueeze(-1)), dim=-1)
@@ -249,34 +253,60 @@ class BatchedWorld:
         sc = self.scenario
         expected = (self.batch, sc.n_pursuers, 3)
         if tuple(p_action.shape) != expected:
-            raise ValueError(f"pursuer actions must have shape {expected}, got {tuple(p_action.shape)}")
+            raise ValueError(
+                f"pursuer actions must have shape {expected}, got {tuple(p_action.shape)}"
+            )
         run = self.running
         t = self.t_s
         e_action, threat = evader_actions(
-            sc.evader, self.e_limits, self.e_pos, self.e_vel, self.e_exit, self.e_phase,
-            self.p_pos, self.p_active, t,
+            sc.evader,
+            self.e_limits,
+            self.e_pos,
+            self.e_vel,
+            self.e_exit,
+            self.e_phase,
+            self.p_pos,
+            self.p_active,
+            t,
         )
         p_noise = self._randn(*self.p_vel.shape)
         e_noise = self._randn(*self.e_vel.shape)
         p_action = torch.nan_to_num(p_action.to(self.dtype), nan=0.0)
         p_new = step_point_mass(
-            self.p_pos, self.p_vel, self.p_dir, self.p_yaw, p_action, self.p_limits,
-            self.dt_s, self._alt_band, p_noise,
+            self.p_pos,
+            self.p_vel,
+            self.p_dir,
+            self.p_yaw,
+            p_action,
+            self.p_limits,
+            self.dt_s,
+            self._alt_band,
+            p_noise,
         )
         e_new = step_point_mass(
-            self.e_pos, self.e_vel, self.e_dir, self.e_yaw, e_action, self.e_limits,
-            self.dt_s, self._alt_band, e_noise,
+            self.e_pos,
+            self.e_vel,
+            self.e_dir,
+            self.e_yaw,
+            e_action,
+            self.e_limits,
+            self.dt_s,
+            self._alt_band,
+            e_noise,
         )
         # Pursuers of ended episodes and inactive pursuers freeze; so do captured evaders.
-        p_move = (run.view(-1, 1) & self.p_active)
-        e_move = (run.view(-1, 1) & self.e_active)
+        p_move = run.view(-1, 1) & self.p_active
+        e_move = run.view(-1, 1) & self.e_active
         self.p_pos = torch.where(p_move.unsqueeze(-1), p_new[0], self.p_pos)
         self.p_vel = torch.where(p_move.unsqueeze(-1), p_new[1], self.p_vel)
         self.p_dir = torch.where(p_move.unsqueeze(-1), p_new[2], self.p_dir)
         self.p_yaw = torch.where(p_move, p_new[3], self.p_yaw)
         self.e_pos = torch.where(e_move.unsqueeze(-1), e_new[0], self.e_pos)
-        self.e_vel = torch.where(e_move.unsqueeze(-1), e_new[1], torch.where(
-            self.e_active.unsqueeze(-1), self.e_vel, torch.zeros_like(self.e_vel)))
+        self.e_vel = torch.where(
+            e_move.unsqueeze(-1),
+            e_new[1],
+            torch.where(self.e_active.unsqueeze(-1), self.e_vel, torch.zeros_like(self.e_vel)),
+        )
         self.e_dir = torch.where(e_move.unsqueeze(-1), e_new[2], self.e_dir)
         self.e_yaw = torch.where(e_move, e_new[3], self.e_yaw)
         self.e_threat = torch.where(e_move, threat, self.e_threat)
@@ -289,7 +319,7 @@ class BatchedWorld:
         inside = (dist <= sc.capture.radius_m) & self.p_active.unsqueeze(1)
         playing = self.e_active & run.view(-1, 1)
         captured_now = playing & (inside.sum(dim=-1) >= sc.capture.count)
-        radial = self.e_pos[..., :2].norm(dim=-1)
+        radial = torch.linalg.vector_norm(self.e_pos[..., :2], dim=-1)
         escaped_now = playing & ~captured_now & (radial > sc.arena.radius_m)
         t_now = self.t_s
         self.e_captured_at_s = torch.where(
@@ -302,7 +332,9 @@ class BatchedWorld:
         outcome = torch.where(
             any_escaped,
             int(Outcome.ESCAPED),
-            torch.where(all_captured, int(Outcome.CAPTURED), torch.where(timed_out, int(Outcome.TIMEOUT), 0)),
+            torch.where(
+                all_captured, int(Outcome.CAPTURED), torch.where(timed_out, int(Outcome.TIMEOUT), 0)
+            ),
         )
         self.outcome = torch.where(run, outcome, self.outcome)
         done = run & (outcome != int(Outcome.RUNNING))

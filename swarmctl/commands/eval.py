@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -24,7 +23,8 @@ def _sec(x: float | None) -> str:
 def markdown_table(results: list) -> str:
     """The results as a Markdown table, the paper's figures beside ours."""
     lines = [
-        "| scenario | policy | episodes | success (95 % CI) | paper | capture time (95 % CI) | paper |",
+        "| scenario | policy | episodes | success (95 % CI) | paper "
+        "| capture time (95 % CI) | paper |",
         "|---|---|---:|---|---:|---|---:|",
     ]
     for r in results:
@@ -35,7 +35,8 @@ def markdown_table(results: list) -> str:
             ct = f"{r.capture_time_s_mean:.1f} s ({c_lo:.1f}–{c_hi:.1f})"
         lines.append(
             f"| {r.scenario} v{r.scenario_version} | {r.policy} | {r.episodes} | "
-            f"{100 * r.success_rate:.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) | {_pct(r.paper_success)} "
+            f"{100 * r.success_rate:.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) "
+            f"| {_pct(r.paper_success)} "
             f"| {ct} | {_sec(r.paper_capture_time_s)} |"
         )
     return "\n".join(lines) + "\n"
@@ -87,7 +88,18 @@ def eval_cmd(
     if as_json:
         return
     table = Table(title=f"evaluation: {episodes} episodes per policy, seed {seed}")
-    for col in ("scenario", "policy", "success", "95 % CI", "paper", "capture time", "95 % CI", "paper", "escaped", "timeout"):
+    for col in (
+        "scenario",
+        "policy",
+        "success",
+        "95 % CI",
+        "paper",
+        "capture time",
+        "95 % CI",
+        "paper",
+        "escaped",
+        "timeout",
+    ):
         table.add_column(col, justify="right" if col not in ("scenario", "policy") else "left")
     for r in all_results:
         lo, hi = r.success_ci95
@@ -95,9 +107,16 @@ def eval_cmd(
         if r.capture_time_s_ci95 is not None:
             ci_t = f"{r.capture_time_s_ci95[0]:.1f}–{r.capture_time_s_ci95[1]:.1f}"
         table.add_row(
-            f"{r.scenario} v{r.scenario_version}", r.policy, _pct(r.success_rate),
-            f"{100 * lo:.1f}–{100 * hi:.1f}", _pct(r.paper_success), _sec(r.capture_time_s_mean),
-            ci_t, _sec(r.paper_capture_time_s), _pct(r.escape_rate), _pct(r.timeout_rate),
+            f"{r.scenario} v{r.scenario_version}",
+            r.policy,
+            _pct(r.success_rate),
+            f"{100 * lo:.1f}–{100 * hi:.1f}",
+            _pct(r.paper_success),
+            _sec(r.capture_time_s_mean),
+            ci_t,
+            _sec(r.paper_capture_time_s),
+            _pct(r.escape_rate),
+            _pct(r.timeout_rate),
         )
     Console().print(table)
 

@@ -1,0 +1,42 @@
+# The repository's two-command contract: `make engage` and `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+ENGAGE_ARGS ?=
+
+.PHONY: install engage mosquitto test lint calibration clean
+
+install: $(STAMP)
+
+# torch is pinned by constraints.txt (the CPU build on this machine's disk); the package
+# itself accepts a range. --find-links makes the local wheel win where pip's config lacks it.
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt --find-links /opt/wheels -e '.[dev]'
+	touch $(STAMP)
+
+engage: install
+	$(VENV)/bin/swarmctl engage --scenario 5v2 $(ENGAGE_ARGS)
+
+# The broker the MQTT tests start on a free loopback port comes from Debian.
+mosquitto:
+	@command -v mosquitto >/dev/null || { \
+	  echo "installing mosquitto (Debian) for the MQTT tests"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto; }
+
+lint: install
+	$(VENV)/bin/ruff check .
+
+test: install mosquitto lint
+	$(VENV)/bin/pytest -q
+
+# The calibration table of docs/calibration.md (1000 episodes per scenario, seed 0).
+calibration: install
+	$(VENV)/bin/swarmctl eval --scenario all --policy heuristic,intercept --episodes 1000 \
+	  --seed 0 --markdown docs/calibration-table.md
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
