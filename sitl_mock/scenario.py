@@ -87,7 +87,10 @@ class _VehicleConfig(_Section):
 
 class PursuerConfig(_VehicleConfig):
     hover_thrust: float = Field(
-        default=0.5, gt=0, lt=1, description="normalised collective thrust that hovers (MPC_THR_HOVER)"
+        default=0.5,
+        gt=0,
+        lt=1,
+        description="normalised collective thrust that hovers (MPC_THR_HOVER)",
     )
 
 
@@ -135,7 +138,9 @@ class DeploymentConfig(_Section):
     pursuer_alt_m: float = Field(gt=0, description="pursuers' mean deployment altitude")
     evader_alt_m: float = Field(gt=0, description="evaders' mean start altitude")
     alt_jitter_m: float = Field(ge=0, description="std of every start altitude")
-    evader_spawn_radius_m: float = Field(ge=0, description="evaders' centroid: uniform in this disc")
+    evader_spawn_radius_m: float = Field(
+        ge=0, description="evaders' centroid: uniform in this disc"
+    )
     evader_separation_m: float = Field(ge=0, description="distance between evaders (several)")
     exit_spread_deg: float = Field(ge=0, le=180, description="spread of several evaders' exits")
 
