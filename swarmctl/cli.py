@@ -27,7 +27,7 @@ def _root() -> None:
 
 
 # Command modules, in the order --help lists them.
-_COMMANDS = ("scenarios", "eval", "engage",)
+_COMMANDS = ("scenarios", "eval", "engage", "sitl",)
 
 for _name in _COMMANDS:
     importlib.import_module(f"swarmctl.commands.{_name}").register(app)

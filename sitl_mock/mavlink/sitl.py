@@ -29,11 +29,12 @@ import math
 from collections.abc import Mapping
 from typing import Any, Literal
 
+import numpy as np
+import pymap3d
 import torch
 
 from sitl_mock.clock import ScaledClock
 from sitl_mock.frames import (
-    enu_to_geodetic,
     euler_ned_from_q,
     q_ned_from_thrust_dir,
     thrust_dir_yaw_from_q_ned,
@@ -401,7 +402,10 @@ class MockSitl:
                             self.missed_stream_slots += missed
                             s.next_due_s += missed * period
                     wake = min(wake, s.next_due_s)
-            await clock.sleep_until(wake)
+            if wake > clock.now():
+                await clock.sleep_until(wake)
+            else:
+                await asyncio.sleep(0)  # behind schedule: still let datagrams and others run
 
     def _guarded_step(self) -> None:
         try:
@@ -424,58 +428,60 @@ class MockSitl:
         self._snapshot()
 
     def _actions(self, now_s: float) -> torch.Tensor:
-        """``(Np, 3)`` world actions from every pursuer's autopilot demand."""
+        """``(Np, 3)`` world actions from every pursuer's autopilot demand.
+
+        Each controller runs batched over all pursuers, and only when some pursuer needs
+        it: the world step, not this, should bound the mock's speedup.
+        """
         world = self.world
         limits = world.p_limits
         demands = [p.demand(now_s) for p in self.pursuers]
+        kinds = [d.kind for d in demands]
         pos, vel, yaw = world.p_pos[0], world.p_vel[0], world.p_yaw[0]
         dtype = pos.dtype
-        targets = torch.tensor([d.target_enu_m for d in demands], dtype=dtype)
-        holding = torch.tensor([d.kind == "hold" for d in demands])
-        err = (targets - pos) * HOLD_POS_GAIN_1_S
-        vmax = min(HOLD_SPEED_MAX_M_S, limits.v_max_m_s)
-        speed = err.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        vel_des = torch.where(
-            holding.unsqueeze(-1), err * (vmax / speed).clamp(max=1.0), torch.zeros_like(err)
-        )
-        # Limit the demanded acceleration so the tilt never saturates: a saturated tilt
-        # with the attitude lag would trade altitude for braking.
-        acc = HOLD_VEL_GAIN_1_S * (vel_des - vel)
-        acc_h_max = 0.6 * GRAVITY_M_S2 * math.tan(limits.tilt_max_rad)
-        acc_h = acc[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        acc_xy = acc[:, :2] * (acc_h_max / acc_h).clamp(max=1.0)
-        acc_z = acc[:, 2:].clamp(-0.5 * GRAVITY_M_S2, 0.5 * GRAVITY_M_S2)
-        vel_cmd = vel + torch.cat((acc_xy, acc_z), dim=-1) / HOLD_VEL_GAIN_1_S
-        loop_action = velocity_to_action(vel, vel_cmd, HOLD_VEL_GAIN_1_S, limits)
+        out = torch.empty(len(demands), 3, dtype=dtype)
 
-        q = torch.tensor([d.q_ned for d in demands], dtype=dtype)
-        thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned(q)
-        theta = torch.asin(thrust_dir[:, 2].clamp(-1.0, 1.0))
-        horiz = thrust_dir[:, :2].norm(dim=-1)
-        # A level setpoint has no thrust azimuth; the world's azimuth is then the heading.
-        psi = torch.where(horiz > 1e-6, torch.atan2(thrust_dir[:, 1], thrust_dir[:, 0]), sp_yaw)
-        n_att = torch.tensor([d.load_factor for d in demands], dtype=dtype)
-        climb = torch.tensor([d.climb_m_s for d in demands], dtype=dtype)
-        n_climb = (1.0 + CLIMB_GAIN_1_S * (climb - vel[:, 2]) / GRAVITY_M_S2) / torch.sin(
-            theta
-        ).clamp_min(0.1)
-        att_action = torch.stack((theta, psi, n_att), dim=-1)
-        climb_action = torch.stack((theta, psi, n_climb), dim=-1)
-        off_action = torch.stack(
-            (torch.full_like(yaw, math.pi / 2), yaw, torch.zeros_like(yaw)), dim=-1
-        )
+        loop_idx = [i for i, k in enumerate(kinds) if k in ("hold", "level")]
+        if loop_idx:
+            targets = torch.tensor([d.target_enu_m for d in demands], dtype=dtype)
+            holding = torch.tensor([k == "hold" for k in kinds]).unsqueeze(-1)
+            err = (targets - pos) * HOLD_POS_GAIN_1_S
+            vmax = min(HOLD_SPEED_MAX_M_S, limits.v_max_m_s)
+            speed = err.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            vel_des = torch.where(holding, err * (vmax / speed).clamp(max=1.0), 0.0)
+            # Limit the demanded acceleration so the tilt never saturates: a saturated
+            # tilt with the attitude lag would trade altitude for braking.
+            acc = HOLD_VEL_GAIN_1_S * (vel_des - vel)
+            acc_h_max = 0.6 * GRAVITY_M_S2 * math.tan(limits.tilt_max_rad)
+            acc_h = acc[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
+            acc_xy = acc[:, :2] * (acc_h_max / acc_h).clamp(max=1.0)
+            acc_z = acc[:, 2:].clamp(-0.5 * GRAVITY_M_S2, 0.5 * GRAVITY_M_S2)
+            vel_cmd = vel + torch.cat((acc_xy, acc_z), dim=-1) / HOLD_VEL_GAIN_1_S
+            out[loop_idx] = velocity_to_action(vel, vel_cmd, HOLD_VEL_GAIN_1_S, limits)[loop_idx]
 
-        rows = []
-        for i, d in enumerate(demands):
-            if d.kind in ("hold", "level"):
-                rows.append(loop_action[i])
-            elif d.kind == "attitude":
-                rows.append(att_action[i])
-            elif d.kind == "attitude_climb":
-                rows.append(climb_action[i])
-            else:
-                rows.append(off_action[i])
-        return torch.stack(rows)
+        att_idx = [i for i, k in enumerate(kinds) if k in ("attitude", "attitude_climb")]
+        if att_idx:
+            q = torch.tensor([d.q_ned for d in demands], dtype=dtype)
+            thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned(q)
+            theta = torch.asin(thrust_dir[:, 2].clamp(-1.0, 1.0))
+            horiz = thrust_dir[:, :2].norm(dim=-1)
+            # A level setpoint has no thrust azimuth; the world's azimuth is the heading.
+            psi = torch.where(horiz > 1e-6, torch.atan2(thrust_dir[:, 1], thrust_dir[:, 0]), sp_yaw)
+            n_att = torch.tensor([d.load_factor for d in demands], dtype=dtype)
+            climb = torch.tensor([d.climb_m_s for d in demands], dtype=dtype)
+            n_climb = (1.0 + CLIMB_GAIN_1_S * (climb - vel[:, 2]) / GRAVITY_M_S2) / torch.sin(
+                theta
+            ).clamp_min(0.1)
+            is_climb = torch.tensor([k == "attitude_climb" for k in kinds])
+            n = torch.where(is_climb, n_climb, n_att)
+            out[att_idx] = torch.stack((theta, psi, n), dim=-1)[att_idx]
+
+        off_idx = [i for i, k in enumerate(kinds) if k == "off"]
+        if off_idx:
+            out[off_idx, 0] = math.pi / 2
+            out[off_idx, 1] = yaw[off_idx]
+            out[off_idx, 2] = 0.0
+        return out
 
     def _free_flight(self, action: torch.Tensor) -> None:
         w = self.world
@@ -497,12 +503,18 @@ class MockSitl:
             d = rpy - self._prev_rpy
             rates = (torch.remainder(d + math.pi, 2 * math.pi) - math.pi) / w.dt_s
         self._prev_rpy = rpy
-        pos = torch.cat((w.p_pos[0], w.e_pos[0])).tolist()
+        pos_t = torch.cat((w.p_pos[0], w.e_pos[0])).double().numpy()
+        # pymap3d on arrays: one vectorised WGS-84 conversion per step, not one per vehicle.
+        lat_a, lon_a, alt_a = pymap3d.enu2geodetic(
+            pos_t[:, 0], pos_t[:, 1], pos_t[:, 2], origin.lat_deg, origin.lon_deg, origin.alt_m
+        )
+        geo = np.stack((lat_a, lon_a, alt_a), axis=-1).tolist()
+        pos = pos_t.tolist()
         vel = torch.cat((w.p_vel[0], w.e_vel[0])).tolist()
         q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
         for k, v in enumerate(self.vehicles):
             e, n, u = pos[k]
-            lat, lon, alt = enu_to_geodetic(e, n, u, origin)
+            lat, lon, alt = geo[k]
             v.snapshot = Snapshot(
                 pos_enu_m=(e, n, u),
                 vel_enu_m_s=tuple(vel[k]),  # type: ignore[arg-type]

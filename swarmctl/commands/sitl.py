@@ -1,0 +1,140 @@
+"""``swarmctl sitl``: run the mock SITL fleet of a scenario until Ctrl-C.
+
+Every pursuer and evader becomes its own MAVLink 2 system (pursuers 1..N, evaders
+101..) on loopback: all of them on one shared GCS link (QGroundControl style, told
+apart by system id) and each pursuer on its own API link, PX4 multi-vehicle style.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import sys
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from swarmctl.commands._common import SCENARIO_HELP, fail, scenario_or_exit
+
+if TYPE_CHECKING:
+    from sitl_mock.mavlink import MockSitl
+
+
+def parse_udp_target(url: str) -> tuple[str, int]:
+    """``udp://HOST:PORT``, ``udpout:HOST:PORT`` or ``HOST:PORT`` -> ``(host, port)``."""
+    text = url.strip()
+    for prefix in ("udp://", "udpout://", "udpout:", "udp:"):
+        if text.startswith(prefix):
+            text = text[len(prefix) :]
+            break
+    host, sep, port_text = text.rpartition(":")
+    if not sep or not host:
+        raise ValueError(f"{url!r} is not udp://HOST:PORT")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(f"{url!r}: port {port_text!r} is not a number") from None
+    if not 1 <= port <= 65535:
+        raise ValueError(f"{url!r}: port {port} is outside 1..65535")
+    return host, port
+
+
+def sitl(
+    scenario: Annotated[str, typer.Option("--scenario", "-s", help=SCENARIO_HELP)] = "5v2",
+    gcs: Annotated[
+        str, typer.Option(help="Where the shared link sends (QGroundControl listens on 14550).")
+    ] = "udp://127.0.0.1:14550",
+    api_base_port: Annotated[
+        int,
+        typer.Option(help="Pursuer i (system id i+1) sends its own link to this port + i."),
+    ] = 14540,
+    no_api_ports: Annotated[
+        bool, typer.Option("--no-api-ports", help="No per-vehicle links; the shared one only.")
+    ] = False,
+    speedup: Annotated[float, typer.Option(help="Simulated seconds per wall second.")] = 1.0,
+    seed: Annotated[int, typer.Option(help="Seed of the world (deployments, noise).")] = 0,
+    autopilot: Annotated[
+        str, typer.Option(help="Which autopilot the pursuers emulate: px4 or ardupilot.")
+    ] = "px4",
+    duration_s: Annotated[
+        float, typer.Option(help="Stop after this many simulated seconds (0: until Ctrl-C).")
+    ] = 0.0,
+) -> None:
+    """Run the mock SITL: every vehicle of a scenario as a MAVLink 2 system on loopback."""
+    import torch
+
+    from sitl_mock.mavlink import MockSitl, SitlConfigError
+
+    # Batch-1 world steps are tiny: worker threads would only add wake-up latency.
+    torch.set_num_threads(1)
+    sc = scenario_or_exit(scenario)
+    try:
+        gcs_addr = parse_udp_target(gcs)
+    except ValueError as exc:
+        fail(f"--gcs: {exc}")
+    if not (math.isfinite(speedup) and speedup > 0):
+        fail(f"--speedup must be a positive number, got {speedup}")
+    if autopilot not in ("px4", "ardupilot"):
+        fail(f"--autopilot must be px4 or ardupilot, got {autopilot!r}")
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        fail(f"--duration-s must be zero or positive, got {duration_s}")
+    try:
+        mock = MockSitl(
+            sc,
+            seed=seed,
+            speedup=speedup,
+            gcs=gcs_addr,
+            api_base_port=None if no_api_ports else api_base_port,
+            autopilot=autopilot,  # type: ignore[arg-type]
+        )
+    except SitlConfigError as exc:
+        fail(str(exc))
+    try:
+        asyncio.run(_serve(mock, duration_s))
+    except SitlConfigError as exc:
+        fail(str(exc))
+
+
+async def _serve(mock: MockSitl, duration_s: float) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    async with mock as s:
+        sc = s.scenario
+        print(
+            f"mock SITL {sc.label}: {sc.n_pursuers} pursuers (sysid "
+            f"{s.pursuer_ids[0]}..{s.pursuer_ids[-1]}, {s.profile.name}), {sc.n_evaders} evaders "
+            f"(sysid {s.evader_ids[0]}..{s.evader_ids[-1]}), speedup {s.clock.speedup:g}",
+            flush=True,
+        )
+        gcs_to = f"{s.gcs[0]}:{s.gcs[1]}" if s.gcs else "(peers only)"
+        print(f"shared link: 127.0.0.1:{s.gcs_local_port} -> {gcs_to}", flush=True)
+        for sid, port in s.api_local_ports.items():
+            print(
+                f"pursuer {sid}: 127.0.0.1:{port} -> 127.0.0.1:{s.api_target_ports[sid]}",
+                flush=True,
+            )
+        tty = sys.stdout.isatty()
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), timeout=1.0)
+            st = s.status()
+            c = s.counters()
+            modes = " ".join(f"{k}:{v}" for k, v in st["pursuers"].items())
+            bad = c["garbage"] + c["bad_crc"] + c["unknown_msgid"] + c["truncated"]
+            line = (
+                f"t={st['sim_time_s']:.1f}s world={st['world_time_s']:.1f}s {st['outcome']} "
+                f"rx={st['rx']} tx={st['tx']} bad={bad} lag={st['lag_s']:.2f}s | {modes}"
+            )
+            print(("\r" + line + "\x1b[K") if tty else line, end="" if tty else "\n", flush=True)
+            if duration_s and s.sim_time_s >= duration_s:
+                break
+    print("\nmock SITL stopped" if tty else "mock SITL stopped", flush=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("sitl")(sitl)
