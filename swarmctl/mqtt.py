@@ -214,6 +214,12 @@ class MqttPublisher:
         return f"{self.prefix}/status"
 
     # -- the non-blocking producer side -------------------------------------------------
+    def state_due(self, sysid: int, now_s: float | None = None) -> bool:
+        """Whether a state of ``sysid`` would go out now (build the message only then)."""
+        now_s = time.monotonic() if now_s is None else now_s
+        last = self._last_state_at.get(sysid)
+        return last is None or now_s - last >= self.state_period_s
+
     def publish_state(self, msg: VehicleStateMsg, *, now_s: float | None = None) -> bool:
         """Queue a vehicle state unless one went out less than a state period ago."""
         now_s = time.monotonic() if now_s is None else now_s

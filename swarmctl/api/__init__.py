@@ -1,0 +1,1 @@
+"""The control plane's REST API (FastAPI in the controller's event loop)."""

@@ -1,0 +1,64 @@
+"""Bearer-token guard for every mutating endpoint.
+
+No token configured is only allowed on a loopback bind (checked before the server
+starts, :func:`check_bind`): then mutating calls are open to local processes, as any
+local process could also reach the vehicles' MAVLink ports. With a token, a request
+without ``Authorization: Bearer ...`` gets 401 and a wrong token 403; tokens are
+compared in constant time.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+
+from fastapi import HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+__all__ = ["BindRefused", "check_bind", "is_loopback", "require_token"]
+
+_bearer = HTTPBearer(auto_error=False, description="the service's token (--token, SWARMCTL_TOKEN)")
+
+
+class BindRefused(ValueError):
+    """A non-loopback API address without a token."""
+
+    def __init__(self, host: str) -> None:
+        self.host = host
+        super().__init__(
+            f"refusing to serve the API on {host} without a token: anyone on the network could "
+            "swap the policy or stop the engagement; set --token or SWARMCTL_TOKEN, or bind "
+            "127.0.0.1"
+        )
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
+def check_bind(host: str, token: str | None) -> None:
+    if not token and not is_loopback(host):
+        raise BindRefused(host)
+
+
+async def require_token(request: Request) -> None:
+    """FastAPI dependency: the configured token, or 401/403."""
+    token: str | None = request.app.state.plane.token
+    if not token:
+        return
+    creds: HTTPAuthorizationCredentials | None = await _bearer(request)
+    if creds is None:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail={"error": "unauthorized", "reason": "missing bearer token"},
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    if not hmac.compare_digest(creds.credentials.encode(), token.encode()):
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN, detail={"error": "forbidden", "reason": "wrong token"}
+        )

@@ -1,0 +1,118 @@
+"""Request and response bodies of the REST API (they make the OpenAPI schema)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "EngagementInfo",
+    "ErrorBody",
+    "EventInfo",
+    "Health",
+    "PolicyInfo",
+    "StartEngagement",
+    "StatusInfo",
+    "SwapInfo",
+    "VehicleInfo",
+]
+
+
+def service_version() -> str:
+    """The installed distribution's version (``swarmctl.__version__`` is not always loaded)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("swarmctl")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ErrorBody(_Model):
+    """Every 4xx from this API: a machine-readable code and the specific reason."""
+
+    error: str = Field(description="machine-readable code, e.g. non_finite_weights")
+    reason: str = Field(description="what exactly was wrong")
+
+
+class Health(_Model):
+    status: Literal["ok"] = "ok"
+    version: str
+
+
+class EventInfo(_Model):
+    t_s: float = Field(description="engagement time of the event, s")
+    kind: str
+    sysid: int | None
+    text: str
+
+
+class EngagementInfo(_Model):
+    state: Literal["idle", "starting", "running", "stopping", "finished"]
+    scenario: str | None = Field(default=None, description="scenario label, name@vversion")
+    policy: str | None = Field(default=None, description="name of the policy flying")
+    started_at_unix_s: float | None = None
+    t_engagement_s: float | None = Field(default=None, description="time since engaging, s")
+    outcome: str | None = Field(default=None, description="captured, escaped, timeout, aborted")
+    reason: str | None = None
+    events: list[EventInfo] = Field(default_factory=list, description="the most recent events")
+
+
+class StartEngagement(_Model):
+    scenario: str | None = Field(
+        default=None, description="built-in scenario name or TOML path (default: the configured)"
+    )
+    seed: int = Field(default=0, ge=0, description="mock SITL deployment seed")
+
+
+class StatusInfo(_Model):
+    engagement: EngagementInfo
+    loop: dict[str, Any] | None = Field(
+        default=None,
+        description="tick statistics: rate_hz, ticks, deadline_misses, latency_ms_p50/p99, "
+        "jitter_ms_p99, policy_errors, setpoints_sent (null between engagements)",
+    )
+    policy_id: str
+    policy_applied: bool = Field(
+        description="false between a swap and the next tick boundary that flies it"
+    )
+    swaps: int
+    mqtt: dict[str, Any] | None = None
+    uptime_s: float
+
+
+class VehicleInfo(_Model):
+    sysid: int
+    role: Literal["pursuer", "evader"]
+    seen: bool = Field(description="a heartbeat has bound this system id")
+    autopilot: str | None = None
+    mode: str | None = None
+    armed: bool | None = None
+    in_team: bool | None = None
+    released: bool | None = None
+    pos_enu_m: list[float] | None = None
+    vel_enu_m_s: list[float] | None = None
+    position_age_s: float | None = None
+
+
+class SwapInfo(_Model):
+    action: Literal["swap", "rollback"]
+    t_unix_s: float
+    from_id: str
+    to_id: str
+    tick: int | None = Field(description="controller tick count when the swap was requested")
+
+
+class PolicyInfo(_Model):
+    id: str = Field(description="sha256 of the checkpoint file, or builtin:<name>")
+    name: str
+    source: Literal["builtin", "upload", "file"]
+    metadata: dict[str, Any]
+    loaded_at_unix_s: float
+    previous_id: str | None = Field(default=None, description="what a rollback would restore")
+    history: list[SwapInfo] = Field(default_factory=list)
