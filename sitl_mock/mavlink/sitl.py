@@ -73,7 +73,8 @@ HOLD_POS_GAIN_1_S = 0.8
 HOLD_VEL_GAIN_1_S = 2.0
 HOLD_SPEED_MAX_M_S = 8.0
 CLIMB_GAIN_1_S = 2.0
-MAX_CATCHUP_STEPS = 50  # after a stall, run at most this many world steps back to back
+MAX_CATCHUP_STEPS = 50
+STREAM_CATCHUP_S = 0.5  # simulated  # after a stall, run at most this many world steps back to back
 
 
 def _rates_by_id(names: Mapping[str, float], option: str) -> dict[int, float]:
@@ -371,18 +372,17 @@ class MockSitl:
         dt = self.world.dt_s
         while True:
             now = clock.now()
-            steps = 0
-            while self._next_step_s <= now:
-                if steps == MAX_CATCHUP_STEPS:
-                    missed = int((now - self._next_step_s) / dt) + 1
-                    self.skipped_steps += missed
-                    self._next_step_s += missed * dt
-                    break
-                if now - self._next_step_s > dt:
+            # One world step per pass, then the telemetry that is due: when the machine
+            # is slow, steps catch up over several passes instead of starving the streams.
+            if self._next_step_s <= now:
+                behind = int((now - self._next_step_s) / dt)
+                if behind > MAX_CATCHUP_STEPS:
+                    self.skipped_steps += behind
+                    self._next_step_s += behind * dt
+                elif behind >= 1:
                     self.late_steps += 1
                 self._guarded_step()
                 self._next_step_s += dt
-                steps += 1
             wake = self._next_step_s
             t = clock.now()
             boot_s = t - self._t0_s
@@ -397,7 +397,10 @@ class MockSitl:
                             v.emit(msg)
                             s.sent += 1
                         s.next_due_s += period
-                        if s.next_due_s <= t:
+                        # Late by a little (the process was descheduled): catch up one
+                        # message per pass, keeping the average rate. Late by more than
+                        # STREAM_CATCHUP_S (a stall): drop those slots, count them.
+                        if t - s.next_due_s > STREAM_CATCHUP_S:
                             missed = int((t - s.next_due_s) / period) + 1
                             self.missed_stream_slots += missed
                             s.next_due_s += missed * period
