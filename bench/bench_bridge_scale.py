@@ -89,8 +89,15 @@ async def _bridge_only(sc: Scenario, seconds: float) -> dict[str, Any]:
     sink.bind(("127.0.0.1", 0))
     sink.setblocking(False)
     port = sink.getsockname()[1]
+    # Past 100 pursuers the targets cannot start at 101: number them after the pursuers.
+    n_p, n_e = sc.n_pursuers, sc.n_evaders
     bridge = Bridge(
-        sc, [f"udpout:127.0.0.1:{port}"], resolve_policy("heuristic", sc), clock=ScaledClock(1.0)
+        sc,
+        [f"udpout:127.0.0.1:{port}"],
+        resolve_policy("heuristic", sc),
+        clock=ScaledClock(1.0),
+        pursuer_ids=list(range(1, n_p + 1)),
+        target_ids=list(range(n_p + 1, n_p + 1 + n_e)) if n_p > 100 else None,
     )
 
     async def drain() -> None:

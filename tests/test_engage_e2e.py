@@ -265,3 +265,47 @@ async def test_ardupilot_guided_with_guid_options() -> None:
     assert len(params) == 3 and all("GUID_OPTIONS 0 -> 8" in e.text for e in params)
     for sysid in (1, 2, 3):
         assert seen["sitl"].vehicle(sysid).mode.name == "LOITER"
+
+
+def _consecutive_free_ports(n: int) -> int:
+    """A base port with ``n`` free consecutive UDP ports on loopback (PX4's 14540 + i)."""
+    for base in range(31000, 60000, 97):
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+async def test_one_link_per_vehicle_px4_layout() -> None:
+    from sitl_mock.clock import ScaledClock
+    from sitl_mock.mavlink import MockSitl
+    from swarmctl.bridge import Bridge
+    from swarmctl.engagement import run_engagement
+
+    sc = _scenario(radius_m=150.0)
+    base = _consecutive_free_ports(sc.n_pursuers)
+    clock = ScaledClock(SPEEDUP)
+    api_urls = [f"udpin:127.0.0.1:{base + i}" for i in range(sc.n_pursuers)]
+    async with MockSitl(sc, seed=3, clock=clock, gcs=None, api_base_port=base) as sitl:
+        # The shared link (evaders) is reached by writing to it: udpout.
+        urls = [f"udpout:127.0.0.1:{sitl.gcs_local_port}", *api_urls]
+        bridge = Bridge(sc, urls, resolve_policy("heuristic", sc), clock=clock)
+        async with bridge:
+            result = await run_engagement(bridge, FAST)
+            # Each pursuer speaks on two links (its own and the shared one); whichever
+            # heartbeat came first bound it, and the copies on the other are dropped.
+            for sysid in bridge.pursuer_ids:
+                link = bridge.registry.vehicles[sysid].link
+                assert str(link.url) in (urls[0], api_urls[sysid - 1])
+            assert str(bridge.registry.vehicles[101].link.url).startswith("udpout:")
+    assert result.outcome == "captured", result.reason
+    assert sum(v["dropped"] for v in result.links.values()) > 0
