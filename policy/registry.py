@@ -4,7 +4,7 @@ resolved to :class:`~policy.base.Policy` objects for one scenario."""
 from __future__ import annotations
 
 from policy.base import Policy
-from policy.heuristic import HeuristicPursuer
+from policy.heuristic import HeuristicPursuer, InterceptPursuer
 from sitl_mock.scenario import Scenario
 
 __all__ = ["PolicySpecError", "resolve_policy"]
@@ -18,4 +18,26 @@ def resolve_policy(spec: str, scenario: Scenario) -> Policy:
     """The policy ``spec`` names, ready to act in ``scenario``."""
     if spec == "heuristic":
         return HeuristicPursuer(scenario)
-    raise PolicySpecError(f"unknown policy {spec!r}: expected heuristic")
+    if spec == "intercept":
+        return InterceptPursuer(scenario)
+    # Learned policies: the checkpoint shipped for the scenario, or a checkpoint path.
+    from pathlib import Path
+
+    from policy.errors import CheckpointError
+    from policy.learned import load_policy, shipped_checkpoint
+
+    if spec in ("brnn", "maddpg"):
+        path = shipped_checkpoint(spec, scenario.name)
+        if path is None:
+            raise PolicySpecError(f"no {spec} checkpoint is shipped for scenario {scenario.name!r}")
+    elif spec.endswith(".safetensors") or Path(spec).is_file():
+        path = Path(spec)
+    else:
+        raise PolicySpecError(
+            f"unknown policy {spec!r}: expected heuristic, intercept, brnn, maddpg "
+            "or a .safetensors path"
+        )
+    try:
+        return load_policy(path, scenario)
+    except CheckpointError as exc:
+        raise PolicySpecError(str(exc)) from exc

@@ -20,14 +20,19 @@ app = typer.Typer(
 )
 
 
-
 @app.callback()
 def _root() -> None:
     """Fly a team of pursuer UAVs against intruders with a learned cooperative policy."""
 
 
 # Command modules, in the order --help lists them.
-_COMMANDS = ("scenarios", "eval", "engage", "sitl",)
+_COMMANDS = (
+    "scenarios",
+    "eval",
+    "train",
+    "engage",
+    "sitl",
+)
 
 for _name in _COMMANDS:
     importlib.import_module(f"swarmctl.commands.{_name}").register(app)
