@@ -188,3 +188,15 @@ def test_rpy_conversion_matches_the_frames_module() -> None:
         got = rpy_enu_from_ned(*euler_ned_from_q(q).tolist())
         want = attitude_rpy(thrust_direction(theta, psi), psi).tolist()
         assert got == pytest.approx(want, abs=1e-5)
+
+
+def test_mode_tables() -> None:
+    px4, apm = Px4(), ArduPilotCopter()
+    off, hold = px4.offboard_mode(), px4.hold_mode()
+    assert off.custom_mode == 6 << 16 and (off.param2, off.param3) == (6.0, 0.0)
+    assert hold.custom_mode == (4 << 16) | (3 << 24) and (hold.param2, hold.param3) == (4.0, 3.0)
+    assert px4.mode_name(hold.custom_mode) == "AUTO.LOITER" and px4.is_offboard(off.custom_mode)
+    assert not px4.is_offboard(hold.custom_mode) and px4.hover_param == "MPC_THR_HOVER"
+    assert apm.offboard_mode().custom_mode == 4 and apm.hold_mode().custom_mode == 5
+    assert apm.is_offboard(20) and apm.is_hold(17) and apm.mode_name(20) == "GUIDED_NOGPS"
+    assert apm.hover_param == "MOT_THST_HOVER"
