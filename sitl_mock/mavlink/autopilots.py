@@ -54,6 +54,7 @@ class AutopilotProfile:
     # PX4 leaves OFFBOARD on setpoint loss; ArduPilot stays in GUIDED and levels off.
     loss_switches_to_hold: bool
     mode_refused_result: int
+    unknown_mode_result: int  # a DO_SET_MODE naming no mode of this autopilot
     disarm_in_air_result: int
     bytewise_int_params: bool
 
@@ -119,6 +120,7 @@ PX4 = AutopilotProfile(
     loss_switches_to_hold=True,
     # PX4's commander answers a denied mode transition with TEMPORARILY_REJECTED.
     mode_refused_result=mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+    unknown_mode_result=mavlink.MAV_RESULT_DENIED,
     disarm_in_air_result=mavlink.MAV_RESULT_DENIED,
     bytewise_int_params=True,
 )
@@ -149,6 +151,7 @@ ARDUPILOT = AutopilotProfile(
     loss_switches_to_hold=False,
     # ArduPilot answers any failed mode change or arming change with FAILED.
     mode_refused_result=mavlink.MAV_RESULT_FAILED,
+    unknown_mode_result=mavlink.MAV_RESULT_FAILED,
     disarm_in_air_result=mavlink.MAV_RESULT_FAILED,
     bytewise_int_params=False,
 )

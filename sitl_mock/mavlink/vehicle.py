@@ -405,10 +405,12 @@ class PursuerVehicle(SimVehicle):
     def _cmd_set_mode(
         self, p: list[float], now_s: float
     ) -> tuple[int, list[mavlink.MAVLink_message]]:
+        if not (math.isfinite(p[0]) and math.isfinite(p[1])):
+            return mavlink.MAV_RESULT_DENIED, []  # not a value at all
         sub = p[2] if math.isfinite(p[2]) else 0.0  # a NaN sub mode means none
         mode = self.profile.mode_from_command(p[0], p[1], sub)
         if mode is None:
-            return mavlink.MAV_RESULT_DENIED, []
+            return self.profile.unknown_mode_result, []
         if mode.kind is ModeKind.REFUSED or not self.armed:
             return self.profile.mode_refused_result, []
         if (
