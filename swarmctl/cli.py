@@ -32,6 +32,8 @@ _COMMANDS = (
     "train",
     "engage",
     "sitl",
+    "serve",
+    "policy_cmd",
 )
 
 for _name in _COMMANDS:

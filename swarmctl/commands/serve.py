@@ -1,0 +1,181 @@
+"""``swarmctl serve``: the long-running service (REST API, MQTT, engagements on request).
+
+Configured by ``swarmctl.toml`` (``--config``), environment variables overriding the
+file and options overriding both (see :mod:`swarmctl.config`). Engagements are started
+and stopped over REST (``POST /engagements``), or one at start with ``--autostart``.
+SIGTERM and SIGINT stop the service cleanly: the flying engagement puts every pursuer
+it commanded on hold (confirmed by the vehicles), then the API stops and the MQTT
+status turns "offline".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from swarmctl.commands._common import fail
+
+log = logging.getLogger(__name__)
+
+
+def parse_api_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:8080`` for IPv6) -> ``(host, port)``."""
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--api {text!r}: expected HOST:PORT, e.g. 127.0.0.1:8080")
+    return host, int(port)
+
+
+async def _serve(settings: Any, err: Console) -> int:
+    from swarmctl.api.host import EngagementHost
+    from swarmctl.api.launchers import embedded_launcher, links_launcher
+    from swarmctl.api.models import StartEngagement
+    from swarmctl.api.plane import ControlPlane, ControlPlaneConfig
+    from swarmctl.engagement import EngagementConfig
+    from swarmctl.hotswap import builtin_record
+
+    eng, veh = settings.engagement, settings.vehicles
+    from swarmctl.commands._common import scenario_or_exit
+
+    scenario = scenario_or_exit(eng.scenario)
+    from policy.registry import PolicySpecError
+
+    try:
+        record = builtin_record(eng.policy, scenario)
+    except PolicySpecError as exc:
+        fail(str(exc))
+    if veh.connect:
+        launcher = links_launcher(
+            veh.connect,
+            live=veh.live,
+            rate_hz=eng.rate_hz,
+            pursuer_ids=veh.pursuers,
+            target_ids=veh.targets,
+            takeoff=veh.takeoff,
+        )
+    else:
+        launcher = embedded_launcher(
+            speedup=eng.speedup, rate_hz=eng.rate_hz, config=EngagementConfig()
+        )
+    host = EngagementHost(scenario, launcher=launcher)
+    cfg = ControlPlaneConfig(
+        api_host=settings.api.host,
+        api_port=settings.api.port if settings.api.enabled else None,
+        token=settings.token,
+        mqtt_url=settings.mqtt.url,
+        fleet=settings.mqtt.fleet,
+        state_rate_hz=settings.mqtt.state_rate_hz,
+        mqtt_queue_size=settings.mqtt.queue_size,
+        max_upload_bytes=settings.api.max_upload_bytes,
+    )
+
+    def report(ev: Any) -> None:
+        if ev.kind == "ended":
+            res = host.result
+            held = res.held if res is not None else []
+            err.print(f"engagement ended: {ev.text}; held {held}", highlight=False)
+
+    host.event_sinks.append(report)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    received: list[str] = []
+
+    def on_signal(sig: signal.Signals) -> None:
+        received.append(sig.name)
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, on_signal, sig)
+    try:
+        async with ControlPlane(host, record, cfg) as plane:
+            where = plane.url or "(no REST API)"
+            mqtt = f", MQTT {cfg.mqtt_url} fleet {cfg.fleet}" if cfg.mqtt_url else ""
+            mode = f"links {', '.join(veh.connect)}" if veh.connect else "embedded mock SITL"
+            err.print(
+                f"swarmctl serve: API {where}{mqtt}; {mode}; scenario {scenario.label}; "
+                f"policy {record.name}",
+                highlight=False,
+            )
+            if eng.autostart:
+                await host.start(StartEngagement(), plane.policies)
+            await stop.wait()
+            err.print(f"{received[0]}: stopping", highlight=False)
+            if host.flying:
+                await host.stop(f"service stopping ({received[0]})")
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(sig)
+    return 0
+
+
+def serve(
+    config: Annotated[
+        Path | None, typer.Option("--config", help="swarmctl.toml (see deploy/swarmctl.toml).")
+    ] = None,
+    api: Annotated[
+        str | None, typer.Option("--api", help="REST bind HOST:PORT (default 127.0.0.1:8080).")
+    ] = None,
+    token: Annotated[
+        str | None,
+        typer.Option("--token", help="Bearer token for mutating calls (or SWARMCTL_TOKEN)."),
+    ] = None,
+    mqtt: Annotated[
+        str | None, typer.Option("--mqtt", help="MQTT broker, mqtt://HOST:PORT.")
+    ] = None,
+    scenario: Annotated[
+        str | None, typer.Option("--scenario", "-s", help="Default scenario of engagements.")
+    ] = None,
+    policy: Annotated[
+        str | None, typer.Option("--policy", "-p", help="Policy at start (heuristic, brnn, path).")
+    ] = None,
+    speedup: Annotated[
+        float | None, typer.Option("--speedup", help="Simulated-time factor (embedded mock).")
+    ] = None,
+    autostart: Annotated[
+        bool, typer.Option("--autostart", help="Start one engagement right away.")
+    ] = False,
+) -> None:
+    """Run the service: REST API, MQTT telemetry, engagements started over REST."""
+    import torch
+
+    from swarmctl.api.auth import BindRefused
+    from swarmctl.config import ConfigError, load_config
+
+    torch.set_num_threads(1)
+    overrides: dict[str, Any] = {
+        "api.token": token,
+        "mqtt.url": mqtt,
+        "engagement.scenario": scenario,
+        "engagement.policy": policy,
+        "engagement.speedup": speedup,
+        "engagement.autostart": True if autostart else None,
+    }
+    if api is not None:
+        try:
+            overrides["api.host"], overrides["api.port"] = parse_api_address(api)
+        except ValueError as exc:
+            fail(str(exc))
+    try:
+        settings = load_config(config, **overrides)
+    except ConfigError as exc:
+        fail(str(exc))
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    err = Console(stderr=True)
+    try:
+        code = asyncio.run(_serve(settings, err))
+    except BindRefused as exc:
+        fail(str(exc))
+    except OSError as exc:
+        fail(str(exc), code=1)
+    raise typer.Exit(code)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("serve")(serve)
