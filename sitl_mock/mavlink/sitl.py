@@ -341,12 +341,12 @@ class MockSitl:
         self._prev_rpy = None
         self._snapshot()
         self._next_step_s = now + self.world.dt_s
-        n = len(self.vehicles)
-        for k, v in enumerate(self.vehicles):
+        # Every stream starts now, on the world's step grid: a stream at the step rate is
+        # sent right after each step, so one step's messages of all vehicles leave
+        # together and a client never mixes two steps of the world in one picture.
+        for v in self.vehicles:
             for s in v.streams.values():
-                # Heartbeats at once; other streams phase-shifted per vehicle (no bursts).
-                phase = 0.0 if s.msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT else k / n
-                s.next_due_s = now + (phase * s.period_s if s.period_s else 0.0)
+                s.next_due_s = now
 
     # ------------------------------------------------------------ inbound
     def _on_message(self, link: UdpLink, msg: mavlink.MAVLink_message, addr: Address) -> None:
