@@ -67,6 +67,7 @@ __all__ = [
     "UnknownArchitecture",
     "UploadTooLarge",
     "builtin_record",
+    "record_for",
     "validate_checkpoint",
 ]
 
@@ -339,9 +340,13 @@ class PolicyRecord:
 
 def builtin_record(spec: str, scenario: Scenario) -> PolicyRecord:
     """A record for a policy named by spec (``heuristic``, ``brnn``, a path)."""
+    return record_for(resolve_policy(spec, scenario), spec, scenario)
+
+
+def record_for(policy: Policy, spec: str, scenario: Scenario) -> PolicyRecord:
+    """A record for an already-built ``policy`` that ``spec`` named (the id of its file)."""
     from pathlib import Path
 
-    policy = resolve_policy(spec, scenario)
     path = Path(spec)
     if isinstance(policy, LearnedPolicy) and not path.is_file():
         from policy.learned import shipped_checkpoint

@@ -10,40 +10,15 @@ compared in constant time.
 from __future__ import annotations
 
 import hmac
-import ipaddress
 
 from fastapi import HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-__all__ = ["BindRefused", "check_bind", "is_loopback", "require_token"]
+from swarmctl.api.bind import BindRefused, check_bind, is_loopback, parse_api_address
+
+__all__ = ["BindRefused", "check_bind", "is_loopback", "parse_api_address", "require_token"]
 
 _bearer = HTTPBearer(auto_error=False, description="the service's token (--token, SWARMCTL_TOKEN)")
-
-
-class BindRefused(ValueError):
-    """A non-loopback API address without a token."""
-
-    def __init__(self, host: str) -> None:
-        self.host = host
-        super().__init__(
-            f"refusing to serve the API on {host} without a token: anyone on the network could "
-            "swap the policy or stop the engagement; set --token or SWARMCTL_TOKEN, or bind "
-            "127.0.0.1"
-        )
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False  # a host name: it may resolve to anything
-
-
-def check_bind(host: str, token: str | None) -> None:
-    if not token and not is_loopback(host):
-        raise BindRefused(host)
 
 
 async def require_token(request: Request) -> None:

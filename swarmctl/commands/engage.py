@@ -91,6 +91,9 @@ async def _fly(
 
     cfg = EngagementConfig(allow_arm=args["live"] or not args["connect"], takeoff=args["takeoff"])
     on_event = view.on_event if view else None
+    cp = args.get("control_plane")  # swarmctl.api.engage_hook: --api / --mqtt
+    if cp is not None:
+        on_event = cp.chain_event(on_event)
     live_ctx: Any = contextlib.nullcontext()
     refresher: asyncio.Task[None] | None = None
 
@@ -105,12 +108,16 @@ async def _fly(
             view.bridge = bridge
             refresher = asyncio.create_task(refresh(live_ctx))
 
+    if cp is not None:
+        start = cp.chain_start(start)
+    from swarmctl.api.engage_hook import fly_tracked
+
     if view is not None:
         live_ctx = Live(view.render(), console=Console(stderr=True), refresh_per_second=4)
     with live_ctx:
         try:
             if not args["connect"]:
-                return await fly_embedded(
+                return await fly_tracked(cp, fly_embedded(
                     scenario,
                     policy,
                     seed=args["seed"],
@@ -122,7 +129,7 @@ async def _fly(
                     on_start=start,
                     pursuer_ids=args["pursuers"],
                     target_ids=args["targets"],
-                )
+                ))
             bridge = Bridge(
                 scenario,
                 args["connect"],
@@ -135,7 +142,7 @@ async def _fly(
             )
             async with bridge:
                 start(bridge)
-                return await run_engagement(bridge, cfg, on_event=on_event)
+                return await fly_tracked(cp, run_engagement(bridge, cfg, on_event=on_event))
         finally:
             if refresher is not None:
                 refresher.cancel()
@@ -174,6 +181,9 @@ def engage(
     pursuers: str = typer.Option(None, "--pursuers", help="Pursuer system ids, e.g. 2,3,4."),
     targets: str = typer.Option(None, "--targets", help="Target system ids, e.g. 101."),
     takeoff: bool = typer.Option(False, "--takeoff", help="Arm and take off grounded pursuers."),
+    api: str = typer.Option(None, "--api", help="Serve the REST API on HOST:PORT (hot swap)."),
+    token: str = typer.Option(None, "--token", help="API bearer token (or SWARMCTL_TOKEN)."),
+    mqtt: str = typer.Option(None, "--mqtt", help="Publish telemetry to mqtt://HOST:PORT."),
 ) -> None:
     """Fly one engagement: the policy at the control rate, SET_ATTITUDE_TARGET over MAVLink."""
     import torch
@@ -216,6 +226,12 @@ def engage(
             f"scenario {sc.name} flies {sc.n_pursuers} pursuers and {sc.n_evaders} targets; "
             f"got {len(p_ids)} pursuer id(s) and {len(t_ids)} target id(s)"
         )
+    from swarmctl.api.engage_hook import check_options
+
+    try:
+        cp_opts = check_options(api, token, mqtt)
+    except ValueError as exc:
+        fail(str(exc))
     if policy is None:
         policy, why = _default_policy(sc.name)
         err.print(f"policy: {policy} ({why})")
@@ -245,7 +261,12 @@ def engage(
     }
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        result = asyncio.run(_fly(args, sc, pol, view, tlog))
+        from swarmctl.api.engage_hook import with_control_plane
+
+        def flight(cp: Any) -> Any:
+            return _fly(args | {"control_plane": cp}, sc, pol, view, tlog)
+
+        result = asyncio.run(with_control_plane(cp_opts, sc, pol, policy, flight))
     except LinkError as exc:
         fail(str(exc))
     finally:

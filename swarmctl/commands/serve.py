@@ -24,15 +24,6 @@ from swarmctl.commands._common import fail
 log = logging.getLogger(__name__)
 
 
-def parse_api_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT`` (``[::1]:8080`` for IPv6) -> ``(host, port)``."""
-    host, sep, port = text.rpartition(":")
-    host = host.strip("[]")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"--api {text!r}: expected HOST:PORT, e.g. 127.0.0.1:8080")
-    return host, int(port)
-
-
 async def _serve(settings: Any, err: Console) -> int:
     from swarmctl.api.host import EngagementHost
     from swarmctl.api.launchers import embedded_launcher, links_launcher
@@ -158,6 +149,8 @@ def serve(
         "engagement.autostart": True if autostart else None,
     }
     if api is not None:
+        from swarmctl.api.auth import parse_api_address
+
         try:
             overrides["api.host"], overrides["api.port"] = parse_api_address(api)
         except ValueError as exc:
