@@ -147,6 +147,12 @@ async def test_requested_messages_arrive(fleet: tuple[MockSitl, Gcs]) -> None:
     caps = mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
     assert await gcs.command(4, caps, 1) == mavlink.MAV_RESULT_ACCEPTED
     await gcs.recv_until(lambda m: m.get_type() == "AUTOPILOT_VERSION" and m.get_srcSystem() == 4)
+    get = mavlink.MAV_CMD_GET_MESSAGE_INTERVAL
+    assert await gcs.command(4, get, mavlink.MAVLINK_MSG_ID_ATTITUDE) == 0
+    iv = await gcs.recv_until(lambda m: m.get_type() == "MESSAGE_INTERVAL")
+    assert iv.message_id == mavlink.MAVLINK_MSG_ID_ATTITUDE and iv.interval_us == 100_000
+    assert await gcs.command(4, get, 1e9) == mavlink.MAV_RESULT_DENIED
+    assert sitl.counters()["handler_errors"] == 0
 
 
 async def test_set_message_interval_changes_the_simulated_rate(

@@ -45,7 +45,7 @@ from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.telemetry import Snapshot
-from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, SimVehicle
+from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
 from sitl_mock.scenario import Scenario
 from sitl_mock.world import BatchedWorld, Outcome, TeamState
 
@@ -364,7 +364,7 @@ class MockSitl:
             self.not_for_us += 1
             return
         for v in chosen:
-            v.handle(msg, lambda m, v=v: link.send_to(v.encoder.pack(m), addr), now)
+            v.handle(msg, _replier(link, v, addr), now)
 
     # ------------------------------------------------------------ the loop
     async def _run(self) -> None:
@@ -531,3 +531,12 @@ class MockSitl:
                 home_lon_deg=origin.lon_deg,
                 home_alt_m=origin.alt_m,
             )
+
+
+def _replier(link: UdpLink, vehicle: SimVehicle, addr: Address) -> Reply:
+    """Replies go back on the link the request came in on, to the address it came from."""
+
+    def reply(msg: mavlink.MAVLink_message) -> None:
+        link.send_to(vehicle.encoder.pack(msg), addr)
+
+    return reply

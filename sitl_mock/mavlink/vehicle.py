@@ -22,7 +22,7 @@ from sitl_mock.mavlink.dialect import Encoder, mavlink
 from sitl_mock.mavlink.params import ParamStore
 from sitl_mock.mavlink.telemetry import STREAMABLE, Snapshot, build_stream_message
 
-__all__ = ["Demand", "EvaderVehicle", "PursuerVehicle", "SimVehicle", "Stream"]
+__all__ = ["Demand", "EvaderVehicle", "PursuerVehicle", "Reply", "SimVehicle", "Stream"]
 
 log = logging.getLogger(__name__)
 
@@ -489,8 +489,8 @@ class PursuerVehicle(SimVehicle):
     def _cmd_get_interval(
         self, p: list[float], now_s: float
     ) -> tuple[int, list[mavlink.MAVLink_message]]:
-        if not math.isfinite(p[0]):
-            return mavlink.MAV_RESULT_DENIED, []
+        if not (math.isfinite(p[0]) and 0 <= p[0] <= 0xFFFF):
+            return mavlink.MAV_RESULT_DENIED, []  # MESSAGE_INTERVAL carries a uint16 id
         stream = self.streams.get(int(p[0]))
         interval = -1 if stream is None or stream.period_s is None else round(stream.period_s * 1e6)
         return mavlink.MAV_RESULT_ACCEPTED, [
