@@ -12,6 +12,7 @@ import os
 import socket
 import time
 from collections.abc import Callable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -33,9 +34,13 @@ class Gcs:
     def __init__(self, port: int | None = None) -> None:
         self.port = port or free_udp_port()
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{self.port}", source_system=255)
-        self.mav = self.conn.mav
         # The machine is shared: a stalled test process must not lose datagrams.
         self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+
+    @property
+    def mav(self) -> Any:
+        # Not cached: mavutil swaps its encoder when it switches to MAVLink 2.
+        return self.conn.mav
 
     def close(self) -> None:
         self.conn.close()
