@@ -15,7 +15,7 @@ evaders cruise (and the pursuers hold) during discovery and the OFFBOARD switch;
 
 Goal (issue 4): success within 3 points, mean capture time within 5 %.
 
-Usage: ``.venv/bin/python bench/bench_bridge_gap.py [--episodes 100] [--speedup 6]
+Usage: ``.venv/bin/python bench/bench_bridge_gap.py [--episodes 100] [--speedup 4]
 [--scenarios 3v1-fan,3v1-triangle,5v2] [--policy heuristic] [--workers 1]``
 """
 
@@ -97,7 +97,7 @@ def _summary(rows: list[dict[str, Any]]) -> tuple[float, tuple[float, float], fl
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--speedup", type=float, default=6.0)
+    ap.add_argument("--speedup", type=float, default=4.0)
     ap.add_argument("--scenarios", default="3v1-fan,3v1-triangle,5v2")
     ap.add_argument("--policy", default="heuristic")
     ap.add_argument("--seed", type=int, default=0, help="first seed")

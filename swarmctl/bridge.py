@@ -82,6 +82,7 @@ class Bridge:
             await stack.aclose()
             raise
         self._stack = stack
+        self.controller.warm_up()
         self._tasks = [
             asyncio.create_task(self._heartbeats(), name="bridge-gcs-heartbeat"),
             asyncio.create_task(self.controller.run(), name="bridge-controller"),

@@ -131,6 +131,16 @@ class Controller:
     def set_hover_thrust(self, sysid: int, hover_thrust: float) -> None:
         self._hover[self.telemetry.pursuer_ids.index(sysid)] = hover_thrust
 
+    def warm_up(self) -> None:
+        """Run the policy and the encoder once on a dummy state: the first call of a torch
+        op is slow, and the first engaged tick must not be."""
+        state = self.telemetry.team_state(
+            np.ones(len(self.telemetry.pursuer_ids), dtype=bool), self.e_active, 0.0
+        )
+        act = self._actions(state)[0]
+        q_ned_from_thrust_dir(thrust_direction(act[:, 0], act[:, 1]), act[:, 1])
+        self.stats.policy_errors = 0
+
     def engage(self) -> None:
         self.engaged = True
         self.t_engage_s = self.clock.now()
@@ -188,12 +198,15 @@ class Controller:
         state = self.telemetry.team_state(
             self.team_mask & fresh, self.e_active, self.t_engagement_s
         )
+        # Level, heading held, hover thrust: the safe setpoint before OFFBOARD, and for a
+        # streaming pursuer outside the team (stale telemetry): it keeps receiving
+        # setpoints, so a short telemetry gap does not trip its setpoint-loss failsafe.
+        yaw = state.p_rpy[0, :, 2]
+        level = torch.stack((torch.full_like(yaw, math.pi / 2), yaw, torch.ones_like(yaw)), -1)
         if self.engaged:
-            act = self._actions(state)[0]
+            act = torch.where(state.p_active[0].unsqueeze(-1), self._actions(state)[0], level)
         else:
-            # Level, heading held, hover thrust: a safe setpoint to stream before OFFBOARD.
-            yaw = state.p_rpy[0, :, 2]
-            act = torch.stack((torch.full_like(yaw, math.pi / 2), yaw, torch.ones_like(yaw)), -1)
+            act = level
         self._send(act)
         self.stats.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
         self.stats.ticks += 1

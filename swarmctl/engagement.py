@@ -31,6 +31,7 @@ from swarmctl.autopilots.ardupilot import GUID_OPTIONS_THRUST_AS_THRUST
 from swarmctl.bridge import Bridge
 from swarmctl.errors import (
     CommandError,
+    CommandRejected,
     DiscoveryTimeout,
     EngagementError,
     ParamError,
@@ -53,6 +54,7 @@ log = logging.getLogger(__name__)
 
 Outcome = Literal["captured", "escaped", "timeout", "aborted"]
 MAV_CMD_NAV_TAKEOFF = 22
+MAV_RESULT_TEMPORARILY_REJECTED = 1
 AIRBORNE_MIN_UP_M = 5.0
 
 
@@ -63,6 +65,7 @@ class EngagementConfig:
     airborne_timeout_s: float = 60.0
     stream_before_s: float = 1.0  # PX4 wants a live setpoint stream before OFFBOARD
     heartbeat_timeout_s: float = 3.0
+    mode_retries: int = 2  # extra tries after a TEMPORARILY_REJECTED mode change
     allow_arm: bool = True  # False for real vehicles without --live
     takeoff: bool = False
     commands: CommandPolicy = field(default_factory=CommandPolicy)
@@ -138,7 +141,8 @@ class _Engagement:
         self.team: set[int] = set()
         self.done = asyncio.Event()
         self.outcome: Outcome | None = None
-        self._stale_reported: set[int] = set()
+        self._stale_reported: dict[int, float] = {}  # sysid -> when it went stale
+        self._side_tasks: list[asyncio.Task[None]] = []
         self._undermanned_since: float | None = None
 
     # ------------------------------------------------------------------ events
@@ -289,7 +293,19 @@ class _Engagement:
             assert v.autopilot is not None
             self.commanded.add(v.sysid)
             try:
-                await set_mode(self.reg, v, v.autopilot.offboard_mode(), policy=self.cfg.commands)
+                for retry in range(self.cfg.mode_retries + 1):
+                    try:
+                        await set_mode(
+                            self.reg, v, v.autopilot.offboard_mode(), policy=self.cfg.commands
+                        )
+                        break
+                    except CommandRejected as exc:
+                        # "Temporarily" invites a retry (PX4: no fresh setpoints yet).
+                        if exc.result != MAV_RESULT_TEMPORARILY_REJECTED or (
+                            retry == self.cfg.mode_retries
+                        ):
+                            raise
+                        await self.b.clock.sleep(max(self.cfg.stream_before_s, 0.5))
                 if not v.armed:
                     await arm(self.reg, v, policy=self.cfg.commands)
             except CommandError as exc:
@@ -368,8 +384,9 @@ class _Engagement:
             hb_age = now_s - v.t_heartbeat_s
             stale = not fresh[i] or hb_age > self.cfg.heartbeat_timeout_s
             if stale and sysid not in self._stale_reported:
-                self._stale_reported.add(sysid)
-                self.ctl.streaming.discard(sysid)
+                # Out of the team, but still streamed (level, hover thrust): a short gap
+                # must not trip the vehicle's own setpoint-loss failsafe.
+                self._stale_reported[sysid] = now_s
                 self.ctl.team_mask[i] = False
                 self.event(
                     "stale",
@@ -377,14 +394,22 @@ class _Engagement:
                     f"no telemetry for {self.tel.position_age_s(sysid, now_s):.1f} s"
                     f" (heartbeat {hb_age:.1f} s): out of the team",
                 )
+            elif stale and now_s - self._stale_reported[sysid] > self.cfg.heartbeat_timeout_s:
+                # Lost for good: hand it to its own hold mode and never fly it again.
+                del self._stale_reported[sysid]
+                self.release(
+                    v,
+                    f"lost: no usable telemetry for {self.cfg.heartbeat_timeout_s:.0f}"
+                    " s; commanded to hold",
+                )
+                self._side_tasks.append(asyncio.get_running_loop().create_task(self._hold(v)))
             elif not stale and sysid in self._stale_reported:
-                self._stale_reported.discard(sysid)
-                self.ctl.streaming.add(sysid)
+                del self._stale_reported[sysid]
                 self.ctl.team_mask[i] = True
                 self.event("fresh", sysid, "telemetry back: rejoins the team")
         # A stale vehicle stays counted in the team until it is released; the capture rule
         # only counts fresh ones (TeamState.p_active).
-        n_fresh = len(self.team) - len(self._stale_reported & self.team)
+        n_fresh = len(self.team - set(self._stale_reported))
         if n_fresh >= self.sc.capture.count:
             self._undermanned_since = None
             return
@@ -401,6 +426,15 @@ class _Engagement:
                 f"rule needs {self.sc.capture.count}",
             )
 
+    async def _hold(self, v: Vehicle) -> None:
+        assert v.autopilot is not None  # only pursuers with a profile are commanded
+        try:
+            await set_mode(self.reg, v, v.autopilot.hold_mode(), policy=self.cfg.commands)
+            self.result.held.append(v.sysid)
+            self.event("hold", v.sysid, f"in {v.autopilot.hold_mode().name}")
+        except CommandError as exc:
+            self.event("hold-failed", v.sysid, str(exc))
+
     async def hold_all(self) -> None:
         self.ctl.engaged = False  # level hover setpoints while the hold switch goes through
         targets = [
@@ -410,17 +444,12 @@ class _Engagement:
         ]
 
         async def one(v: Vehicle) -> None:
-            assert v.autopilot is not None
             try:
-                await set_mode(self.reg, v, v.autopilot.hold_mode(), policy=self.cfg.commands)
-                self.result.held.append(v.sysid)
-                self.event("hold", v.sysid, f"in {v.autopilot.hold_mode().name}")
-            except CommandError as exc:
-                self.event("hold-failed", v.sysid, str(exc))
+                await self._hold(v)
             finally:
                 self.ctl.streaming.discard(v.sysid)
 
-        await asyncio.gather(*(one(v) for v in targets))
+        await asyncio.gather(*(one(v) for v in targets), *self._side_tasks)
         self.ctl.streaming.clear()
 
     async def run(self) -> EngagementResult:

@@ -189,6 +189,10 @@ async def test_lost_vehicle_leaves_the_team_and_the_rest_fly_on() -> None:
             p.close()
     stale = [e for e in result.events if e.kind == "stale"]
     assert [e.sysid for e in stale] == [4]
+    # After a heartbeat timeout of silence it is released and sent to hold, for good.
+    assert result.released == [4] and 4 in result.held
+    lost = next(e for e in result.events if e.kind == "released")
+    assert lost.sysid == 4 and "lost" in lost.text
     assert result.outcome in ("timeout", "captured", "escaped"), result.reason
     assert result.duration_s > 5.0  # the other four flew on
 
@@ -238,7 +242,7 @@ async def test_garbage_and_spoofed_packets_are_counted_and_survived() -> None:
 async def test_nacked_mode_change_stops_safely() -> None:
     # No setpoint stream before the switch: PX4 (and the mock) refuse OFFBOARD.
     sc = _scenario()
-    cfg = EngagementConfig(discover_timeout_s=3.0, stream_before_s=0.0)
+    cfg = EngagementConfig(discover_timeout_s=3.0, stream_before_s=0.0, mode_retries=0)
     result = await fly_embedded(sc, resolve_policy("heuristic", sc), speedup=SPEEDUP, config=cfg)
     failed = [e for e in result.events if e.kind == "mode-failed"]
     assert failed and all("TEMPORARILY_REJECTED" in e.text for e in failed)

@@ -299,7 +299,7 @@ def _summary(result: Any, paths: dict[str, str]) -> None:
         f"{lp.get('deadline_misses', 0)} deadline misses"
     )
     if result.released:
-        out.print(f"  released (pilot took over): {result.released}")
+        out.print(f"  released (pilot took over, or lost): {result.released}")
     out.print(f"  held at the end: {result.held}")
     for name, path in paths.items():
         out.print(f"  {name}: {path}")
