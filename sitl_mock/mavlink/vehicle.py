@@ -269,13 +269,15 @@ class PursuerVehicle(SimVehicle):
                 self.set_mode(self.profile.mode_named(self.profile.hold_mode), now_s)
                 return Demand("hold", target_enu_m=self.target_enu_m)
             if not fresh_since:
-                return Demand("hold", target_enu_m=self.target_enu_m)  # GUIDED before any setpoint
+                # ArduPilot in GUIDED before its first setpoint: position hold.
+                return Demand("hold", target_enu_m=self.target_enu_m)
             if stale:
+                # ArduPilot GUID_TIMEOUT: stay in GUIDED, level off, stop climbing.
                 if not self._loss_reported:
                     self._loss_reported = True
                     self.counters.failsafes += 1
                 return Demand("level")
-            self._loss_reported = False  # ArduPilot GUID_TIMEOUT: level off, stop climbing
+            self._loss_reported = False
             return self._attitude_demand()
         return Demand("hold", target_enu_m=self.target_enu_m)
 
