@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import signal
 import socket
 import sys
 from pathlib import Path
@@ -114,3 +115,32 @@ async def test_connect_without_live_refuses_to_arm_or_switch() -> None:
         assert "--live" in res["reason"] and "--live" in err
         for sysid in sitl.pursuer_ids:  # nothing was switched
             assert sitl.vehicle(sysid).mode.name == "AUTO.LOITER"
+
+
+async def test_ctrl_c_holds_every_pursuer() -> None:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "swarmctl.cli",
+        "engage",
+        "--scenario",
+        "3v1-fan",
+        "--speedup",
+        "2",
+        "--json",
+        cwd=ROOT,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+        env={**os.environ, "COLUMNS": "250"},
+    )
+    assert proc.stderr is not None and proc.stdout is not None
+    # The policy line comes just before the event loop starts; give it time to engage.
+    line = await asyncio.wait_for(proc.stderr.readline(), 60)
+    assert b"policy:" in line
+    await asyncio.sleep(4.0)
+    proc.send_signal(signal.SIGINT)
+    out, _ = await asyncio.wait_for(proc.communicate(), 60)
+    res = json.loads(out)
+    assert res["outcome"] == "aborted" and "Ctrl-C" in res["reason"]
+    assert sorted(res["held"]) == [1, 2, 3]
+    assert proc.returncode == 1
