@@ -182,3 +182,15 @@ def test_invalid_options_are_refused_with_the_option_named() -> None:
     assert exc.value.option == "pursuer_rates_hz"
     with pytest.raises(SitlConfigError):
         MockSitl(sc, pursuer_rates_hz={"ATTITUDE": float("nan")})
+
+
+async def test_a_port_in_use_is_a_clear_error() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        mock = MockSitl(load_scenario("3v1-fan"), gcs=None, gcs_bind_port=port)
+        with pytest.raises(SitlConfigError) as exc:
+            async with mock:
+                pass
+    assert exc.value.option == "bind"
+    assert str(port) in str(exc.value)
