@@ -149,6 +149,7 @@ class MavLink:
             raise LinkError(str(self.url), "already open (a MavLink is not reentrant)")
         loop = asyncio.get_running_loop()
         u = self.url
+        transport: Any  # a DatagramTransport or a stream Transport, by the URL's kind
         try:
             if u.kind == "udpin":
                 transport, _ = await loop.create_datagram_endpoint(
@@ -242,7 +243,7 @@ class MavLink:
         self.send_bytes(self.encode(msg), addr)
 
     def send_bytes(self, buf: bytes, addr: Address | None = None) -> None:
-        transport = self._transport
+        transport: Any = self._transport
         if transport is None or transport.is_closing():
             self.stats.send_errors += 1
             return
@@ -255,7 +256,7 @@ class MavLink:
                     else:
                         transport.sendto(buf, t)
             else:
-                transport.write(buf)  # type: ignore[attr-defined]
+                transport.write(buf)
         except OSError:
             self.stats.send_errors += 1
             return
