@@ -194,3 +194,25 @@ async def test_a_port_in_use_is_a_clear_error() -> None:
                 pass
     assert exc.value.option == "bind"
     assert str(port) in str(exc.value)
+
+
+async def test_several_packets_in_one_datagram_are_all_handled(
+    fleet: tuple[MockSitl, Gcs, socket.socket],
+) -> None:
+    sitl, _, raw = fleet
+    enc = mavlink.MAVLink(None, srcSystem=201, srcComponent=190)
+    bufs = []
+    for sysid in (1, 2, 3):
+        msg = mavlink.MAVLink_command_long_message(sysid, 1, 31010, 0, 0, 0, 0, 0, 0, 0, 0)
+        bufs.append(bytes(msg.pack(enc)))
+        enc.seq += 1
+    raw.setblocking(False)
+    raw.sendto(b"".join(bufs), ("127.0.0.1", sitl.gcs_local_port))
+    loop = asyncio.get_running_loop()
+    acked: set[int] = set()
+    async with asyncio.timeout(5.0):
+        while acked != {1, 2, 3}:
+            data, _ = await loop.sock_recvfrom(raw, 2048)
+            for m in mavlink.MAVLink(None).parse_buffer(data) or []:
+                if m.get_type() == "COMMAND_ACK" and m.command == 31010:
+                    acked.add(m.get_srcSystem())

@@ -44,6 +44,8 @@ def test_sitl_process_streams_and_stops_cleanly_on_ctrl_c() -> None:
                 "5",
                 "--seed",
                 "4",
+                "--rate",
+                "sys_status=2",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -88,6 +90,9 @@ def test_sitl_process_streams_and_stops_cleanly_on_ctrl_c() -> None:
         (["--autopilot", "inav"], "--autopilot"),
         (["--scenario", "no-such-scenario"], "no built-in scenario"),
         (["--api-base-port", "65534"], "api_base_port"),
+        (["--rate", "ATTITUDE"], "NAME=HZ"),
+        (["--rate", "NOPE=5"], "not a MAVLink"),
+        (["--rate", "ATTITUDE=500"], "between 0 and 100 Hz"),
     ],
 )
 def test_sitl_refuses_bad_options_with_a_clear_error(args: list[str], message: str) -> None:

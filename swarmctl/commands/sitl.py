@@ -41,6 +41,20 @@ def parse_udp_target(url: str) -> tuple[str, int]:
     return host, port
 
 
+def _parse_rates(items: list[str]) -> dict[str, float]:
+    """``["ATTITUDE=20", ...]`` -> ``{"ATTITUDE": 20.0}``; names are checked by the mock."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, hz = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"{item!r} is not NAME=HZ")
+        try:
+            out[name.strip().upper()] = float(hz)
+        except ValueError:
+            raise ValueError(f"{item!r}: {hz!r} is not a number") from None
+    return out
+
+
 def sitl(
     scenario: Annotated[str, typer.Option("--scenario", "-s", help=SCENARIO_HELP)] = "5v2",
     gcs: Annotated[
@@ -58,6 +72,14 @@ def sitl(
     autopilot: Annotated[
         str, typer.Option(help="Which autopilot the pursuers emulate: px4 or ardupilot.")
     ] = "px4",
+    rate: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="A stream rate in simulated Hz, NAME=HZ (e.g. GLOBAL_POSITION_INT=20); "
+            "repeatable. Pursuers take any streamable message; evaders change only "
+            "the streams they publish (HEARTBEAT, GLOBAL_POSITION_INT, ATTITUDE).",
+        ),
+    ] = None,
     duration_s: Annotated[
         float, typer.Option(help="Stop after this many simulated seconds (0: until Ctrl-C).")
     ] = 0.0,
@@ -65,7 +87,7 @@ def sitl(
     """Run the mock SITL: every vehicle of a scenario as a MAVLink 2 system on loopback."""
     import torch
 
-    from sitl_mock.mavlink import MockSitl, SitlConfigError
+    from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, MockSitl, SitlConfigError
 
     # Batch-1 world steps are tiny: worker threads would only add wake-up latency.
     torch.set_num_threads(1)
@@ -81,6 +103,11 @@ def sitl(
     if not (math.isfinite(duration_s) and duration_s >= 0):
         fail(f"--duration-s must be zero or positive, got {duration_s}")
     try:
+        p_rates = _parse_rates(rate or [])
+    except ValueError as exc:
+        fail(f"--rate: {exc}")
+    e_rates = {k: v for k, v in p_rates.items() if k in DEFAULT_EVADER_RATES_HZ}
+    try:
         mock = MockSitl(
             sc,
             seed=seed,
@@ -88,6 +115,8 @@ def sitl(
             gcs=gcs_addr,
             api_base_port=None if no_api_ports else api_base_port,
             autopilot=autopilot,  # type: ignore[arg-type]
+            pursuer_rates_hz=p_rates,
+            evader_rates_hz=e_rates,
         )
     except SitlConfigError as exc:
         fail(str(exc))
