@@ -43,11 +43,11 @@ def action_meta(scenario: Scenario, head: str) -> dict[str, Any]:
 class LearnedPolicy:
     """Deterministic actor of a checkpoint: ``act(TeamState) -> (B, Np, 3)`` physical actions."""
 
-    def __init__(self, ckpt: Checkpoint, scenario: Scenario) -> None:
+    def __init__(self, ckpt: Checkpoint, scenario: Scenario, *, name: str | None = None) -> None:
         meta = ckpt.meta
         self.meta = meta
         self.algo = str(meta["algo"])
-        self.name = f"{self.algo}:{Path(ckpt.source).name}"
+        self.name = name or f"{self.algo}:{Path(ckpt.source).name}"
         try:
             self.spec = ObsSpec.from_meta(meta["observation"])
             arch = meta["architecture"]
@@ -103,9 +103,11 @@ class LearnedPolicy:
             return unit_to_action(unit, self.limits, self.head).to(state.p_pos.dtype)
 
 
-def load_policy(src: str | Path | bytes, scenario: Scenario) -> LearnedPolicy:
-    """Read, validate and wrap a checkpoint for ``scenario``."""
-    return LearnedPolicy(read_checkpoint(src), scenario)
+def load_policy(
+    src: str | Path | bytes, scenario: Scenario, *, name: str | None = None
+) -> LearnedPolicy:
+    """Read, validate and wrap a checkpoint for ``scenario`` (``name``: the policy's label)."""
+    return LearnedPolicy(read_checkpoint(src), scenario, name=name)
 
 
 def shipped_checkpoint(algo: str, scenario_name: str) -> Path | None:

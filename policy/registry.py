@@ -26,8 +26,10 @@ def resolve_policy(spec: str, scenario: Scenario) -> Policy:
     from policy.errors import CheckpointError
     from policy.learned import load_policy, shipped_checkpoint
 
+    name = None
     if spec in ("brnn", "maddpg"):
         path = shipped_checkpoint(spec, scenario.name)
+        name = spec  # the paper's figures are keyed by it
         if path is None:
             raise PolicySpecError(f"no {spec} checkpoint is shipped for scenario {scenario.name!r}")
     elif spec.endswith(".safetensors") or Path(spec).is_file():
@@ -38,6 +40,6 @@ def resolve_policy(spec: str, scenario: Scenario) -> Policy:
             "or a .safetensors path"
         )
     try:
-        return load_policy(path, scenario)
+        return load_policy(path, scenario, name=name)
     except CheckpointError as exc:
         raise PolicySpecError(str(exc)) from exc

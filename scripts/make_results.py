@@ -1,0 +1,175 @@
+"""Regenerate RESULTS.md and docs/figures/*.png from the shipped checkpoints.
+
+One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
+
+- Tables 2-4: every policy (rule-based, intercept, MADDPG, BRNN) on the same 1000
+  seeded episodes per scenario through ``policy.evaluate``, the paper's figures beside.
+- Training curves (paper Figs. 7, 9, 11): from ``docs/training/<algo>-<scenario>.csv``,
+  the metrics of the runs that produced the shipped checkpoints.
+- 3D trajectories (paper Figs. 8, 10, 12): episode 0 of the evaluation seeds flown by
+  the shipped BRNN checkpoint, in 3D and the XY, XZ and YZ projections.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import torch
+
+from policy.evaluate import EvalResult, evaluate
+from policy.learned import shipped_checkpoint
+from policy.registry import PolicySpecError, resolve_policy
+from sitl_mock import builtin_scenarios, load_scenario
+from sitl_mock.world import BatchedWorld
+
+ROOT = Path(__file__).resolve().parent.parent
+FIG = ROOT / "docs" / "figures"
+TRAIN = ROOT / "docs" / "training"
+POLICIES = ("heuristic", "intercept", "maddpg", "brnn")
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.1f} %"
+
+
+def _row(r: EvalResult, heur_t: float | None) -> str:
+    lo, hi = r.success_ci95
+    ct, ratio = "—", "—"
+    if r.capture_time_s_mean is not None and r.capture_time_s_ci95 is not None:
+        c_lo, c_hi = r.capture_time_s_ci95
+        ct = f"{r.capture_time_s_mean:.1f} s ({c_lo:.1f}–{c_hi:.1f})"
+        if heur_t:
+            ratio = f"{r.capture_time_s_mean / heur_t:.2f}"
+    paper_t = "—" if r.paper_capture_time_s is None else f"{r.paper_capture_time_s:.1f} s"
+    return (
+        f"| {r.policy} | {100 * r.success_rate:.1f} % ({100 * lo:.1f}–{100 * hi:.1f}) "
+        f"| {_pct(r.paper_success)} | {ct} | {paper_t} | {ratio} "
+        f"| {100 * r.escape_rate:.1f} % | {100 * r.timeout_rate:.1f} % |"
+    )
+
+
+def curves(name: str) -> Path | None:
+    runs = {a: TRAIN / f"{a}-{name}.csv" for a in ("brnn", "maddpg")}
+    if not any(p.exists() for p in runs.values()):
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for algo, path in runs.items():
+        if not path.exists():
+            continue
+        rows = [r for r in csv.DictReader(path.open()) if r["phase"] == "ddpg"]
+        ep = [int(r["episodes"]) for r in rows]
+        for ax, key, label in ((axes[0], "return_ma", "return"),
+                               (axes[1], "success_ma", "success")):
+            ys = [float(r[key]) for r in rows]
+            ax.plot(ep, ys, label=f"{algo} ({label}, moving 200 episodes)")
+        pr = [(int(r["episodes"]), float(r["probe_success"])) for r in rows
+              if not math.isnan(float(r["probe_success"]))]
+        if pr:
+            axes[1].plot(*zip(*pr, strict=True), "--", label=f"{algo} (greedy probe)")
+    axes[0].set(xlabel="training episodes", ylabel="mean episode reward per agent")
+    axes[1].set(xlabel="training episodes", ylabel="success rate", ylim=(0, 1))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{name}: training, BRNN vs MADDPG")
+    fig.tight_layout()
+    out = FIG / f"training-{name}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def trajectory(name: str, seed: int) -> Path | None:
+    sc = load_scenario(name)
+    if shipped_checkpoint("brnn", name) is None:
+        return None
+    pol = resolve_policy("brnn", sc)
+    world = BatchedWorld(sc, 1, seed=seed)
+    p_tr, e_tr = [world.p_pos[0].clone()], [world.e_pos[0].clone()]
+    with torch.inference_mode():
+        while bool(world.running.any()):
+            world.step(pol.act(world.team_state()))
+            p_tr.append(world.p_pos[0].clone())
+            e_tr.append(world.e_pos[0].clone())
+    p, e = torch.stack(p_tr), torch.stack(e_tr)  # (T, N, 3)
+    fig = plt.figure(figsize=(12, 9))
+    ax3 = fig.add_subplot(2, 2, 1, projection="3d")
+    views = [(fig.add_subplot(2, 2, k), i, j, lab) for k, i, j, lab in
+             ((2, 0, 1, "XY"), (3, 0, 2, "XZ"), (4, 1, 2, "YZ"))]
+    for tr, style, kind in ((p, "-", "pursuer"), (e, "--", "evader")):
+        for n in range(tr.shape[1]):
+            xs = tr[:, n].numpy()
+            lab = f"{kind} {n}"
+            ax3.plot(xs[:, 0], xs[:, 1], xs[:, 2], style, label=lab)
+            ax3.scatter(*xs[0], marker="o", s=12)
+            for ax, i, j, _ in views:
+                ax.plot(xs[:, i], xs[:, j], style, label=lab)
+                ax.plot(xs[0, i], xs[0, j], "o", ms=3)
+    ax3.set(xlabel="x east [m]", ylabel="y north [m]", zlabel="z up [m]")
+    for ax, _i, _j, lab in views:
+        ax.set(title=lab, xlabel=f"{lab[0].lower()} [m]", ylabel=f"{lab[1].lower()} [m]")
+        ax.grid(alpha=0.3)
+    views[0][0].legend(fontsize=7)
+    outcome = ["running", "captured", "escaped", "timeout"][int(world.outcome[0])]
+    fig.suptitle(f"{name}: BRNN, evaluation episode 0 (seed {seed}): {outcome} "
+                 f"after {float(world.t_s[0]):.1f} s")
+    fig.tight_layout()
+    out = FIG / f"trajectory-{name}.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=ROOT / "RESULTS.md")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    FIG.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Results",
+        "",
+        f"Regenerate: `.venv/bin/python scripts/make_results.py` ({args.episodes} episodes "
+        f"per policy and scenario, evaluation seed {args.seed}, every policy on the same "
+        "episodes through `policy.evaluate`). The paper's figures are beside ours; "
+        "`t / heuristic` is the mean capture time over the rule-based pursuer's.",
+        "",
+    ]
+    for name in builtin_scenarios():
+        sc = load_scenario(name)
+        pols = []
+        for spec in POLICIES:
+            try:
+                pols.append(resolve_policy(spec, sc))
+            except PolicySpecError as exc:  # a missing checkpoint is reported, not fatal
+                print(f"{name}: skipping {spec}: {exc}")
+        res = evaluate(sc, pols, episodes=args.episodes, seed=args.seed)
+        heur_t = next((r.capture_time_s_mean for r in res if r.policy == "heuristic"), None)
+        lines += [
+            f"## {name} (scenario v{sc.version})",
+            "",
+            "| policy | success (95 % CI) | paper | capture time (95 % CI) | paper "
+            "| t / heuristic | escaped | timeout |",
+            "|---|---|---:|---|---:|---:|---:|---:|",
+            *[_row(r, heur_t) for r in res],
+            "",
+        ]
+        for path in (curves(name), trajectory(name, args.seed)):
+            if path is not None:
+                lines += [f"![{path.stem}](docs/figures/{path.name})", ""]
+        print(f"{name}: done")
+    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
