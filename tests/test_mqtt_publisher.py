@@ -61,10 +61,10 @@ class Recorder:
 
 
 @contextlib.asynccontextmanager
-async def recording(broker: Mosquitto) -> AsyncIterator[Recorder]:
+async def recording(broker: Mosquitto, fleet: str = FLEET) -> AsyncIterator[Recorder]:
     rec = Recorder()
     async with aiomqtt.Client(broker.host, broker.port, identifier=None) as client:
-        await client.subscribe(f"swarmctl/{FLEET}/#", qos=1)
+        await client.subscribe(f"swarmctl/{fleet}/#", qos=1)
 
         async def pump() -> None:
             async for msg in client.messages:

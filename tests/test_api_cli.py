@@ -1,0 +1,178 @@
+"""The CLI of the control plane as users run it, in subprocesses: ``swarmctl serve``
+(config file, SIGTERM holds every pursuer), ``swarmctl policy push|show|rollback``, and
+``swarmctl engage --api --token --mqtt`` with a push mid-engagement."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from mosquitto import Mosquitto, free_tcp_port, running_broker
+from policy_bytes import checkpoint_bytes
+from test_hotswap_validation import _nan
+
+from sitl_mock import load_scenario
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))
+_BASE = load_scenario("3v1-fan")
+# A wide arena: no escape while the tests push random-weight policies.
+SC = _BASE.model_copy(update={"arena": _BASE.arena.model_copy(update={"radius_m": 6000.0})})
+
+
+def _scenario_file(tmp_path: Path) -> Path:
+    path = tmp_path / "wide-3v1.toml"
+    path.write_text(SC.to_toml())
+    return path
+
+
+@pytest.fixture
+def broker() -> Iterator[Mosquitto]:
+    with running_broker() as b:
+        yield b
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SWARMCTL_")}
+    return env | {"COLUMNS": "200"}
+
+
+def _cli(*args: str, token: str | None = "T", url: str) -> subprocess.CompletedProcess[str]:
+    extra = ["--url", url] + (["--token", token] if token else [])
+    return subprocess.run(
+        [SWARMCTL, *args, *extra], capture_output=True, text=True, timeout=60, env=_env()
+    )
+
+
+def _wait_status(url: str, pred: Any, timeout_s: float = 60.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    last: Any = None
+    while time.monotonic() < deadline:
+        try:
+            last = httpx.get(url + "/status", timeout=5).json()
+            if pred(last):
+                return last
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    raise AssertionError(f"status never matched; last {last}")
+
+
+def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    url = f"http://127.0.0.1:{port}"
+    cfg = tmp_path / "swarmctl.toml"
+    cfg.write_text(
+        f'[api]\nport = {port}\n[engagement]\nscenario = "{_scenario_file(tmp_path)}"\n'
+        "speedup = 2.0\n"
+        "autostart = true\n"
+    )
+    good, bad = tmp_path / "good.safetensors", tmp_path / "bad.safetensors"
+    good.write_bytes(checkpoint_bytes(SC, seed=4))
+    bad.write_bytes(checkpoint_bytes(SC, tensor_edit=_nan))
+    env = _env() | {"SWARMCTL_TOKEN": "T"}
+    proc = subprocess.Popen(
+        [SWARMCTL, "serve", "--config", str(cfg)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+    try:
+        _wait_status(url, lambda s: s["engagement"]["state"] == "running")
+        r = _cli("policy", "push", str(good), url=url)
+        assert r.returncode == 0, r.stderr
+        assert "brnn:" in r.stdout
+        shown = json.loads(_cli("policy", "show", "--json", url=url, token=None).stdout)
+        assert shown["source"] == "upload" and shown["previous_id"] == "builtin:heuristic"
+        r = _cli("policy", "push", str(bad), url=url)
+        assert r.returncode == 1 and "422 non_finite_weights" in r.stderr and "NaN" in r.stderr
+        r = _cli("policy", "push", str(good), url=url, token="wrong")
+        assert r.returncode == 1 and "403" in r.stderr
+        r = _cli("policy", "rollback", "--json", url=url)
+        assert r.returncode == 0 and json.loads(r.stdout)["id"] == "builtin:heuristic"
+        st = _wait_status(url, lambda s: s["policy_applied"])
+        assert st["engagement"]["state"] == "running", st["engagement"]
+        assert st["engagement"]["policy"] == "heuristic" and st["swaps"] == 2
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 0, err
+    assert "SIGTERM: stopping" in err
+    assert "service stopping (SIGTERM); held [1, 2, 3]" in err
+
+
+def test_serve_refuses_an_open_network_bind(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [SWARMCTL, "serve", "--api", "0.0.0.0:8080"], capture_output=True, text=True,
+        timeout=60, env=_env(),
+    )
+    assert r.returncode == 2 and "without a token" in r.stderr
+    r = subprocess.run(
+        [SWARMCTL, "engage", "--api", "0.0.0.0:8080"], capture_output=True, text=True,
+        timeout=60, env=_env(),
+    )
+    assert r.returncode == 2 and "without a token" in r.stderr
+    r = subprocess.run(
+        [SWARMCTL, "engage", "--mqtt", "http://x"], capture_output=True, text=True,
+        timeout=60, env=_env(),
+    )
+    assert r.returncode == 2 and "scheme must be mqtt" in r.stderr
+
+
+def test_policy_cli_without_a_service() -> None:
+    r = _cli("policy", "show", url=f"http://127.0.0.1:{free_tcp_port()}")
+    assert r.returncode == 1 and "cannot reach the service" in r.stderr
+
+
+def test_engage_with_api_and_mqtt_push_mid_engagement(broker: Mosquitto, tmp_path: Path) -> None:
+    import asyncio
+
+    from test_mqtt_publisher import recording
+
+    port = free_tcp_port()
+    url = f"http://127.0.0.1:{port}"
+    ckpt = tmp_path / "p.safetensors"
+    ckpt.write_bytes(checkpoint_bytes(SC, seed=6))
+
+    async def scenario() -> tuple[int, dict[str, Any], list[dict[str, Any]]]:
+        async with recording(broker, fleet="default") as rec:
+            proc = await asyncio.create_subprocess_exec(
+                SWARMCTL, "engage", "--scenario", str(_scenario_file(tmp_path)),
+                "--policy", "heuristic",
+                "--speedup", "2", "--api", f"127.0.0.1:{port}", "--token", "T",
+                "--mqtt", broker.url, "--json",
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
+            )
+            await asyncio.to_thread(
+                _wait_status, url, lambda s: s["engagement"]["state"] == "running"
+            )
+            r = await asyncio.to_thread(_cli, "policy", "push", str(ckpt), url=url)
+            assert r.returncode == 0, r.stderr
+            st = await asyncio.to_thread(_wait_status, url, lambda s: s["policy_applied"])
+            assert st["engagement"]["policy"].startswith("brnn:")
+            await rec.wait_for(lambda t, b: t.endswith("/events") and b["kind"] == "swap")
+            r2 = await asyncio.to_thread(
+                httpx.post, url + "/engagements/current/stop",
+                headers={"authorization": "Bearer T"}, timeout=60,
+            )
+            assert r2.status_code == 200
+            out, _err = await asyncio.wait_for(proc.communicate(), 60)
+            await rec.wait_for(lambda t, b: t.endswith("/status") and b["state"] == "offline")
+            events = [b for t, b, _ in rec.messages if t.endswith("/events")]
+            return proc.returncode or 0, json.loads(out), events
+
+    code, result, events = asyncio.run(scenario())
+    assert result["held"] == [1, 2, 3] and result["reason"] == "stopped over REST"
+    assert result["policy"].startswith("brnn:") and result["loop"]["policy_errors"] == 0
+    kinds = [e["kind"] for e in events]
+    assert kinds.index("engagement_started") < kinds.index("swap") < kinds.index("engagement_ended")
+    assert code == 1  # an aborted engagement exits 1, as without the API
