@@ -33,6 +33,30 @@ ROOT = Path(__file__).resolve().parent.parent
 FIG = ROOT / "docs" / "figures"
 TRAIN = ROOT / "docs" / "training"
 POLICIES = ("heuristic", "intercept", "maddpg", "brnn")
+#: Issue 3's success targets for BRNN (the paper: 94.8 %, 90.3 %, 97.4 %).
+TARGET_SUCCESS = {"3v1-fan": 0.95, "3v1-triangle": 0.91, "5v2": 0.975}
+TARGET_TIME_RATIO = 0.75
+
+METHOD = """## How the learned policies were trained
+
+- Observation (`policy/obs.py`), reward (`policy/reward.py`), batched env
+  (`policy/env.py`), BRNN actor-critic (`policy/networks.py`), MADDPG
+  (`policy/maddpg.py`), one DDPG learner for both (`policy/ddpg.py`), loop and config
+  (`policy/train.py`). Each checkpoint records its training config and git commit.
+- Recipe (both algorithms, same budget in episodes): demonstrations by a scripted
+  pursuer (pure pursuit on 3v1-fan, lead pursuit `intercept` on 3v1-triangle and 5v2:
+  the better of the two in `docs/calibration-table.md`), behaviour cloning of the actor,
+  critic warm-up, then DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of
+  128 episodes, actor every 2nd update, Gaussian noise 0.2 → 0.03) with the actor loss
+  `-2.5 Q / mean|Q| + 0.2 |μ(s) - μ_bc(s)|²` (TD3+BC-style anchor to the cloned actor).
+  The shipped actor is the best of the greedy probes (200 episodes on seeds disjoint from
+  the evaluation seeds) taken every minute.
+- Why the anchor: plain DDPG from the cloned actor fell from 75 % to 6 % probe success on
+  3v1-fan within 3000 updates; a fixed anchor weight of 1.0 kept the actor at the clone
+  (mean squared deviation 1e-3) and learned nothing; 0.2 moves it and keeps it flying.
+- Reproduce the checkpoints: `scripts/train_policies.sh` (the six `swarmctl train`
+  commands, two at a time; about 30 minutes on this 2-core machine).
+"""
 
 
 def _pct(x: float | None) -> str:
@@ -53,6 +77,25 @@ def _row(r: EvalResult, heur_t: float | None) -> str:
         f"| {_pct(r.paper_success)} | {ct} | {paper_t} | {ratio} "
         f"| {100 * r.escape_rate:.1f} % | {100 * r.timeout_rate:.1f} % |"
     )
+
+
+def _targets(name: str, by: dict[str, EvalResult]) -> list[str]:
+    brnn, heur, mad = by.get("brnn"), by.get("heuristic"), by.get("maddpg")
+    if brnn is None:
+        return ["Targets: no BRNN checkpoint shipped for this scenario."]
+
+    def mark(ok: bool) -> str:
+        return "met" if ok else "**not met**"
+
+    out = [f"Targets: success >= {100 * TARGET_SUCCESS[name]:.1f} %: "
+           f"{mark(brnn.success_rate >= TARGET_SUCCESS[name])}"]
+    if heur is not None and heur.capture_time_s_mean and brnn.capture_time_s_mean:
+        ratio = brnn.capture_time_s_mean / heur.capture_time_s_mean
+        out[-1] += (f"; capture time <= {TARGET_TIME_RATIO} x heuristic ({ratio:.2f}): "
+                    f"{mark(ratio <= TARGET_TIME_RATIO)}")
+    if mad is not None:
+        out[-1] += f"; beats MADDPG on success: {mark(brnn.success_rate > mad.success_rate)}"
+    return out
 
 
 def curves(name: str) -> Path | None:
@@ -154,6 +197,8 @@ def main() -> None:
                 print(f"{name}: skipping {spec}: {exc}")
         res = evaluate(sc, pols, episodes=args.episodes, seed=args.seed)
         heur_t = next((r.capture_time_s_mean for r in res if r.policy == "heuristic"), None)
+        by = {r.policy: r for r in res}
+        checks = _targets(name, by)
         lines += [
             f"## {name} (scenario v{sc.version})",
             "",
@@ -162,11 +207,20 @@ def main() -> None:
             "|---|---|---:|---|---:|---:|---:|---:|",
             *[_row(r, heur_t) for r in res],
             "",
+            *checks,
+            "",
         ]
         for path in (curves(name), trajectory(name, args.seed)):
             if path is not None:
                 lines += [f"![{path.stem}](docs/figures/{path.name})", ""]
         print(f"{name}: done")
+    lines.append(METHOD)
+    sens = ROOT / "docs" / "sensitivity.md"
+    lines += ["## Sensitivity (paper §4.4, Tables 7-8)", ""]
+    if sens.exists():
+        lines.append(sens.read_text(encoding="utf-8"))
+    else:
+        lines.append("Not run yet: `.venv/bin/python scripts/sensitivity.py`.")
     args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(f"wrote {args.out}")
 
