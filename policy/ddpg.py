@@ -99,7 +99,7 @@ class DDPGLearner:
         loss.backward()
         nn.utils.clip_grad_norm_(self.actor.parameters(), self.grad_clip)
         self.actor_opt.step()
-        return float(_masked_mean(q.detach(), b.mask)), float(anchor_loss)
+        return float(_masked_mean(q.detach(), b.mask)), float(anchor_loss.detach())
 
     def soft_update(self) -> None:
         with torch.no_grad():
