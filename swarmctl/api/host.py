@@ -21,7 +21,7 @@ import contextlib
 import logging
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -53,7 +53,7 @@ State = Literal["idle", "starting", "running", "stopping", "finished"]
 #: ``launcher(scenario, policy, seed, on_event, on_start)`` flies one engagement.
 Launcher = Callable[
     [Scenario, Policy, int, Callable[[Event], None], Callable[..., None]],
-    Awaitable[EngagementResult],
+    Coroutine[Any, Any, EngagementResult],
 ]
 
 
@@ -282,7 +282,7 @@ class EngagementHost:
         self.scenario_label = scenario.label
         self._running_scenario = scenario
         launcher = self.launcher
-        task = asyncio.create_task(
+        task: asyncio.Task[EngagementResult] = asyncio.create_task(
             launcher(scenario, record.policy, req.seed, self.on_event, self.on_start),
             name=f"engagement:{scenario.name}",
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Depends, Request, status
 
 from swarmctl.api.auth import require_token
@@ -9,7 +11,7 @@ from swarmctl.api.models import EngagementInfo, ErrorBody, StartEngagement
 
 router = APIRouter(prefix="/engagements", tags=["engagements"])
 
-_ERRORS = {
+_ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorBody, "description": "unknown or invalid scenario"},
     401: {"model": ErrorBody, "description": "missing bearer token"},
     403: {"model": ErrorBody, "description": "wrong token"},
@@ -22,7 +24,7 @@ _ERRORS = {
     response_model=EngagementInfo,
     status_code=status.HTTP_202_ACCEPTED,
     dependencies=[Depends(require_token)],
-    responses=_ERRORS,  # type: ignore[arg-type]
+    responses=_ERRORS,
     summary="Start an engagement of a scenario",
 )
 async def start(request: Request, body: StartEngagement | None = None) -> EngagementInfo:
@@ -34,7 +36,7 @@ async def start(request: Request, body: StartEngagement | None = None) -> Engage
     "/current/stop",
     response_model=EngagementInfo,
     dependencies=[Depends(require_token)],
-    responses={k: v for k, v in _ERRORS.items() if k != 400},  # type: ignore[arg-type]
+    responses={k: v for k, v in _ERRORS.items() if k != 400},
     summary="Stop the engagement: every pursuer is put on hold before this returns",
 )
 async def stop(request: Request) -> EngagementInfo:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Depends, HTTPException, Request
 
 from swarmctl.api.auth import require_token
@@ -10,7 +12,7 @@ from swarmctl.hotswap import PolicyManager, UploadTooLarge
 
 router = APIRouter(prefix="/policy", tags=["policy"])
 
-_AUTH = {
+_AUTH: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorBody, "description": "missing bearer token"},
     403: {"model": ErrorBody, "description": "wrong token"},
 }
@@ -65,7 +67,7 @@ async def _read_limited(request: Request, max_bytes: int) -> bytes:
         415: {"model": ErrorBody, "description": "not application/octet-stream"},
         422: {"model": ErrorBody, "description": "bad metadata, architecture, weights or actions"},
         **_AUTH,
-    },  # type: ignore[arg-type]
+    },
     summary="Hot-swap: validate the uploaded checkpoint, fly it from the next tick",
 )
 async def upload(request: Request) -> PolicyInfo:
@@ -89,7 +91,7 @@ async def upload(request: Request) -> PolicyInfo:
     "/rollback",
     response_model=PolicyInfo,
     dependencies=[Depends(require_token)],
-    responses={409: {"model": ErrorBody, "description": "nothing to roll back to"}, **_AUTH},  # type: ignore[arg-type]
+    responses={409: {"model": ErrorBody, "description": "nothing to roll back to"}, **_AUTH},
     summary="Fly the previous policy again (from the next tick)",
 )
 async def rollback(request: Request) -> PolicyInfo:
