@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import json
 import math
 import struct
 import time
@@ -177,8 +178,6 @@ class CheckpointMeta(_Meta):
 
 # ----------------------------------------------------------------- validation
 def _check_header(data: bytes) -> dict[str, Any]:
-    import json
-
     if len(data) < 8:
         raise NotSafetensors(f"{len(data)} bytes: too short to be a safetensors file")
     (n,) = struct.unpack("<Q", data[:8])
@@ -474,8 +473,9 @@ class PolicyManager:
             if rec.data is None:
                 policy = resolve_policy(rec.spec or "heuristic", scenario)
             else:
+                limit = max(self.max_bytes, len(rec.data))  # it was accepted once already
                 policy = await asyncio.to_thread(
-                    validate_checkpoint, rec.data, scenario, max_bytes=len(rec.data) + 1
+                    validate_checkpoint, rec.data, scenario, max_bytes=limit
                 )
             self.current = PolicyRecord(
                 id=rec.id,

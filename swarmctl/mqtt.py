@@ -10,7 +10,8 @@ Topics (``<fleet>`` from the config, default ``default``):
   the last will ``{"state": "offline"}`` if the service vanishes without a goodbye.
 
 Every body is the JSON of a pydantic model; ``message_schemas()`` gives their JSON
-schemas (documented in the README). The publisher never blocks its caller: ``publish_*``
+schemas, published for integrators as ``deploy/mqtt-schemas.json`` (a test keeps it
+equal to the code). The publisher never blocks its caller: ``publish_*``
 append to bounded in-memory queues that drop the *oldest* entry when full (and count
 it), and one background task drains them to the broker, reconnecting with jittered
 exponential backoff. A broker that is down or slow therefore costs the control tick one
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import logging
 import random
 import time
@@ -243,6 +243,9 @@ class MqttPublisher:
     def _enqueue(self, queue: collections.deque[_Out], kind: str, out: _Out) -> None:
         if len(queue) == queue.maxlen:
             self.stats.dropped[kind] += 1  # the deque drops the oldest on append
+            n = self.stats.dropped[kind]
+            if n == 1 or n % 1000 == 0:  # a line per thousand: an outage must not flood the log
+                log.warning("mqtt: %s queue full (broker down or slow): %d dropped", kind, n)
         queue.append(out)
         self._wake.set()
 
@@ -368,14 +371,3 @@ class MqttPublisher:
 
 def _body(msg: BaseModel) -> bytes:
     return msg.model_dump_json().encode()
-
-
-@contextlib.asynccontextmanager
-async def maybe_publisher(url: str | None, **kwargs: Any) -> Any:
-    """A publisher for ``url``, or ``None`` when no broker is configured."""
-    if url is None:
-        yield None
-        return
-    host, port = parse_mqtt_url(url)
-    async with MqttPublisher(host, port, **kwargs) as pub:
-        yield pub

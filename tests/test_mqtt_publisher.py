@@ -228,3 +228,9 @@ def test_schemas_are_documented() -> None:
         "swarmctl/<fleet>/status",
     }
     assert "pos_enu_m" in schemas["swarmctl/<fleet>/vehicles/<sysid>/state"]["properties"]
+    # The published copy for integrators (deploy/mqtt-schemas.json) is the code's.
+    doc = Path(__file__).resolve().parents[1] / "deploy" / "mqtt-schemas.json"
+    assert json.loads(doc.read_text()) == json.loads(json.dumps(schemas)), (
+        "regenerate deploy/mqtt-schemas.json: python -c 'import json; from swarmctl.mqtt "
+        "import message_schemas as m; print(json.dumps(m(), indent=2, sort_keys=True))'"
+    )
