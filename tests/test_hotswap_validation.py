@@ -194,3 +194,17 @@ async def test_manager_validates_against_the_running_state() -> None:
     mgr = PolicyManager(builtin_record("heuristic", SC), lambda: SC, state=lambda: state)
     rec = await mgr.upload(checkpoint_bytes(SC, seed=1))
     assert mgr.current is rec
+
+
+def test_every_shipped_checkpoint_passes_the_upload_checks() -> None:
+    from pathlib import Path
+
+    import policy
+
+    shipped = sorted((Path(policy.__file__).parent / "checkpoints").glob("*.safetensors"))
+    for path in shipped:
+        algo, scenario = path.stem.split("-", 1)
+        sc = load_scenario(scenario)
+        validate_checkpoint(path.read_bytes(), sc, source=path.name)
+        rec = builtin_record(algo, sc)
+        assert rec.source == "file" and len(rec.id) == 64
