@@ -13,6 +13,7 @@ import pytest
 import torch
 from mosquitto import Mosquitto, running_broker
 from policy_bytes import checkpoint_bytes
+from test_hotswap_validation import _nan
 from test_mqtt_publisher import FLEET, recording
 
 from sitl_mock import load_scenario
@@ -86,6 +87,14 @@ async def test_engagement_over_rest_with_swap_mqtt_outage_and_stop(broker: Mosqu
         assert st["engagement"]["policy"].startswith("brnn:") and st["policy_id"] == pid
         _, ev = await rec.wait_for(lambda t, b: t.endswith("/events") and b["kind"] == "swap")
         assert ev["policy_id"] == pid
+        # A bad upload mid-flight: refused with its reason, the flying policy untouched.
+        flying = host.controller().policy  # type: ignore[union-attr]
+        r = await c.put("/policy", content=checkpoint_bytes(SC, tensor_edit=_nan), headers=OCTET)
+        assert r.status_code == 422 and r.json()["error"] == "non_finite_weights"
+        await asyncio.sleep(0.3)
+        st = await status()
+        assert st["policy_id"] == pid and st["policy_applied"] and st["swaps"] == 1
+        assert host.controller().policy is flying  # type: ignore[union-attr]
 
     # (the recorder's broker connection is gone with the block above; the plane too)
     # A second plane: the broker goes down mid-engagement and comes back.
