@@ -6,11 +6,15 @@
 - ``autopilots``: the per-autopilot tables (modes, parameters, refusals);
 - ``telemetry``: messages built from the world, frames converted at this boundary;
 - ``endpoints``: asyncio UDP sockets that count and drop bad input;
-- ``params``: the parameter store and its wire encoding.
+- ``params``: the parameter store and its wire encoding;
+- ``faults``: :class:`FaultConfig`, the faults the mock injects (loss, latency, dead
+  links, refused modes, GPS glitches, telemetry rate drops).
+Signing lives in ``sitl_mock.signing`` (shared with the bridge).
 """
 
 from sitl_mock.mavlink.autopilots import ARDUPILOT, PX4, AutopilotProfile, FlightMode, ModeKind
 from sitl_mock.mavlink.errors import SitlConfigError, SitlError
+from sitl_mock.mavlink.faults import FaultConfig, GpsGlitch, KillWindow
 from sitl_mock.mavlink.sitl import (
     DEFAULT_EVADER_RATES_HZ,
     DEFAULT_PURSUER_RATES_HZ,
@@ -27,7 +31,10 @@ __all__ = [
     "PX4",
     "AutopilotProfile",
     "EvaderVehicle",
+    "FaultConfig",
     "FlightMode",
+    "GpsGlitch",
+    "KillWindow",
     "MockSitl",
     "ModeKind",
     "PursuerVehicle",

@@ -14,6 +14,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from sitl_mock.signing import Signer
+
 __all__ = ["Encoder", "mavlink", "new_parser"]
 
 
@@ -22,14 +24,21 @@ class Encoder:
 
     A message is packed once and the same bytes go to every link of the vehicle, so each
     link sees one contiguous sequence (MAVSDK and QGC count gaps as packet loss).
+    With a ``signer`` every frame is signed (one signature, valid on every link).
     """
 
-    def __init__(self, system_id: int, component_id: int = 1) -> None:
+    def __init__(
+        self, system_id: int, component_id: int = 1, signer: Signer | None = None
+    ) -> None:
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.system_id = system_id
+        self.signer = signer
 
     def pack(self, msg: mavlink.MAVLink_message) -> bytes:
-        buf = bytes(msg.pack(self.mav))
+        if self.signer is not None:
+            buf = self.signer.pack(msg, self.mav)
+        else:
+            buf = bytes(msg.pack(self.mav))
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
 

@@ -4,6 +4,16 @@ Every datagram is parsed on its own with a robust pymavlink parser, so garbage, 
 CRCs, unknown message ids and truncated packets are counted and dropped without
 disturbing the next datagram. The callback runs inside ``datagram_received``; an
 exception it raises is counted and logged, never propagated into the event loop.
+
+With a :class:`~sitl_mock.signing.Verifier`, every well-formed frame must also carry a
+valid signature (checked after the CRC, before dispatch). With a
+:class:`~sitl_mock.mavlink.faults.FaultInjector`, datagrams in and out are lost or
+delayed on the simulated clock.
+
+Each received datagram ends in exactly one of ``datagrams_accepted`` (at least one
+message dispatched), ``datagrams_ignored`` (well-framed, but nothing dispatched: unknown
+ids, refused by signing), ``datagrams_bad`` (no well-formed frame at all) or
+``datagrams_lost`` (dropped by the loss fault); delayed ones once they are processed.
 """
 
 from __future__ import annotations
@@ -15,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 from sitl_mock.mavlink.dialect import mavlink, new_parser, reset_parser
+from sitl_mock.mavlink.faults import FaultInjector
+from sitl_mock.signing import Verdict, Verifier
 
 __all__ = ["LinkCounters", "UdpLink"]
 
@@ -36,8 +48,16 @@ class LinkCounters:
     truncated: int = 0  # a datagram ending inside a packet
     unknown_msgid: int = 0
     dispatch_errors: int = 0
+    unsigned: int = 0  # signing on: unsigned MAVLink 2 and every MAVLink 1 frame
+    bad_signature: int = 0
+    replayed: int = 0
+    datagrams_accepted: int = 0
+    datagrams_ignored: int = 0
+    datagrams_bad: int = 0
+    datagrams_lost: int = 0
     datagrams_tx: int = 0
     tx_errors: int = 0
+    tx_lost: int = 0
 
     def add(self, other: LinkCounters) -> None:
         for f in fields(self):
@@ -56,10 +76,20 @@ class UdpLink(asyncio.DatagramProtocol):
     go to the address of the request.
     """
 
-    def __init__(self, name: str, destination: Address | None, on_message: OnMessage) -> None:
+    def __init__(
+        self,
+        name: str,
+        destination: Address | None,
+        on_message: OnMessage,
+        *,
+        verifier: Verifier | None = None,
+        faults: FaultInjector | None = None,
+    ) -> None:
         self.name = name
         self.destination = destination
         self.on_message = on_message
+        self.verifier = verifier
+        self.faults = faults
         self.counters = LinkCounters()
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self.transport: asyncio.DatagramTransport | None = None
@@ -67,10 +97,17 @@ class UdpLink(asyncio.DatagramProtocol):
 
     @classmethod
     async def open(
-        cls, name: str, bind: Address, destination: Address | None, on_message: OnMessage
+        cls,
+        name: str,
+        bind: Address,
+        destination: Address | None,
+        on_message: OnMessage,
+        *,
+        verifier: Verifier | None = None,
+        faults: FaultInjector | None = None,
     ) -> UdpLink:
         loop = asyncio.get_running_loop()
-        link = cls(name, destination, on_message)
+        link = cls(name, destination, on_message, verifier=verifier, faults=faults)
         await loop.create_datagram_endpoint(lambda: link, local_addr=bind)
         return link
 
@@ -96,15 +133,32 @@ class UdpLink(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: Address) -> None:
         c = self.counters
         c.datagrams_rx += 1
+        faults = self.faults
+        if faults is not None:
+            if faults.lose():
+                c.datagrams_lost += 1
+                faults.counters.lost_rx += 1
+                return
+            delay = faults.delay_wall_s()
+            if delay > 0.0:
+                faults.counters.delayed_rx += 1
+                asyncio.get_running_loop().call_later(delay, self._process, data, addr)
+                return
+        self._process(data, addr)
+
+    def _process(self, data: bytes, addr: Address) -> None:
+        c = self.counters
         parser = self._parser
         reset_parser(parser)
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # pymavlink raises odd things on odd input; never let it out
             c.garbage += 1
+            c.datagrams_bad += 1
             return
         if parser.buf_len() > 0:
             c.truncated += 1
+        framed = False
         valid = False
         for msg in msgs:
             kind = msg.get_type()
@@ -114,8 +168,11 @@ class UdpLink(asyncio.DatagramProtocol):
                 else:
                     c.garbage += 1
                 continue
+            framed = True
             if kind.startswith("UNKNOWN_"):
                 c.unknown_msgid += 1
+                continue
+            if self.verifier is not None and not self._signed_ok(self.verifier, msg):
                 continue
             c.messages_rx += 1
             valid = True
@@ -125,7 +182,26 @@ class UdpLink(asyncio.DatagramProtocol):
                 c.dispatch_errors += 1
                 log.exception("link %s: dispatching %s failed", self.name, kind)
         if valid:
+            c.datagrams_accepted += 1
             self._learn(addr)
+        elif framed:
+            c.datagrams_ignored += 1
+        else:
+            c.datagrams_bad += 1
+
+    def _signed_ok(self, verifier: Verifier, msg: mavlink.MAVLink_message) -> bool:
+        """Signing on: the frame as received (CRC already checked) must verify."""
+        verdict = verifier.check(msg.get_msgbuf())
+        if verdict is Verdict.ACCEPTED:
+            return True
+        c = self.counters
+        if verdict is Verdict.BAD_SIGNATURE:
+            c.bad_signature += 1
+        elif verdict is Verdict.REPLAYED:
+            c.replayed += 1
+        else:
+            c.unsigned += 1  # unsigned, MAVLink 1 (never signable), or a malformed block
+        return False
 
     def _learn(self, addr: Address) -> None:
         if addr == self.destination:
@@ -137,6 +213,20 @@ class UdpLink(asyncio.DatagramProtocol):
 
     # ------------------------------------------------------------ sending
     def send_to(self, buf: bytes, addr: Address) -> None:
+        faults = self.faults
+        if faults is not None:
+            if faults.lose():
+                self.counters.tx_lost += 1
+                faults.counters.lost_tx += 1
+                return
+            delay = faults.delay_wall_s()
+            if delay > 0.0:
+                faults.counters.delayed_tx += 1
+                asyncio.get_running_loop().call_later(delay, self._send_now, buf, addr)
+                return
+        self._send_now(buf, addr)
+
+    def _send_now(self, buf: bytes, addr: Address) -> None:
         if self.transport is None or self.transport.is_closing():
             return
         try:

@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Literal
 
 import numpy as np
+import pydantic
 import pymap3d
 import torch
 
@@ -44,9 +46,11 @@ from sitl_mock.mavlink.autopilots import profile_named
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
+from sitl_mock.mavlink.faults import FaultConfig, FaultInjector
 from sitl_mock.mavlink.telemetry import Snapshot
 from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
 from sitl_mock.scenario import Scenario
+from sitl_mock.signing import Signer, SigningConfig, SigningError, Verifier
 from sitl_mock.world import BatchedWorld, Outcome, TeamState
 
 __all__ = ["DEFAULT_EVADER_RATES_HZ", "DEFAULT_PURSUER_RATES_HZ", "EVADER_SYSID_BASE", "MockSitl"]
@@ -107,6 +111,9 @@ class MockSitl:
         pursuer_rates_hz: Mapping[str, float] | None = None,
         evader_rates_hz: Mapping[str, float] | None = None,
         keep_flying: bool = True,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        faults: FaultConfig | Mapping[str, Any] | None = None,
     ) -> None:
         """
         ``gcs``: where the shared link sends (None: only to peers that wrote to it).
@@ -117,6 +124,12 @@ class MockSitl:
         ``*_rates_hz``: stream rates by message name, simulated Hz, over the defaults.
         ``keep_flying``: after the episode ends (capture, escape, timeout) the world
         freezes; with this, pursuers keep flying their autopilot's demands.
+        ``signing_key``: 32 bytes; every outgoing frame signed (link id
+        ``signing_link_id``), every incoming one verified: unsigned, MAVLink 1, wrongly
+        signed and replayed frames are dropped and counted (``sitl_mock.signing``).
+        ``faults``: a :class:`~sitl_mock.mavlink.faults.FaultConfig` (or its fields as
+        a mapping): loss, latency, telemetry rate drop, dead links, refused mode
+        changes, GPS glitches, in simulated time with their own seeded generator.
         """
         if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
             raise SitlConfigError("speedup", speedup, "must be a positive number")
@@ -145,6 +158,13 @@ class MockSitl:
         e_rates = _rates_by_id(
             {**DEFAULT_EVADER_RATES_HZ, **(evader_rates_hz or {})}, "evader_rates_hz"
         )
+        signing = None
+        if signing_key is not None:
+            try:
+                signing = SigningConfig(signing_key, signing_link_id)
+            except SigningError as exc:
+                raise SitlConfigError("signing_key", "<secret>", str(exc)) from None
+        fault_cfg = _fault_config(faults, n_p, scenario.n_evaders)
 
         self.scenario = scenario
         self.seed = seed
@@ -154,6 +174,13 @@ class MockSitl:
         self.keep_flying = keep_flying
         self._bind_host = bind_host
         self._gcs_bind_port = gcs_bind_port
+        self.signing = signing
+        self.signer = Signer(signing) if signing is not None else None
+        self.verifier = Verifier(signing) if signing is not None else None
+        self.fault_config = fault_cfg
+        self.faults = (
+            FaultInjector(fault_cfg, seed + 7919, self.clock) if fault_cfg.active else None
+        )
         self.world = BatchedWorld(scenario, 1, seed=seed)
         floor = scenario.arena.alt_min_m
         hover = scenario.pursuer.hover_thrust
@@ -164,6 +191,10 @@ class MockSitl:
             EvaderVehicle(EVADER_SYSID_BASE + j, j, e_rates) for j in range(scenario.n_evaders)
         ]
         self.vehicles: list[SimVehicle] = [*self.pursuers, *self.evaders]
+        for v in self.vehicles:
+            v.encoder.signer = self.signer
+        for p in self.pursuers:
+            p.refuse_modes = p.system_id in fault_cfg.refuse_modes
         self._by_id: dict[int, SimVehicle] = {v.system_id: v for v in self.vehicles}
         self._shared: UdpLink | None = None
         self._api: dict[int, UdpLink] = {}
@@ -256,7 +287,11 @@ class MockSitl:
             missed_stream_slots=self.missed_stream_slots,
             echo_dropped=self.echo_dropped,
             not_for_us=self.not_for_us,
+            fault_refusals=sum(p.counters.fault_refusals for p in self.pursuers),
         )
+        # Per-verdict totals of the signature checks (None: signing off).
+        out["signing"] = self.verifier.counters.as_dict() if self.verifier is not None else None
+        out["faults"] = self.faults.counters.as_dict() if self.faults is not None else None
         return out
 
     def status(self) -> dict[str, Any]:
@@ -285,12 +320,13 @@ class MockSitl:
             raise RuntimeError("MockSitl is not reentrant")
         self._entered = True
         try:
+            opts = {"verifier": self.verifier, "faults": self.faults}
             self._shared = await UdpLink.open(
-                "gcs", (self._bind_host, self._gcs_bind_port), self.gcs, self._on_message
+                "gcs", (self._bind_host, self._gcs_bind_port), self.gcs, self._on_message, **opts
             )
             self._link_vehicles[id(self._shared)] = dict(self._by_id)
             for v in self.vehicles:
-                v.outputs.append(self._shared.broadcast)
+                v.outputs.append(self._gated(v, self._shared.broadcast))
             if self.api_base_port is not None:
                 for p in self.pursuers:
                     link = await UdpLink.open(
@@ -298,10 +334,11 @@ class MockSitl:
                         (self._bind_host, 0),
                         ("127.0.0.1", self.api_base_port + p.index),
                         self._on_message,
+                        **opts,
                     )
                     self._api[p.system_id] = link
                     self._link_vehicles[id(link)] = {p.system_id: p}
-                    p.outputs.append(link.broadcast)
+                    p.outputs.append(self._gated(p, link.broadcast))
         except OSError as exc:
             self._close_links()
             raise SitlConfigError("bind", (self._bind_host, self._gcs_bind_port), str(exc)) from exc
@@ -363,8 +400,26 @@ class MockSitl:
         else:
             self.not_for_us += 1
             return
+        faults = self.faults
         for v in chosen:
+            if faults is not None and faults.dead(v.system_id, now - self._t0_s):
+                faults.counters.dead_rx += 1  # its radio is off: the message never arrives
+                continue
             v.handle(msg, _replier(link, v, addr), now)
+
+    def _gated(self, v: SimVehicle, send: Callable[[bytes], None]) -> Callable[[bytes], None]:
+        """A vehicle's output to one link, silent while a kill fault holds its link dead."""
+        faults = self.faults
+        if faults is None or not any(w.system_id == v.system_id for w in faults.config.kill):
+            return send
+
+        def out(buf: bytes) -> None:
+            if faults.dead(v.system_id, self.sim_time_s):
+                faults.counters.dead_tx += 1
+                return
+            send(buf)
+
+        return out
 
     # ------------------------------------------------------------ the loop
     async def _run(self) -> None:
@@ -386,11 +441,14 @@ class MockSitl:
             wake = self._next_step_s
             t = clock.now()
             boot_s = t - self._t0_s
+            factor = self.faults.rate_factor(boot_s) if self.faults is not None else 1.0
             for v in self.vehicles:
                 for s in v.streams.values():
                     period = s.period_s
                     if period is None:
                         continue
+                    if factor != 1.0 and s.msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                        period /= factor  # the rate-drop fault: fewer messages per second
                     if s.next_due_s <= t:
                         msg = v.stream_message(s.msg_id, boot_s)
                         if msg is not None:
@@ -515,6 +573,8 @@ class MockSitl:
         pos = pos_t.tolist()
         vel = torch.cat((w.p_vel[0], w.e_vel[0])).tolist()
         q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
+        faults = self.faults
+        t_s = self.sim_time_s
         for k, v in enumerate(self.vehicles):
             e, n, u = pos[k]
             lat, lon, alt = geo[k]
@@ -531,6 +591,44 @@ class MockSitl:
                 home_lon_deg=origin.lon_deg,
                 home_alt_m=origin.alt_m,
             )
+            glitch = faults.glitch_enu_m(v.system_id, t_s) if faults is not None else None
+            v.reported = None if glitch is None else _shifted(v.snapshot, *glitch, origin)
+
+
+def _shifted(snap: Snapshot, de_m: float, dn_m: float, origin: Any) -> Snapshot:
+    """The snapshot a glitched GPS reports: moved horizontally, geodetic recomputed."""
+    e, n, u = snap.pos_enu_m
+    lat, lon, alt = pymap3d.enu2geodetic(
+        e + de_m, n + dn_m, u, origin.lat_deg, origin.lon_deg, origin.alt_m
+    )
+    return dataclasses.replace(
+        snap,
+        pos_enu_m=(e + de_m, n + dn_m, u),
+        lat_deg=float(lat),
+        lon_deg=float(lon),
+        alt_m=float(alt),
+    )
+
+
+def _fault_config(
+    faults: FaultConfig | Mapping[str, Any] | None, n_pursuers: int, n_evaders: int
+) -> FaultConfig:
+    if faults is None:
+        return FaultConfig()
+    if not isinstance(faults, FaultConfig):
+        try:
+            faults = FaultConfig.model_validate(dict(faults))
+        except (pydantic.ValidationError, TypeError, ValueError) as exc:
+            raise SitlConfigError("faults", faults, str(exc)) from None
+    pursuers = set(range(1, n_pursuers + 1))
+    known = pursuers | set(range(EVADER_SYSID_BASE, EVADER_SYSID_BASE + n_evaders))
+    unknown = sorted(faults.system_ids() - known)
+    if unknown:
+        raise SitlConfigError("faults", unknown, "no vehicle has these system ids")
+    not_pursuers = sorted(set(faults.refuse_modes) - pursuers)
+    if not_pursuers:
+        raise SitlConfigError("faults.refuse_modes", not_pursuers, "only pursuers take modes")
+    return faults
 
 
 def _replier(link: UdpLink, vehicle: SimVehicle, addr: Address) -> Reply:

@@ -88,6 +88,7 @@ class VehicleCounters:
     setpoints: int = 0
     setpoints_invalid: int = 0
     failsafes: int = 0
+    fault_refusals: int = 0  # mode changes refused by the refuse-modes fault
 
 
 class SimVehicle:
@@ -102,6 +103,8 @@ class SimVehicle:
         self.outputs: list[Callable[[bytes], None]] = []
         self.counters = VehicleCounters()
         self.snapshot: Snapshot | None = None
+        # What telemetry reports when it differs from the truth (a GPS glitch fault).
+        self.reported: Snapshot | None = None
         self.streams: dict[int, Stream] = {}
         for msg_id, hz in stream_rates_hz.items():
             period = 1.0 / hz if hz > 0 else None
@@ -122,9 +125,10 @@ class SimVehicle:
     def stream_message(self, msg_id: int, t_s: float) -> mavlink.MAVLink_message | None:
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
             return self.heartbeat()
-        if self.snapshot is None:
+        snap = self.reported or self.snapshot
+        if snap is None:
             return None
-        return build_stream_message(msg_id, self.snapshot, t_s)
+        return build_stream_message(msg_id, snap, t_s)
 
     # ------------------------------------------------------------ incoming
     def handle(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
@@ -200,6 +204,7 @@ class PursuerVehicle(SimVehicle):
         self.setpoint_q_ned: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
         self.setpoint_thrust = 0.0
         self.setpoint_t_s: float | None = None
+        self.refuse_modes = False  # the fault: every mode change answered with a refusal
         self._loss_reported = False
         self._commands: dict[
             int, Callable[[list[float], float], tuple[int, list[mavlink.MAVLink_message]]]
@@ -415,6 +420,9 @@ class PursuerVehicle(SimVehicle):
             return self.profile.unknown_mode_result, []
         if mode.kind is ModeKind.REFUSED or not self.armed:
             return self.profile.mode_refused_result, []
+        if self.refuse_modes and mode != self.mode:
+            self.counters.fault_refusals += 1
+            return self.profile.mode_refused_result, []
         if (
             mode.kind is ModeKind.EXTERNAL
             and self.profile.external_needs_stream
@@ -442,6 +450,9 @@ class PursuerVehicle(SimVehicle):
         if not self.armed:
             return self.profile.mode_refused_result, []
         mode = next(m for m in self.profile.modes if m.kind is kind)
+        if self.refuse_modes and mode != self.mode:
+            self.counters.fault_refusals += 1
+            return self.profile.mode_refused_result, []
         if mode != self.mode:
             self.set_mode(mode, now_s)
         return mavlink.MAV_RESULT_ACCEPTED, []

@@ -12,6 +12,7 @@ import contextlib
 import math
 import signal
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -83,11 +84,57 @@ def sitl(
     duration_s: Annotated[
         float, typer.Option(help="Stop after this many simulated seconds (0: until Ctrl-C).")
     ] = 0.0,
+    signing_key: Annotated[
+        Path | None,
+        typer.Option(
+            help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters): sign "
+            "everything sent, drop unsigned, MAVLink 1, wrongly signed and replayed input."
+        ),
+    ] = None,
+    loss: Annotated[
+        float, typer.Option(help="Fault: datagram loss in percent, each direction.")
+    ] = 0.0,
+    latency_ms: Annotated[
+        float, typer.Option(help="Fault: one-way delay, simulated ms, each direction.")
+    ] = 0.0,
+    jitter_ms: Annotated[
+        float, typer.Option(help="Fault: uniform jitter (±) on the delay, simulated ms.")
+    ] = 0.0,
+    telemetry_rate_factor: Annotated[
+        float, typer.Option(help="Fault: streams (not HEARTBEAT) at this fraction of rate.")
+    ] = 1.0,
+    telemetry_rate_from_s: Annotated[
+        float, typer.Option(help="Fault: when the telemetry rate drop starts (sim s).")
+    ] = 0.0,
+    kill_vehicle: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Fault: SYSID@SECONDS[-SECONDS]: the vehicle's link dead from then "
+            "(until then); repeatable."
+        ),
+    ] = None,
+    refuse_modes: Annotated[
+        list[int] | None,
+        typer.Option(help="Fault: this pursuer refuses every mode change; repeatable."),
+    ] = None,
+    gps_glitch: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Fault: SYSID@SECONDS[-SECONDS]:METERS: the vehicle reports a position "
+            "shifted by METERS horizontally; repeatable."
+        ),
+    ] = None,
+    fault_seed: Annotated[
+        int | None, typer.Option(help="Seed of the faults' generator (default: from --seed).")
+    ] = None,
 ) -> None:
     """Run the mock SITL: every vehicle of a scenario as a MAVLink 2 system on loopback."""
+    import pydantic
     import torch
 
     from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, MockSitl, SitlConfigError
+    from sitl_mock.mavlink.faults import FaultConfig
+    from sitl_mock.signing import SigningKeyError, load_key
 
     # Batch-1 world steps are tiny: worker threads would only add wake-up latency.
     torch.set_num_threads(1)
@@ -107,6 +154,26 @@ def sitl(
     except ValueError as exc:
         fail(f"--rate: {exc}")
     e_rates = {k: v for k, v in p_rates.items() if k in DEFAULT_EVADER_RATES_HZ}
+    key = None
+    if signing_key is not None:
+        try:
+            key = load_key(signing_key)
+        except SigningKeyError as exc:
+            fail(f"--signing-key: {exc}")
+    try:
+        faults = FaultConfig(
+            loss_pct=loss,
+            latency_ms=latency_ms,
+            jitter_ms=jitter_ms,
+            telemetry_rate_factor=telemetry_rate_factor,
+            telemetry_rate_from_s=telemetry_rate_from_s,
+            kill=kill_vehicle or [],  # type: ignore[arg-type]  # text, parsed by the model
+            refuse_modes=tuple(refuse_modes or ()),
+            gps_glitch=gps_glitch or [],  # type: ignore[arg-type]
+            seed=fault_seed,
+        )
+    except pydantic.ValidationError as exc:
+        fail(f"fault options: {_fault_problems(exc)}")
     try:
         mock = MockSitl(
             sc,
@@ -117,6 +184,8 @@ def sitl(
             autopilot=autopilot,  # type: ignore[arg-type]
             pursuer_rates_hz=p_rates,
             evader_rates_hz=e_rates,
+            signing_key=key,
+            faults=faults,
         )
     except SitlConfigError as exc:
         fail(str(exc))
@@ -124,6 +193,31 @@ def sitl(
         asyncio.run(_serve(mock, duration_s))
     except SitlConfigError as exc:
         fail(str(exc))
+
+
+_FAULT_FLAGS = {
+    "loss_pct": "--loss",
+    "latency_ms": "--latency-ms",
+    "jitter_ms": "--jitter-ms",
+    "telemetry_rate_factor": "--telemetry-rate-factor",
+    "telemetry_rate_from_s": "--telemetry-rate-from-s",
+    "kill": "--kill-vehicle",
+    "refuse_modes": "--refuse-modes",
+    "gps_glitch": "--gps-glitch",
+}
+
+
+def _fault_problems(exc: Exception) -> str:
+    """Pydantic's errors, each named by the flag the user typed."""
+    errors = getattr(exc, "errors", None)
+    if errors is None:
+        return str(exc)
+    out = []
+    for e in errors():
+        loc = e.get("loc") or ("?",)
+        flag = _FAULT_FLAGS.get(str(loc[0]), str(loc[0]))
+        out.append(f"{flag}: {e.get('msg')}")
+    return "; ".join(out)
 
 
 async def _serve(mock: MockSitl, duration_s: float) -> None:
@@ -140,6 +234,11 @@ async def _serve(mock: MockSitl, duration_s: float) -> None:
             f"(sysid {s.evader_ids[0]}..{s.evader_ids[-1]}), speedup {s.clock.speedup:g}",
             flush=True,
         )
+        if s.signing is not None:
+            print(f"MAVLink 2 signing on (link id {s.signing.link_id})", flush=True)
+        if s.faults is not None:
+            active = s.fault_config.model_dump(exclude_defaults=True)
+            print(f"faults: {active}", flush=True)
         gcs_to = f"{s.gcs[0]}:{s.gcs[1]}" if s.gcs else "(peers only)"
         print(f"shared link: 127.0.0.1:{s.gcs_local_port} -> {gcs_to}", flush=True)
         for sid, port in s.api_local_ports.items():
