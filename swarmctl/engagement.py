@@ -382,7 +382,9 @@ class _Engagement:
             v = self.reg.vehicles[sysid]
             i = self.p_index[sysid]
             hb_age = now_s - v.t_heartbeat_s
-            stale = not fresh[i] or hb_age > self.cfg.heartbeat_timeout_s
+            # Positions decide: a late heartbeat alone (1 Hz, easily delayed) is no reason
+            # to drop a pursuer whose telemetry is flowing; a dead link stops both.
+            stale = not fresh[i]
             if stale and sysid not in self._stale_reported:
                 # Out of the team, but still streamed (level, hover thrust): a short gap
                 # must not trip the vehicle's own setpoint-loss failsafe.
