@@ -93,6 +93,9 @@ class EngagementSettings(_Section):
     speedup: float = Field(default=1.0, gt=0, le=1000, description="simulated time (mock only)")
     rate_hz: float | None = Field(default=None, gt=0, le=1000, description="default: 1/dt_s")
     autostart: bool = Field(default=False, description="start one engagement when serve starts")
+    record_dir: Path | None = Field(
+        default=None, description="a flight record (tlog, result, trajectory) per engagement here"
+    )
 
 
 class ServeSettings(BaseSettings):

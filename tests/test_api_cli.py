@@ -80,8 +80,9 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     good.write_bytes(checkpoint_bytes(SC, seed=4))
     bad.write_bytes(checkpoint_bytes(SC, tensor_edit=_nan))
     env = _env() | {"SWARMCTL_TOKEN": "T"}
+    records = tmp_path / "records"
     proc = subprocess.Popen(
-        [SWARMCTL, "serve", "--config", str(cfg)],
+        [SWARMCTL, "serve", "--config", str(cfg), "--record", str(records)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
     try:
@@ -108,6 +109,12 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     assert proc.returncode == 0, err
     assert "SIGTERM: stopping" in err
     assert "service stopping (SIGTERM); held [1, 2, 3]" in err
+    # The flight record was completed on the way out.
+    (folder,) = records.iterdir()
+    result = json.loads((folder / "result.json").read_text())
+    assert result["held"] == [1, 2, 3] and result["outcome"] == "aborted"
+    assert (folder / "engagement.tlog").stat().st_size > 0
+    assert (folder / "trajectory.png").stat().st_size > 0
 
 
 def test_serve_refuses_an_open_network_bind(tmp_path: Path) -> None:

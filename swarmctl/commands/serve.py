@@ -4,8 +4,8 @@ Configured by ``swarmctl.toml`` (``--config``), environment variables overriding
 file and options overriding both (see :mod:`swarmctl.config`). Engagements are started
 and stopped over REST (``POST /engagements``), or one at start with ``--autostart``.
 SIGTERM and SIGINT stop the service cleanly: the flying engagement puts every pursuer
-it commanded on hold (confirmed by the vehicles), then the API stops and the MQTT
-status turns "offline".
+it commanded on hold (confirmed by the vehicles), its flight record (``--record``) is
+closed and completed, then the API stops and the MQTT status turns "offline".
 """
 
 from __future__ import annotations
@@ -50,10 +50,14 @@ async def _serve(settings: Any, err: Console) -> int:
             pursuer_ids=veh.pursuers,
             target_ids=veh.targets,
             takeoff=veh.takeoff,
+            record_dir=eng.record_dir,
         )
     else:
         launcher = embedded_launcher(
-            speedup=eng.speedup, rate_hz=eng.rate_hz, config=EngagementConfig()
+            speedup=eng.speedup,
+            rate_hz=eng.rate_hz,
+            config=EngagementConfig(),
+            record_dir=eng.record_dir,
         )
     host = EngagementHost(scenario, launcher=launcher)
     cfg = ControlPlaneConfig(
@@ -132,6 +136,9 @@ def serve(
     autostart: Annotated[
         bool, typer.Option("--autostart", help="Start one engagement right away.")
     ] = False,
+    record: Annotated[
+        Path | None, typer.Option("--record", help="A flight record per engagement in this folder.")
+    ] = None,
 ) -> None:
     """Run the service: REST API, MQTT telemetry, engagements started over REST."""
     import torch
@@ -147,6 +154,7 @@ def serve(
         "engagement.policy": policy,
         "engagement.speedup": speedup,
         "engagement.autostart": True if autostart else None,
+        "engagement.record_dir": record,
     }
     if api is not None:
         from swarmctl.api.auth import parse_api_address
