@@ -22,6 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _short_scenario(tmp: Path) -> Path:
     """3v1-fan with a wide capture radius: a capture within seconds."""
     text = load_scenario("3v1-fan").to_toml().replace("radius_m = 25.0", "radius_m = 150.0")
+    # Its own name: no checkpoint ships for it, so the default policy is the rule-based one.
+    text = text.replace('name = "3v1-fan"', 'name = "quick"')
     path = tmp / "quick.toml"
     path.write_text(text, encoding="utf-8")
     return path
@@ -59,7 +61,7 @@ async def test_json_result_and_record(tmp_path: Path) -> None:
     )
     assert code == 0, err
     res = json.loads(out)
-    assert res["scenario"] == "3v1-fan@v1" and res["outcome"] == "captured"
+    assert res["scenario"] == "quick@v1" and res["outcome"] == "captured"
     assert res["policy"] == "heuristic" and "no brnn checkpoint" in err
     assert res["evaders"][0]["id"] == 101 and res["evaders"][0]["captured_at_s"] > 0
     assert res["duration_s"] > 0

@@ -88,6 +88,15 @@ async def test_lifecycle_capture_and_hold_at_the_end() -> None:
     assert result.links["udpin:127.0.0.1:0"]["received"] > 0
 
 
+async def test_learned_policy_flies_through_the_bridge() -> None:
+    sc = _scenario(radius_m=150.0)
+    policy = resolve_policy("brnn", sc)  # the checkpoint shipped for 3v1-fan
+    result = await fly_embedded(sc, policy, seed=3, speedup=SPEEDUP, config=FAST)
+    assert result.policy == policy.name and result.loop["policy_errors"] == 0
+    assert result.outcome in ("captured", "escaped", "timeout"), result.reason
+    assert sorted(result.held) == [1, 2, 3]
+
+
 async def test_timeout_ends_with_hold() -> None:
     sc = _scenario(max_time_s=4.0)
     result = await fly_embedded(
