@@ -183,3 +183,22 @@ def test_engage_with_api_and_mqtt_push_mid_engagement(broker: Mosquitto, tmp_pat
     kinds = [e["kind"] for e in events]
     assert kinds.index("engagement_started") < kinds.index("swap") < kinds.index("engagement_ended")
     assert code == 1  # an aborted engagement exits 1, as without the API
+
+
+def test_engage_with_api_holds_every_pursuer_on_ctrl_c(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        [SWARMCTL, "engage", "--scenario", str(_scenario_file(tmp_path)), "--policy",
+         "heuristic", "--speedup", "2", "--api", f"127.0.0.1:{port}", "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+    )
+    try:
+        _wait_status(url, lambda s: s["engagement"]["state"] == "running")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    result = json.loads(out)
+    assert result["held"] == [1, 2, 3] and result["outcome"] == "aborted", err

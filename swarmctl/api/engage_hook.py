@@ -76,7 +76,16 @@ async def fly_tracked(
         return await flight
     task = asyncio.create_task(flight, name="engage-flight")
     cp.host.track(task)
-    await asyncio.wait({task})
+    try:
+        await asyncio.wait({task})
+    except asyncio.CancelledError:
+        # Ctrl-C cancels the command's main task, not the flight: pass it on and wait for
+        # the holds, as run_engagement does when it is the main task itself.
+        task.cancel()
+        await asyncio.wait({task})
+        current = asyncio.current_task()
+        if current is not None:
+            current.uncancel()
     if task.cancelled():  # stopped before the bridge was even up: nothing was commanded
         return EngagementResult(
             scenario=cp.host.scenario.label,
