@@ -68,6 +68,7 @@ __all__ = [
     "UnknownArchitecture",
     "UploadTooLarge",
     "builtin_record",
+    "fresh_deployment",
     "record_for",
     "validate_checkpoint",
 ]

@@ -208,3 +208,28 @@ def test_every_shipped_checkpoint_passes_the_upload_checks() -> None:
         validate_checkpoint(path.read_bytes(), sc, source=path.name)
         rec = builtin_record(algo, sc)
         assert rec.source == "file" and len(rec.id) == 64
+
+
+class _Overload:
+    """A policy commanding twice the load factor the pursuers can pull."""
+
+    name = "overload"
+
+    def act(self, state: object) -> torch.Tensor:
+        n_max = SC.pursuer.n_max
+        return torch.tensor([[[0.5, 0.0, 2 * n_max]] * SC.n_pursuers])
+
+
+class _WrongShape:
+    name = "wrong-shape"
+
+    def act(self, state: object) -> torch.Tensor:
+        return torch.zeros(1, SC.n_pursuers, 2)
+
+
+@pytest.mark.parametrize(("policy", "words"), [(_Overload(), "a_n"), (_WrongShape(), "shape")])
+def test_trial_inference_catches_what_the_head_would_not(policy: Policy, words: str) -> None:
+    from swarmctl.hotswap import _trial
+
+    with pytest.raises(TrialInferenceFailed, match=words):
+        _trial(policy, fresh_deployment(SC), SC)
