@@ -45,7 +45,7 @@ class _Window(BaseModel):
 
     system_id: SysId = Field(description="The vehicle's MAVLink system id.")
     start_s: SimSeconds = Field(description="Simulated seconds since the mock started.")
-    end_s: SimSeconds | None = Field(None, description="When it ends; None: never.")
+    end_s: SimSeconds | None = Field(default=None, description="When it ends; None: never.")
 
     @model_validator(mode="after")
     def _ordered(self) -> _Window:
@@ -96,22 +96,36 @@ class FaultConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     loss_pct: float = Field(
-        0.0, ge=0.0, le=100.0, allow_inf_nan=False, description="Datagram loss, each direction."
+        default=0.0,
+        ge=0.0,
+        le=100.0,
+        allow_inf_nan=False,
+        description="Datagram loss, each direction.",
     )
     latency_ms: float = Field(
-        0.0, ge=0.0, le=10_000.0, allow_inf_nan=False, description="One-way delay, simulated."
+        default=0.0,
+        ge=0.0,
+        le=10_000.0,
+        allow_inf_nan=False,
+        description="One-way delay, simulated.",
     )
     jitter_ms: float = Field(
-        0.0, ge=0.0, le=10_000.0, allow_inf_nan=False, description="Uniform ± on the delay."
+        default=0.0, ge=0.0, le=10_000.0, allow_inf_nan=False, description="Uniform ± on the delay."
     )
     telemetry_rate_factor: float = Field(
-        1.0, gt=0.0, le=1.0, allow_inf_nan=False, description="Fraction of each stream's rate."
+        default=1.0,
+        gt=0.0,
+        le=1.0,
+        allow_inf_nan=False,
+        description="Fraction of each stream's rate.",
     )
-    telemetry_rate_from_s: SimSeconds = Field(0.0, description="When the rate drop starts.")
-    kill: tuple[KillWindow, ...] = Field((), description="Vehicles whose links go dead.")
-    refuse_modes: tuple[SysId, ...] = Field((), description="Pursuers refusing mode changes.")
-    gps_glitch: tuple[GpsGlitch, ...] = Field((), description="Reported position jumps.")
-    seed: int | None = Field(None, description="The faults' own seed; None: the mock's.")
+    telemetry_rate_from_s: SimSeconds = Field(default=0.0, description="When the rate drop starts.")
+    kill: tuple[KillWindow, ...] = Field(default=(), description="Vehicles whose links go dead.")
+    refuse_modes: tuple[SysId, ...] = Field(
+        default=(), description="Pursuers refusing mode changes."
+    )
+    gps_glitch: tuple[GpsGlitch, ...] = Field(default=(), description="Reported position jumps.")
+    seed: int | None = Field(default=None, description="The faults' own seed; None: the mock's.")
 
     @field_validator("kill", mode="before")
     @classmethod

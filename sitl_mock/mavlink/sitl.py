@@ -320,9 +320,14 @@ class MockSitl:
             raise RuntimeError("MockSitl is not reentrant")
         self._entered = True
         try:
-            opts = {"verifier": self.verifier, "faults": self.faults}
+            verifier, faults = self.verifier, self.faults
             self._shared = await UdpLink.open(
-                "gcs", (self._bind_host, self._gcs_bind_port), self.gcs, self._on_message, **opts
+                "gcs",
+                (self._bind_host, self._gcs_bind_port),
+                self.gcs,
+                self._on_message,
+                verifier=verifier,
+                faults=faults,
             )
             self._link_vehicles[id(self._shared)] = dict(self._by_id)
             for v in self.vehicles:
@@ -334,7 +339,8 @@ class MockSitl:
                         (self._bind_host, 0),
                         ("127.0.0.1", self.api_base_port + p.index),
                         self._on_message,
-                        **opts,
+                        verifier=verifier,
+                        faults=faults,
                     )
                     self._api[p.system_id] = link
                     self._link_vehicles[id(link)] = {p.system_id: p}
