@@ -7,6 +7,7 @@ the mock's clock), so the assertions hold however slowly the machine runs.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -107,6 +108,13 @@ def test_the_injector_is_seeded_and_draws_in_simulated_time() -> None:
     assert all(0.015 - 1e-9 <= d <= 0.035 + 1e-9 for d in delays)
     assert max(delays) - min(delays) > 0.01
     assert 0.15 < sum(lost for lost, _ in seq_a) / 200 < 0.45
+    # Per channel, datagrams stay in order unless reordering is asked for.
+    fifo = FaultInjector(FaultConfig(latency_ms=100, jitter_ms=80), 1, clock)
+    dues = [i * 0.001 + fifo.delay_wall_s("link", i * 0.001) for i in range(100)]
+    assert all(b > a for a, b in itertools.pairwise(dues))
+    netem = FaultInjector(FaultConfig(latency_ms=100, jitter_ms=80, reorder=True), 1, clock)
+    dues = [i * 0.001 + netem.delay_wall_s("link", i * 0.001) for i in range(100)]
+    assert any(b < a for a, b in itertools.pairwise(dues))
     # The config's own seed wins over the mock's.
     own = FaultConfig(loss_pct=30, seed=5)
     x, y = FaultInjector(own, 1, clock), FaultInjector(own, 2, clock)
@@ -144,6 +152,11 @@ async def test_latency_delays_every_answer_on_the_simulated_clock() -> None:
         assert min(rtts) >= 2 * 0.250
         f = sitl.counters()["faults"]
         assert f["delayed_rx"] >= 3 and f["delayed_tx"] > 0
+        # Jitter without reordering: each vehicle's telemetry arrives in order.
+        msgs = await gcs.collect(0.3)
+        for sid in (1, 2, 3, 101):
+            t = [m.time_boot_ms for m in msgs if _of("GLOBAL_POSITION_INT", sid)(m)]
+            assert len(t) >= 3 and t == sorted(t)
         # The world kept stepping while datagrams waited: nothing blocked.
         assert sitl.sim_steps > 0
 

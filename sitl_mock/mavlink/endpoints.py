@@ -139,10 +139,11 @@ class UdpLink(asyncio.DatagramProtocol):
                 c.datagrams_lost += 1
                 faults.counters.lost_rx += 1
                 return
-            delay = faults.delay_wall_s()
+            loop = asyncio.get_running_loop()
+            delay = faults.delay_wall_s((id(self), "rx"), loop.time())
             if delay > 0.0:
                 faults.counters.delayed_rx += 1
-                asyncio.get_running_loop().call_later(delay, self._process, data, addr)
+                loop.call_later(delay, self._process, data, addr)
                 return
         self._process(data, addr)
 
@@ -219,10 +220,11 @@ class UdpLink(asyncio.DatagramProtocol):
                 self.counters.tx_lost += 1
                 faults.counters.lost_tx += 1
                 return
-            delay = faults.delay_wall_s()
+            loop = asyncio.get_running_loop()
+            delay = faults.delay_wall_s((id(self), "tx", addr), loop.time())
             if delay > 0.0:
                 faults.counters.delayed_tx += 1
-                asyncio.get_running_loop().call_later(delay, self._send_now, buf, addr)
+                loop.call_later(delay, self._send_now, buf, addr)
                 return
         self._send_now(buf, addr)
 

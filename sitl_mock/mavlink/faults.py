@@ -8,7 +8,8 @@ scheduled on the shared clock with ``loop.call_later`` (nothing blocks).
 
 - ``loss_pct``: each datagram, in and out and per destination, lost with this chance;
 - ``latency_ms`` ± ``jitter_ms`` (uniform): every datagram delayed, each direction;
-  jitter can reorder datagrams, as it does on a real link;
+  datagrams keep their order on each link and direction (a radio link is a FIFO)
+  unless ``reorder`` lets the jitter reorder them (as netem does);
 - ``telemetry_rate_factor`` from ``telemetry_rate_from_s``: every stream except
   HEARTBEAT at this fraction of its rate (a congested or degraded link);
 - ``kill``: a vehicle's links go dead (nothing in, nothing out) from ``start_s`` until
@@ -112,6 +113,7 @@ class FaultConfig(BaseModel):
     jitter_ms: float = Field(
         default=0.0, ge=0.0, le=10_000.0, allow_inf_nan=False, description="Uniform ± on the delay."
     )
+    reorder: bool = Field(default=False, description="Let jitter reorder datagrams.")
     telemetry_rate_factor: float = Field(
         default=1.0,
         gt=0.0,
@@ -190,18 +192,29 @@ class FaultInjector:
             de, dn = g.offset_m * math.cos(az), g.offset_m * math.sin(az)
             self._glitches.setdefault(g.system_id, []).append((g, de, dn))
         self.refuse_modes = frozenset(config.refuse_modes)
+        self._last_due: dict[object, float] = {}
 
     # ------------------------------------------------------------ links
     def lose(self) -> bool:
         return self._loss > 0.0 and self._rng.random() < self._loss
 
-    def delay_wall_s(self) -> float:
-        """The next datagram's delay in wall seconds (0: none), drawn in simulated time."""
+    def delay_wall_s(self, channel: object = None, now_wall_s: float = 0.0) -> float:
+        """The next datagram's delay in wall seconds (0: none), drawn in simulated time.
+
+        ``channel`` (a link and direction) and ``now_wall_s`` (the loop's time): without
+        ``reorder``, a datagram is never due before the previous one of its channel.
+        """
         c = self.config
         if c.latency_ms <= 0.0 and c.jitter_ms <= 0.0:
             return 0.0
         jitter = self._rng.uniform(-c.jitter_ms, c.jitter_ms) if c.jitter_ms > 0 else 0.0
-        return self.clock.wall_delay(max(0.0, c.latency_ms + jitter) / 1000.0)
+        delay = self.clock.wall_delay(max(0.0, c.latency_ms + jitter) / 1000.0)
+        if c.reorder or channel is None:
+            return delay
+        # Strictly after the previous one: the loop's timer heap does not keep ties in order.
+        due = max(now_wall_s + delay, self._last_due.get(channel, -1.0) + 1e-6)
+        self._last_due[channel] = due
+        return due - now_wall_s
 
     # ------------------------------------------------------------ vehicles
     def dead(self, system_id: int, t_s: float) -> bool:
