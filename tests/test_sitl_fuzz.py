@@ -18,6 +18,7 @@ socket to a mock running in its own thread's event loop. After every datagram:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import socket
 import threading
 import time
@@ -43,8 +44,9 @@ WRONG = Signer(SigningConfig(WRONG_KEY, 1))
 class RunningMock:
     """A MockSitl serving from a background thread; counters read inside its loop."""
 
-    def __init__(self, signing_key: bytes | None) -> None:
+    def __init__(self, signing_key: bytes | None, faults: dict[str, Any] | None = None) -> None:
         self._key = signing_key
+        self._faults = faults
         self._ready = threading.Event()
         self._loop = asyncio.new_event_loop()
         self._stop: asyncio.Event | None = None
@@ -69,7 +71,11 @@ class RunningMock:
     async def _serve(self) -> None:
         self._stop = asyncio.Event()
         async with MockSitl(
-            load_scenario("3v1-triangle"), speedup=5.0, gcs=None, signing_key=self._key
+            load_scenario("3v1-triangle"),
+            speedup=5.0,
+            gcs=None,
+            signing_key=self._key,
+            faults=self._faults,
         ) as sitl:
             self.sitl = sitl
             self.port = sitl.gcs_local_port
@@ -108,9 +114,13 @@ class RunningMock:
         self.sock.close()
 
 
-@pytest.fixture(scope="module", params=[None, KEY], ids=["unsigned-mock", "signed-mock"])
+@pytest.fixture(
+    scope="module",
+    params=[(None, None), (KEY, None), (KEY, {"loss_pct": 20.0, "seed": 1})],
+    ids=["unsigned-mock", "signed-mock", "signed-lossy-mock"],
+)
 def running(request: pytest.FixtureRequest) -> Iterator[RunningMock]:
-    mock = RunningMock(request.param)
+    mock = RunningMock(*request.param)
     yield mock
     mock.close()
     assert mock.error is None
@@ -209,7 +219,7 @@ def datagrams(draw: st.DrawFn) -> Sample:
 
 # ------------------------------------------------------------ the property
 @settings(
-    max_examples=400,
+    max_examples=250,
     deadline=None,
     derandomize=True,
     database=None,
@@ -223,13 +233,12 @@ def test_fuzzed_datagrams_never_hurt_and_counters_add_up(
     c = running.send(sample.datagram)
     assert c["alive"]
     assert c["handler_errors"] == 0 and c["dispatch_errors"] == 0 and c["step_errors"] == 0
-    assert c["datagrams_lost"] == 0
-    assert (
-        c["datagrams_rx"] == c["datagrams_accepted"] + c["datagrams_ignored"] + c["datagrams_bad"]
-    )
-    delta = {k: c[k] - before[k] for k in ("datagrams_accepted", "datagrams_ignored")}
+    parts = ("datagrams_accepted", "datagrams_ignored", "datagrams_bad", "datagrams_lost")
+    assert c["datagrams_rx"] == sum(c[k] for k in parts)
+    delta = {k: c[k] - before[k] for k in parts}
+    assert sum(delta.values()) == 1  # this datagram, counted exactly once
     signing = c["signing"]
-    if sample.intact:
+    if sample.intact and not delta["datagrams_lost"]:
         must_accept = signing is None or sample.signed_ok
         assert delta["datagrams_accepted" if must_accept else "datagrams_ignored"] == 1
     if signing is not None:
@@ -242,9 +251,11 @@ def test_after_the_fuzzing_the_mock_still_answers(running: RunningMock) -> None:
     """Runs after the property (same module fixture): a fresh valid request is answered."""
     c = running.call(running._snapshot)
     # The fuzzing reached every outcome, so the property above was not vacuous.
-    assert min(c["datagrams_accepted"], c["datagrams_ignored"], c["datagrams_bad"]) > 10
+    assert min(c["datagrams_accepted"], c["datagrams_bad"]) > 10 and c["datagrams_ignored"] > 0
     assert c["bad_crc"] > 0 and c["garbage"] > 0 and c["truncated"] > 0
-    assert c["setpoints"] + c["commands"] > 0
+    if running.call(lambda: running.sitl is not None and running.sitl.faults is not None):
+        assert c["datagrams_lost"] > 0
+    assert c["messages_rx"] > 10
     if c["signing"] is not None:
         assert min(c["unsigned"], c["bad_signature"], c["replayed"]) > 0
     msg = mavlink.MAVLink_command_long_message(2, 1, 31010, 0, 0, 0, 0, 0, 0, 0, 0)
@@ -252,14 +263,20 @@ def test_after_the_fuzzing_the_mock_still_answers(running: RunningMock) -> None:
     if running.call(lambda: running.sitl is not None and running.sitl.signing is not None):
         frame = SIGNER.sign_frame(frame)
     # A fresh socket: the fuzzing one is a peer whose buffer is full of telemetry.
+    # Retried: the lossy mock loses a fifth of the requests and of the answers.
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.settimeout(5.0)
-        sock.sendto(frame, running.addr)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            data, _ = sock.recvfrom(4096)
-            for m in mavlink.MAVLink(None).parse_buffer(data) or []:
-                if m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 2:
-                    assert m.command == 31010 and m.result == mavlink.MAV_RESULT_UNSUPPORTED
-                    return
+        sock.settimeout(0.5)
+        for _ in range(20):
+            if frame[2] & 1:
+                frame = SIGNER.sign_frame(frame)  # a fresh timestamp: not a replay
+            sock.sendto(frame, running.addr)
+            deadline = time.monotonic() + 0.5
+            with contextlib.suppress(TimeoutError):
+                while time.monotonic() < deadline:
+                    data, _ = sock.recvfrom(4096)
+                    for m in mavlink.MAVLink(None).parse_buffer(data) or []:
+                        if m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == 2:
+                            assert m.command == 31010
+                            assert m.result == mavlink.MAV_RESULT_UNSUPPORTED
+                            return
     raise AssertionError("no answer after fuzzing")

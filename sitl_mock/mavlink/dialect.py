@@ -27,9 +27,7 @@ class Encoder:
     With a ``signer`` every frame is signed (one signature, valid on every link).
     """
 
-    def __init__(
-        self, system_id: int, component_id: int = 1, signer: Signer | None = None
-    ) -> None:
+    def __init__(self, system_id: int, component_id: int = 1, signer: Signer | None = None) -> None:
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.system_id = system_id
         self.signer = signer

@@ -100,6 +100,9 @@ def sitl(
     jitter_ms: Annotated[
         float, typer.Option(help="Fault: uniform jitter (±) on the delay, simulated ms.")
     ] = 0.0,
+    reorder: Annotated[
+        bool, typer.Option("--reorder", help="Fault: let the jitter reorder datagrams.")
+    ] = False,
     telemetry_rate_factor: Annotated[
         float, typer.Option(help="Fault: streams (not HEARTBEAT) at this fraction of rate.")
     ] = 1.0,
@@ -165,6 +168,7 @@ def sitl(
             loss_pct=loss,
             latency_ms=latency_ms,
             jitter_ms=jitter_ms,
+            reorder=reorder,
             telemetry_rate_factor=telemetry_rate_factor,
             telemetry_rate_from_s=telemetry_rate_from_s,
             kill=kill_vehicle or [],  # type: ignore[arg-type]  # text, parsed by the model
