@@ -170,13 +170,21 @@ class Signer:
         return self._last
 
     def pack(self, msg: Any, mav: Any) -> bytes:
-        """Pack ``msg`` with the pymavlink encoder ``mav``, signed."""
+        """Pack ``msg`` with the pymavlink encoder ``mav``, signed.
+
+        ``mav``'s signing state is put back afterwards: a key left in it would switch
+        on pymavlink's own (flawed) check for whatever that object parses.
+        """
         s = mav.signing
+        saved = (s.secret_key, s.link_id, s.sign_outgoing, s.timestamp)
         s.secret_key = self.config.key
         s.link_id = self.config.link_id
         s.sign_outgoing = True
         s.timestamp = self.timestamp()
-        return bytes(msg.pack(mav))
+        try:
+            return bytes(msg.pack(mav))
+        finally:
+            s.secret_key, s.link_id, s.sign_outgoing, s.timestamp = saved
 
     def sign_frame(self, frame: bytes, timestamp: int | None = None) -> bytes:
         """Sign a complete MAVLink 2 frame (signed or not) from the specification:

@@ -81,6 +81,7 @@ def test_pymavlink_signing_matches_ours_and_timestamps_increase() -> None:
     assert stamps == sorted(set(stamps))  # strictly increasing, even with a frozen clock
     ours = signer.sign_frame(frames[1], timestamp=stamps[1])
     assert ours == frames[1]
+    assert mav.signing.secret_key is None and not mav.signing.sign_outgoing  # left as found
     verifier = _verifier()
     assert [verifier.check(f) for f in frames] == [Verdict.ACCEPTED] * 3
 
