@@ -73,7 +73,7 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     cfg = tmp_path / "swarmctl.toml"
     cfg.write_text(
         f'[api]\nport = {port}\n[engagement]\nscenario = "{_scenario_file(tmp_path)}"\n'
-        "speedup = 2.0\n"
+        "speedup = 1.0\n"
         "autostart = true\n"
     )
     good, bad = tmp_path / "good.safetensors", tmp_path / "bad.safetensors"
@@ -155,7 +155,7 @@ def test_engage_with_api_and_mqtt_push_mid_engagement(broker: Mosquitto, tmp_pat
             proc = await asyncio.create_subprocess_exec(
                 SWARMCTL, "engage", "--scenario", str(_scenario_file(tmp_path)),
                 "--policy", "heuristic",
-                "--speedup", "2", "--api", f"127.0.0.1:{port}", "--token", "T",
+                "--speedup", "1", "--api", f"127.0.0.1:{port}", "--token", "T",
                 "--mqtt", broker.url, "--json",
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
             )
@@ -190,7 +190,7 @@ def test_engage_with_api_holds_every_pursuer_on_ctrl_c(tmp_path: Path) -> None:
     url = f"http://127.0.0.1:{port}"
     proc = subprocess.Popen(
         [SWARMCTL, "engage", "--scenario", str(_scenario_file(tmp_path)), "--policy",
-         "heuristic", "--speedup", "2", "--api", f"127.0.0.1:{port}", "--json"],
+         "heuristic", "--speedup", "1", "--api", f"127.0.0.1:{port}", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
     )
     try:

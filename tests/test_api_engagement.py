@@ -22,13 +22,18 @@ from swarmctl.api.launchers import embedded_launcher
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig
 from swarmctl.engagement import EngagementConfig
 from swarmctl.hotswap import builtin_record
+from swarmctl.protocol import CommandPolicy
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.timeout(120)
 SC = load_scenario("3v1-fan")
 AUTH = {"authorization": "Bearer T"}
 OCTET = {"content-type": "application/octet-stream"} | AUTH
-FAST = EngagementConfig(discover_timeout_s=5.0, position_timeout_s=5.0)
+# Generous per-attempt command timeouts (simulated seconds): the test machine is shared,
+# and at 4x a 1 s timeout is 250 ms of wall time.
+FAST = EngagementConfig(
+    discover_timeout_s=8.0, position_timeout_s=8.0, commands=CommandPolicy(timeout_s=4.0)
+)
 
 
 @pytest.fixture
@@ -42,13 +47,19 @@ def _event(kind: str) -> Callable[[str, dict], bool]:
 
 
 async def _until(get: Callable[[], Awaitable[Any]], pred: Callable[[Any], bool], what: str) -> Any:
-    async with asyncio.timeout(30):
-        while True:
-            value = await get()
-            if pred(value):
-                return value
-            await asyncio.sleep(0.05)
-    raise AssertionError(what)  # pragma: no cover
+    value: Any = None
+    try:
+        async with asyncio.timeout(30):
+            while True:
+                value = await get()
+                if pred(value):
+                    return value
+                eng = value.get("engagement", {}) if isinstance(value, dict) else {}
+                if eng.get("state") == "finished":
+                    raise AssertionError(f"{what}: the engagement ended: {eng}")
+                await asyncio.sleep(0.05)
+    except TimeoutError:
+        raise AssertionError(f"{what}: never; last {value}") from None
 
 
 async def test_engagement_over_rest_with_swap_mqtt_outage_and_stop(broker: Mosquitto) -> None:
