@@ -32,6 +32,7 @@ from sitl_mock.world import BatchedWorld
 ROOT = Path(__file__).resolve().parent.parent
 FIG = ROOT / "docs" / "figures"
 TRAIN = ROOT / "docs" / "training"
+SECTIONS = ROOT / "docs" / "results"
 POLICIES = ("heuristic", "intercept", "maddpg", "brnn")
 #: Issue 3's success targets for BRNN (the paper: 94.8 %, 90.3 %, 97.4 %).
 TARGET_SUCCESS = {"3v1-fan": 0.95, "3v1-triangle": 0.91, "5v2": 0.975}
@@ -87,12 +88,16 @@ def _targets(name: str, by: dict[str, EvalResult]) -> list[str]:
     def mark(ok: bool) -> str:
         return "met" if ok else "**not met**"
 
-    out = [f"Targets: success >= {100 * TARGET_SUCCESS[name]:.1f} %: "
-           f"{mark(brnn.success_rate >= TARGET_SUCCESS[name])}"]
+    out = [
+        f"Targets: success >= {100 * TARGET_SUCCESS[name]:.1f} %: "
+        f"{mark(brnn.success_rate >= TARGET_SUCCESS[name])}"
+    ]
     if heur is not None and heur.capture_time_s_mean and brnn.capture_time_s_mean:
         ratio = brnn.capture_time_s_mean / heur.capture_time_s_mean
-        out[-1] += (f"; capture time <= {TARGET_TIME_RATIO} x heuristic ({ratio:.2f}): "
-                    f"{mark(ratio <= TARGET_TIME_RATIO)}")
+        out[-1] += (
+            f"; capture time <= {TARGET_TIME_RATIO} x heuristic ({ratio:.2f}): "
+            f"{mark(ratio <= TARGET_TIME_RATIO)}"
+        )
     if mad is not None:
         out[-1] += f"; beats MADDPG on success: {mark(brnn.success_rate > mad.success_rate)}"
     return out
@@ -108,12 +113,17 @@ def curves(name: str) -> Path | None:
             continue
         rows = [r for r in csv.DictReader(path.open()) if r["phase"] == "ddpg"]
         ep = [int(r["episodes"]) for r in rows]
-        for ax, key, label in ((axes[0], "return_ma", "return"),
-                               (axes[1], "success_ma", "success")):
+        for ax, key, label in (
+            (axes[0], "return_ma", "return"),
+            (axes[1], "success_ma", "success"),
+        ):
             ys = [float(r[key]) for r in rows]
             ax.plot(ep, ys, label=f"{algo} ({label}, moving 200 episodes)")
-        pr = [(int(r["episodes"]), float(r["probe_success"])) for r in rows
-              if not math.isnan(float(r["probe_success"]))]
+        pr = [
+            (int(r["episodes"]), float(r["probe_success"]))
+            for r in rows
+            if not math.isnan(float(r["probe_success"]))
+        ]
         if pr:
             axes[1].plot(*zip(*pr, strict=True), "--", label=f"{algo} (greedy probe)")
     axes[0].set(xlabel="training episodes", ylabel="mean episode reward per agent")
@@ -144,8 +154,10 @@ def trajectory(name: str, seed: int) -> Path | None:
     p, e = torch.stack(p_tr), torch.stack(e_tr)  # (T, N, 3)
     fig = plt.figure(figsize=(12, 9))
     ax3 = fig.add_subplot(2, 2, 1, projection="3d")
-    views = [(fig.add_subplot(2, 2, k), i, j, lab) for k, i, j, lab in
-             ((2, 0, 1, "XY"), (3, 0, 2, "XZ"), (4, 1, 2, "YZ"))]
+    views = [
+        (fig.add_subplot(2, 2, k), i, j, lab)
+        for k, i, j, lab in ((2, 0, 1, "XY"), (3, 0, 2, "XZ"), (4, 1, 2, "YZ"))
+    ]
     for tr, style, kind in ((p, "-", "pursuer"), (e, "--", "evader")):
         for n in range(tr.shape[1]):
             xs = tr[:, n].numpy()
@@ -161,8 +173,10 @@ def trajectory(name: str, seed: int) -> Path | None:
         ax.grid(alpha=0.3)
     views[0][0].legend(fontsize=7)
     outcome = ["running", "captured", "escaped", "timeout"][int(world.outcome[0])]
-    fig.suptitle(f"{name}: BRNN, evaluation episode 0 (seed {seed}): {outcome} "
-                 f"after {float(world.t_s[0]):.1f} s")
+    fig.suptitle(
+        f"{name}: BRNN, evaluation episode 0 (seed {seed}): {outcome} "
+        f"after {float(world.t_s[0]):.1f} s"
+    )
     fig.tight_layout()
     out = FIG / f"trajectory-{name}.png"
     fig.savefig(out, dpi=100)
@@ -170,50 +184,72 @@ def trajectory(name: str, seed: int) -> Path | None:
     return out
 
 
+def scenario_section(name: str, episodes: int, seed: int) -> str:
+    """Evaluate every policy on ``name`` and render its section (table, targets, figures)."""
+    sc = load_scenario(name)
+    pols = []
+    for spec in POLICIES:
+        try:
+            pols.append(resolve_policy(spec, sc))
+        except PolicySpecError as exc:  # a missing checkpoint is reported, not fatal
+            print(f"{name}: skipping {spec}: {exc}")
+    res = evaluate(sc, pols, episodes=episodes, seed=seed)
+    heur_t = next((r.capture_time_s_mean for r in res if r.policy == "heuristic"), None)
+    by = {r.policy: r for r in res}
+    lines = [
+        f"## {name} (scenario v{sc.version})",
+        "",
+        f"{episodes} episodes per policy, evaluation seed {seed}.",
+        "",
+        "| policy | success (95 % CI) | paper | capture time (95 % CI) | paper "
+        "| t / heuristic | escaped | timeout |",
+        "|---|---|---:|---|---:|---:|---:|---:|",
+        *[_row(r, heur_t) for r in res],
+        "",
+        *_targets(name, by),
+        "",
+    ]
+    for path in (curves(name), trajectory(name, seed)):
+        if path is not None:
+            lines += [f"![{path.stem}](docs/figures/{path.name})", ""]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenario", action="append", help="evaluate only these (repeatable)")
+    ap.add_argument("--assemble", action="store_true", help="only assemble the saved sections")
     ap.add_argument("--out", type=Path, default=ROOT / "RESULTS.md")
     args = ap.parse_args()
     torch.set_num_threads(1)
     FIG.mkdir(parents=True, exist_ok=True)
+    SECTIONS.mkdir(parents=True, exist_ok=True)
+    names = builtin_scenarios()
+    todo = [] if args.assemble else (args.scenario or names)
+    for name in todo:
+        (SECTIONS / f"{name}.md").write_text(
+            scenario_section(name, args.episodes, args.seed), encoding="utf-8"
+        )
+        print(f"{name}: done", flush=True)
     lines = [
         "# Results",
         "",
-        f"Regenerate: `.venv/bin/python scripts/make_results.py` ({args.episodes} episodes "
-        f"per policy and scenario, evaluation seed {args.seed}, every policy on the same "
-        "episodes through `policy.evaluate`). The paper's figures are beside ours; "
-        "`t / heuristic` is the mean capture time over the rule-based pursuer's.",
+        "Regenerate everything: `.venv/bin/python scripts/make_results.py` (1000 episodes "
+        "per policy and scenario, evaluation seed 0, every policy on the same episodes "
+        "through `policy.evaluate`; one scenario: `--scenario NAME`). The paper's figures "
+        "are beside ours; `t / heuristic` is the mean capture time over the rule-based "
+        "pursuer's; `intercept` is the scripted lead-pursuit reference.",
         "",
     ]
-    for name in builtin_scenarios():
-        sc = load_scenario(name)
-        pols = []
-        for spec in POLICIES:
-            try:
-                pols.append(resolve_policy(spec, sc))
-            except PolicySpecError as exc:  # a missing checkpoint is reported, not fatal
-                print(f"{name}: skipping {spec}: {exc}")
-        res = evaluate(sc, pols, episodes=args.episodes, seed=args.seed)
-        heur_t = next((r.capture_time_s_mean for r in res if r.policy == "heuristic"), None)
-        by = {r.policy: r for r in res}
-        checks = _targets(name, by)
-        lines += [
-            f"## {name} (scenario v{sc.version})",
-            "",
-            "| policy | success (95 % CI) | paper | capture time (95 % CI) | paper "
-            "| t / heuristic | escaped | timeout |",
-            "|---|---|---:|---|---:|---:|---:|---:|",
-            *[_row(r, heur_t) for r in res],
-            "",
-            *checks,
-            "",
-        ]
-        for path in (curves(name), trajectory(name, args.seed)):
-            if path is not None:
-                lines += [f"![{path.stem}](docs/figures/{path.name})", ""]
-        print(f"{name}: done")
+    for name in names:
+        sec = SECTIONS / f"{name}.md"
+        lines.append(
+            sec.read_text(encoding="utf-8")
+            if sec.exists()
+            else f"## {name}\n\nNot evaluated yet.\n"
+        )
     lines.append(METHOD)
     sens = ROOT / "docs" / "sensitivity.md"
     lines += ["## Sensitivity (paper §4.4, Tables 7-8)", ""]
