@@ -262,6 +262,12 @@ async def _serve(mock: MockSitl, duration_s: float) -> None:
                 f"t={st['sim_time_s']:.1f}s world={st['world_time_s']:.1f}s {st['outcome']} "
                 f"rx={st['rx']} tx={st['tx']} bad={bad} lag={st['lag_s']:.2f}s | {modes}"
             )
+            if c["signing"] is not None:
+                refused = c["unsigned"] + c["bad_signature"] + c["replayed"]
+                line += f" | signing refused {refused}"
+            if c["faults"] is not None:
+                f = c["faults"]
+                line += f" | lost {f['lost_rx'] + f['lost_tx']} dead {f['dead_rx'] + f['dead_tx']}"
             print(("\r" + line + "\x1b[K") if tty else line, end="" if tty else "\n", flush=True)
             if duration_s and s.sim_time_s >= duration_s:
                 break
