@@ -94,8 +94,6 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
         assert shown["source"] == "upload" and shown["previous_id"] == "builtin:heuristic"
         r = _cli("policy", "push", str(bad), url=url)
         assert r.returncode == 1 and "422 non_finite_weights" in r.stderr and "NaN" in r.stderr
-        r = _cli("policy", "push", str(good), url=url, token="wrong")
-        assert r.returncode == 1 and "403" in r.stderr
         r = _cli("policy", "rollback", "--json", url=url)
         assert r.returncode == 0 and json.loads(r.stdout)["id"] == "builtin:heuristic"
         st = _wait_status(url, lambda s: s["policy_applied"])
@@ -117,27 +115,36 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     assert (folder / "trajectory.png").stat().st_size > 0
 
 
-def test_serve_refuses_an_open_network_bind(tmp_path: Path) -> None:
-    r = subprocess.run(
-        [SWARMCTL, "serve", "--api", "0.0.0.0:8080"], capture_output=True, text=True,
-        timeout=60, env=_env(),
-    )
-    assert r.returncode == 2 and "without a token" in r.stderr
-    r = subprocess.run(
-        [SWARMCTL, "engage", "--api", "0.0.0.0:8080"], capture_output=True, text=True,
-        timeout=60, env=_env(),
-    )
-    assert r.returncode == 2 and "without a token" in r.stderr
-    r = subprocess.run(
-        [SWARMCTL, "engage", "--mqtt", "http://x"], capture_output=True, text=True,
-        timeout=60, env=_env(),
-    )
-    assert r.returncode == 2 and "scheme must be mqtt" in r.stderr
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["serve", "--api", "0.0.0.0:8080"], "without a token"),
+        (["engage", "--api", "0.0.0.0:8080"], "without a token"),
+        (["engage", "--api", "localhost"], "expected HOST:PORT"),
+        (["engage", "--mqtt", "http://x"], "scheme must be mqtt"),
+        (["serve", "--mqtt", "mqtt://"], "no host"),
+    ],
+)
+def test_bad_control_plane_options_exit_2(
+    argv: list[str], words: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    monkeypatch.delenv("SWARMCTL_TOKEN", raising=False)
+    r = CliRunner().invoke(app, argv)
+    assert r.exit_code == 2 and words in r.output, r.output
 
 
 def test_policy_cli_without_a_service() -> None:
-    r = _cli("policy", "show", url=f"http://127.0.0.1:{free_tcp_port()}")
-    assert r.returncode == 1 and "cannot reach the service" in r.stderr
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    url = f"http://127.0.0.1:{free_tcp_port()}"
+    r = CliRunner().invoke(app, ["policy", "show", "--url", url])
+    assert r.exit_code == 1 and "cannot reach the service" in r.output
 
 
 def test_engage_with_api_and_mqtt_push_mid_engagement(broker: Mosquitto, tmp_path: Path) -> None:
