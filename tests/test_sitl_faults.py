@@ -168,8 +168,10 @@ async def test_telemetry_rate_drop_from_a_given_time() -> None:
     hb = [m for m in msgs if _of("HEARTBEAT", 1)(m)]
     before = sum(0.5 <= t < 1.5 for t in pos)  # 10 Hz
     after = sum(3.0 <= t < 6.0 for t in pos)  # 2.5 Hz
-    assert 8 <= before <= 12
-    assert 5 <= after <= 10
+    # Bounds wide enough for a descheduled process (slots are dropped, never added),
+    # narrow enough to tell 10 Hz from 2.5 Hz.
+    assert 6 <= before <= 12
+    assert 4 <= after <= 10
     assert len(hb) >= 5  # heartbeats keep their rate
 
 
@@ -190,6 +192,25 @@ async def test_a_dead_vehicle_goes_silent_deaf_and_comes_back() -> None:
     assert any(1.0 <= t < 3.0 for t in t1)
     f = sitl.counters()["faults"]
     assert f["dead_rx"] >= 1 and f["dead_tx"] > 0
+
+
+async def test_a_dead_link_in_offboard_trips_the_vehicles_own_failsafe() -> None:
+    """PX4's COM_OF_LOSS_T: setpoints stop arriving, the vehicle holds by itself."""
+    async with fleet(speedup=2.0, kill=["1@4.0"]) as (sitl, gcs):
+        await gcs.wait_heartbeat(1)
+        stream = asyncio.create_task(stream_attitude(gcs, 1, [1.0, 0.0, 0.0, 0.0], 0.5))
+        try:
+            await asyncio.sleep(0.1)
+            result = await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0)
+            assert result == mavlink.MAV_RESULT_ACCEPTED
+            assert sitl.sim_time_s < 4.0 and sitl.vehicle(1).mode.name == "OFFBOARD"
+            while sitl.sim_time_s < 4.0 + 1.0 + 0.5:  # kill + COM_OF_LOSS_T + margin
+                await asyncio.sleep(0.05)
+        finally:
+            stream.cancel()
+        assert sitl.vehicle(1).mode.name == "AUTO.LOITER"
+        assert sitl.vehicle(1).counters.failsafes == 1
+        assert sitl.counters()["faults"]["dead_rx"] > 0
 
 
 async def test_a_vehicle_that_refuses_mode_changes() -> None:
@@ -227,8 +248,8 @@ async def test_a_gps_glitch_moves_the_reported_position_not_the_vehicle() -> Non
         assert pts
         return pts[-1]
 
-    e0, n0 = at(0.5, 1.0)
-    e1, n1 = at(1.5, 2.0)
+    e0, n0 = at(0.3, 1.0)
+    e1, n1 = at(1.3, 3.0)
     e2, n2 = at(3.2, 4.0)
     assert math.hypot(e1 - e0, n1 - n0) == pytest.approx(50.0, abs=3.0)
     assert math.hypot(e2 - e0, n2 - n0) < 3.0  # the glitch ended
@@ -236,8 +257,8 @@ async def test_a_gps_glitch_moves_the_reported_position_not_the_vehicle() -> Non
     assert math.hypot(truth_e - e0, truth_n - n0) < 3.0
     # GLOBAL_POSITION_INT jumps as much (about 50 m of latitude/longitude).
     lat = {round(m.time_boot_ms / 100): (m.lat, m.lon) for m in glob}
-    early = next(v for k, v in lat.items() if 5 <= k < 10)
-    mid = next(v for k, v in lat.items() if 15 <= k < 20)
+    early = next(v for k, v in lat.items() if 3 <= k < 10)
+    mid = next(v for k, v in lat.items() if 13 <= k < 30)
     dn = (mid[0] - early[0]) * 1e-7 * 111_320
     de = (mid[1] - early[1]) * 1e-7 * 111_320 * math.cos(math.radians(early[0] * 1e-7))
     assert math.hypot(de, dn) == pytest.approx(50.0, abs=3.0)

@@ -28,7 +28,7 @@ import dataclasses
 import logging
 import math
 from collections.abc import Callable, Mapping
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 import pydantic
@@ -56,6 +56,7 @@ from sitl_mock.world import BatchedWorld, Outcome, TeamState
 __all__ = ["DEFAULT_EVADER_RATES_HZ", "DEFAULT_PURSUER_RATES_HZ", "EVADER_SYSID_BASE", "MockSitl"]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 EVADER_SYSID_BASE = 101
 # Simulated rates, as PX4's default "onboard"/"normal" link profiles roughly stream them.
@@ -411,19 +412,19 @@ class MockSitl:
             if faults is not None and faults.dead(v.system_id, now - self._t0_s):
                 faults.counters.dead_rx += 1  # its radio is off: the message never arrives
                 continue
-            v.handle(msg, _replier(link, v, addr), now)
+            v.handle(msg, self._gated(v, _replier(link, v, addr)), now)
 
-    def _gated(self, v: SimVehicle, send: Callable[[bytes], None]) -> Callable[[bytes], None]:
-        """A vehicle's output to one link, silent while a kill fault holds its link dead."""
+    def _gated(self, v: SimVehicle, send: Callable[[T], None]) -> Callable[[T], None]:
+        """A vehicle's output (to a link, or a reply), silent while its link is dead."""
         faults = self.faults
         if faults is None or not any(w.system_id == v.system_id for w in faults.config.kill):
             return send
 
-        def out(buf: bytes) -> None:
+        def out(item: T) -> None:
             if faults.dead(v.system_id, self.sim_time_s):
                 faults.counters.dead_tx += 1
                 return
-            send(buf)
+            send(item)
 
         return out
 
