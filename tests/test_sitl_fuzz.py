@@ -103,8 +103,7 @@ class RunningMock:
     def _snapshot(self) -> dict[str, Any]:
         assert self.sitl is not None
         c = self.sitl.counters()
-        task = self.sitl._task
-        c["alive"] = task is not None and not task.done()
+        c["alive"] = self.sitl.is_running
         return c
 
     def close(self) -> None:

@@ -252,6 +252,11 @@ class MockSitl:
         return Outcome(int(self.world.outcome[0]))
 
     @property
+    def is_running(self) -> bool:
+        """Entered and its loop alive (a loop that died on an error is not running)."""
+        return self._task is not None and not self._task.done()
+
+    @property
     def sim_time_s(self) -> float:
         """Simulated seconds since the mock started (HEARTBEAT time_boot_ms / 1000)."""
         return self.clock.now() - self._t0_s
