@@ -158,15 +158,17 @@ def trajectory(name: str, seed: int) -> Path | None:
         (fig.add_subplot(2, 2, k), i, j, lab)
         for k, i, j, lab in ((2, 0, 1, "XY"), (3, 0, 2, "XZ"), (4, 1, 2, "YZ"))
     ]
+    colour = 0
     for tr, style, kind in ((p, "-", "pursuer"), (e, "--", "evader")):
         for n in range(tr.shape[1]):
             xs = tr[:, n].numpy()
-            lab = f"{kind} {n}"
-            ax3.plot(xs[:, 0], xs[:, 1], xs[:, 2], style, label=lab)
-            ax3.scatter(*xs[0], marker="o", s=12)
+            lab, c = f"{kind} {n}", f"C{colour}"
+            colour += 1
+            ax3.plot(xs[:, 0], xs[:, 1], xs[:, 2], style, color=c, label=lab)
+            ax3.scatter(*xs[0], marker="o", s=12, color=c)
             for ax, i, j, _ in views:
-                ax.plot(xs[:, i], xs[:, j], style, label=lab)
-                ax.plot(xs[0, i], xs[0, j], "o", ms=3)
+                ax.plot(xs[:, i], xs[:, j], style, color=c, label=lab)
+                ax.plot(xs[0, i], xs[0, j], "o", ms=3, color=c)
     ax3.set(xlabel="x east [m]", ylabel="y north [m]", zlabel="z up [m]")
     for ax, _i, _j, lab in views:
         ax.set(title=lab, xlabel=f"{lab[0].lower()} [m]", ylabel=f"{lab[1].lower()} [m]")
