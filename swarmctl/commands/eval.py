@@ -60,8 +60,11 @@ def eval_cmd(
         None, "--markdown", help="Also write the table as Markdown to this file."
     ),
 ) -> None:
-    """Evaluate policies over seeded episodes: success rate with its 95 % Wilson interval
-    and mean capture time of the successful episodes, beside the paper's figures."""
+    """Evaluate policies on the same seeded episodes, beside the paper's figures.
+
+    Reports the success rate with its 95 % Wilson interval and the mean capture time of
+    the successful episodes with its 95 % interval.
+    """
     from policy.evaluate import evaluate
     from policy.registry import PolicySpecError, resolve_policy
 
