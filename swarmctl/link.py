@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from sitl_mock.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError, LinkUrlError
 
 __all__ = [
@@ -93,7 +94,16 @@ class LinkStats:
     dropped: int = 0
     handler_errors: int = 0
     send_errors: int = 0
+    # Signing on: frames refused by the verify-first verifier (sitl_mock.signing).
+    unsigned: int = 0
+    mavlink1: int = 0
+    bad_signature: int = 0
+    replayed: int = 0
     unknown_id_set: set[int] = field(default_factory=set)
+
+    @property
+    def signing_rejected(self) -> int:
+        return self.unsigned + self.mavlink1 + self.bad_signature + self.replayed
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -106,6 +116,10 @@ class LinkStats:
             "dropped": self.dropped,
             "handler_errors": self.handler_errors,
             "send_errors": self.send_errors,
+            "unsigned": self.unsigned,
+            "mavlink1": self.mavlink1,
+            "bad_signature": self.bad_signature,
+            "replayed": self.replayed,
         }
 
 
@@ -127,8 +141,13 @@ class MavLink:
         source_system: int = GCS_SYSID,
         source_component: int = GCS_COMPID,
         recorder: FrameRecorder | None = None,
+        signing: SigningConfig | None = None,
     ) -> None:
         self.url = url if isinstance(url, LinkUrl) else parse_link_url(url)
+        # Signing: outgoing frames signed; incoming ones verified signature-first (never
+        # pymavlink's own check, which a forged future timestamp locks out).
+        self.signer = Signer(signing) if signing is not None else None
+        self.verifier = Verifier(signing) if signing is not None else None
         self.handler = handler
         self.recorder = recorder
         self.stats = LinkStats()
@@ -192,7 +211,12 @@ class MavLink:
         st.bytes_received += len(data)
         self._peers[addr] = time.monotonic()
         parser = self._parser_for(addr)
-        msgs = parser.parse_buffer(data) or ()
+        try:
+            msgs = parser.parse_buffer(data) or ()
+        except Exception:  # pymavlink raises odd things on odd input: never let it out
+            st.garbage += 1
+            msgs = ()
+            self._parsers.pop(addr, None)  # a parser in an unknown state: start afresh
         if datagram and parser.buf_len() > 0:
             # A frame never spans datagrams: what is left is a truncated frame.
             st.garbage += 1
@@ -213,6 +237,8 @@ class MavLink:
                     self._warned_ids.add(msg.id)
                     log.warning("%s: unknown MAVLink message id %d (ignored)", self.url, msg.id)
                 continue
+            if self.verifier is not None and not self._signed_ok(msg):
+                continue
             st.received += 1
             if self.recorder is not None:
                 self.recorder(bytes(msg.get_msgbuf()))
@@ -222,6 +248,23 @@ class MavLink:
                 except Exception:  # a failing handler must never kill the link
                     st.handler_errors += 1
                     log.exception("%s: handler failed on %s", self.url, msg.get_type())
+
+    def _signed_ok(self, msg: Any) -> bool:
+        """Signing on: the frame as received must verify; a refusal is counted by kind."""
+        assert self.verifier is not None  # only called with signing on
+        verdict = self.verifier.check(msg.get_msgbuf())
+        if verdict is Verdict.ACCEPTED:
+            return True
+        st = self.stats
+        if verdict is Verdict.BAD_SIGNATURE:
+            st.bad_signature += 1
+        elif verdict is Verdict.REPLAYED:
+            st.replayed += 1
+        elif verdict is Verdict.MAVLINK1:
+            st.mavlink1 += 1
+        else:
+            st.unsigned += 1  # unsigned MAVLink 2, or a malformed signature block
+        return False
 
     # ------------------------------------------------------------------ sending
     @property
@@ -234,7 +277,7 @@ class MavLink:
     def encode(self, msg: Any) -> bytes:
         """Pack ``msg`` with the ground station's identity and the next sequence number."""
         enc = self._encoder
-        buf: bytes = msg.pack(enc)
+        buf: bytes = self.signer.pack(msg, enc) if self.signer is not None else msg.pack(enc)
         enc.seq = (enc.seq + 1) % 256
         return buf
 
