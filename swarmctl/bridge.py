@@ -17,6 +17,7 @@ from typing import Any
 from policy.base import Policy
 from sitl_mock.clock import ScaledClock
 from sitl_mock.scenario import Scenario
+from sitl_mock.signing import SigningConfig
 from swarmctl.controller import Controller
 from swarmctl.link import FrameRecorder, MavLink, mavlink2
 from swarmctl.registry import Registry, default_roster
@@ -45,7 +46,9 @@ class Bridge:
         rate_hz: float | None = None,
         stale_after_s: float = 1.0,
         recorder: FrameRecorder | None = None,
+        signing: SigningConfig | None = None,
     ) -> None:
+        """``signing``: MAVLink 2 signing on every link (sign out, verify in)."""
         if not urls:
             raise ValueError("at least one connection URL is needed")
         self.scenario = scenario
@@ -59,7 +62,9 @@ class Bridge:
         self.registry = Registry(
             self.pursuer_ids, self.target_ids, clock=self.clock, telemetry=self.telemetry
         )
-        self.links = [MavLink(u, self.registry.handle, recorder=recorder) for u in urls]
+        self.links = [
+            MavLink(u, self.registry.handle, recorder=recorder, signing=signing) for u in urls
+        ]
         self.controller = Controller(
             scenario,
             policy,

@@ -13,7 +13,9 @@ from typing import Any, Literal
 from policy.base import Policy
 from sitl_mock.clock import ScaledClock
 from sitl_mock.mavlink import MockSitl
+from sitl_mock.mavlink.faults import FaultConfig
 from sitl_mock.scenario import Scenario
+from sitl_mock.signing import SigningConfig
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
 from swarmctl.link import FrameRecorder
@@ -35,11 +37,16 @@ async def fly_embedded(
     on_start: Callable[[Bridge, MockSitl], Any] | None = None,
     pursuer_ids: Sequence[int] | None = None,
     target_ids: Sequence[int] | None = None,
+    signing_key: bytes | None = None,
+    faults: FaultConfig | None = None,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
     ``on_start(bridge, sitl)`` runs once both are up (tests use it to inject faults).
+    ``signing_key``: 32 bytes; the bridge and the mock both sign and verify.
+    ``faults``: what the mock injects (loss, latency, dead links, ...).
     """
+    signing = SigningConfig(signing_key) if signing_key is not None else None
     clock = ScaledClock(speedup)
     bridge = Bridge(
         scenario,
@@ -50,12 +57,19 @@ async def fly_embedded(
         recorder=recorder,
         pursuer_ids=pursuer_ids,
         target_ids=target_ids,
+        signing=signing,
     )
     async with bridge:
         local = bridge.links[0].local_address
         assert local is not None  # set by __aenter__ of a bound datagram endpoint
         async with MockSitl(
-            scenario, seed=seed, clock=clock, gcs=("127.0.0.1", local[1]), autopilot=autopilot
+            scenario,
+            seed=seed,
+            clock=clock,
+            gcs=("127.0.0.1", local[1]),
+            autopilot=autopilot,
+            signing_key=signing_key,
+            faults=faults,
         ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)
