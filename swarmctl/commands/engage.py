@@ -88,6 +88,7 @@ async def _fly(
     from swarmctl.bridge import Bridge
     from swarmctl.embedded import fly_embedded
     from swarmctl.engagement import EngagementConfig, run_engagement
+    from swarmctl.faults_cli import signing_config
 
     cfg = EngagementConfig(allow_arm=args["live"] or not args["connect"], takeoff=args["takeoff"])
     on_event = view.on_event if view else None
@@ -129,6 +130,8 @@ async def _fly(
                     on_start=start,
                     pursuer_ids=args["pursuers"],
                     target_ids=args["targets"],
+                    signing_key=args.get("signing_key"),
+                    faults=args.get("faults"),
                 ))
             bridge = Bridge(
                 scenario,
@@ -139,6 +142,7 @@ async def _fly(
                 recorder=recorder,
                 pursuer_ids=args["pursuers"],
                 target_ids=args["targets"],
+                signing=signing_config(args.get("signing_key")),
             )
             async with bridge:
                 start(bridge)
@@ -184,6 +188,24 @@ def engage(
     api: str = typer.Option(None, "--api", help="Serve the REST API on HOST:PORT (hot swap)."),
     token: str = typer.Option(None, "--token", help="API bearer token (or SWARMCTL_TOKEN)."),
     mqtt: str = typer.Option(None, "--mqtt", help="Publish telemetry to mqtt://HOST:PORT."),
+    signing_key: Annotated[
+        Path | None,
+        typer.Option(
+            "--signing-key",
+            help="MAVLink 2 signing key file (32 raw bytes or 64 hex): sign everything sent, "
+            "drop unsigned, MAVLink 1, wrongly signed and replayed input (the mock too).",
+        ),
+    ] = None,
+    loss: float = typer.Option(0.0, "--loss", help="Mock fault: datagram loss %, each way."),
+    latency_ms: float = typer.Option(0.0, "--latency-ms", help="Mock fault: one-way delay ms."),
+    jitter_ms: float = typer.Option(0.0, "--jitter-ms", help="Mock fault: ± jitter on the delay."),
+    kill_vehicle: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--kill-vehicle",
+            help="Mock fault: SYSID@S[-S]: the vehicle's link dead from S (until S); repeatable.",
+        ),
+    ] = None,
 ) -> None:
     """Fly one engagement: the policy at the control rate, SET_ATTITUDE_TARGET over MAVLink."""
     import torch
@@ -226,6 +248,13 @@ def engage(
             f"scenario {sc.name} flies {sc.n_pursuers} pursuers and {sc.n_evaders} targets; "
             f"got {len(p_ids)} pursuer id(s) and {len(t_ids)} target id(s)"
         )
+    from swarmctl.faults_cli import FaultOptionError, engage_faults, read_signing_key
+
+    try:
+        key = read_signing_key(signing_key)
+        faults = engage_faults(loss, latency_ms, jitter_ms, kill_vehicle, embedded=not connect)
+    except FaultOptionError as exc:
+        fail(str(exc))
     from swarmctl.api.engage_hook import check_options
 
     try:
@@ -258,6 +287,8 @@ def engage(
         "rate": rate,
         "pursuers": p_ids,
         "targets": t_ids,
+        "signing_key": key,
+        "faults": faults,
     }
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
