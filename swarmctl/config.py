@@ -85,6 +85,9 @@ class VehiclesSettings(_Section):
     pursuers: list[int] | None = Field(default=None, description="pursuer system ids")
     targets: list[int] | None = Field(default=None, description="target system ids")
     takeoff: bool = Field(default=False, description="arm and take off grounded pursuers")
+    signing_key_file: Path | None = Field(
+        default=None, description="MAVLink 2 signing key file (also given to the embedded mock)"
+    )
 
 
 class EngagementSettings(_Section):

@@ -57,6 +57,7 @@ def embedded_launcher(
     rate_hz: float | None = None,
     config: EngagementConfig | None = None,
     record_dir: Path | None = None,
+    signing_key: bytes | None = None,
 ) -> Launcher:
     async def launch(
         scenario: Scenario,
@@ -79,6 +80,7 @@ def embedded_launcher(
                 recorder=rec,
                 on_event=on_event,
                 on_start=on_start,
+                signing_key=signing_key,
             )
             out.append(result)
             return result
@@ -95,6 +97,7 @@ def links_launcher(
     target_ids: Sequence[int] | None = None,
     takeoff: bool = False,
     record_dir: Path | None = None,
+    signing_key: bytes | None = None,
 ) -> Launcher:
     async def launch(
         scenario: Scenario,
@@ -104,6 +107,7 @@ def links_launcher(
         on_start: Callable[..., None],
     ) -> EngagementResult:
         from swarmctl.bridge import Bridge
+        from swarmctl.faults_cli import signing_config
         from swarmctl.registry import default_roster
 
         d_p, d_t = default_roster(scenario)
@@ -118,6 +122,7 @@ def links_launcher(
                 pursuer_ids=pursuer_ids,
                 target_ids=target_ids,
                 recorder=rec,
+                signing=signing_config(signing_key),
             )
             async with bridge:
                 on_start(bridge)

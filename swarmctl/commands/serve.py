@@ -42,6 +42,12 @@ async def _serve(settings: Any, err: Console) -> int:
         record = builtin_record(eng.policy, scenario)
     except PolicySpecError as exc:
         fail(str(exc))
+    from swarmctl.faults_cli import FaultOptionError, read_signing_key
+
+    try:
+        signing_key = read_signing_key(veh.signing_key_file)
+    except FaultOptionError as exc:
+        fail(f"vehicles.signing_key_file: {exc.problem}")
     if veh.connect:
         launcher = links_launcher(
             veh.connect,
@@ -51,6 +57,7 @@ async def _serve(settings: Any, err: Console) -> int:
             target_ids=veh.targets,
             takeoff=veh.takeoff,
             record_dir=eng.record_dir,
+            signing_key=signing_key,
         )
     else:
         launcher = embedded_launcher(
@@ -58,6 +65,7 @@ async def _serve(settings: Any, err: Console) -> int:
             rate_hz=eng.rate_hz,
             config=EngagementConfig(),
             record_dir=eng.record_dir,
+            signing_key=signing_key,
         )
     host = EngagementHost(scenario, launcher=launcher)
     cfg = ControlPlaneConfig(
