@@ -142,6 +142,7 @@ class _Engagement:
         self.done = asyncio.Event()
         self.outcome: Outcome | None = None
         self._stale_reported: dict[int, float] = {}  # sysid -> when it went stale
+        self._rejoining: set[int] = set()  # back from a gap, being switched in again
         self._side_tasks: list[asyncio.Task[None]] = []
         self._undermanned_since: float | None = None
 
@@ -330,6 +331,17 @@ class _Engagement:
         if v.role != "pursuer" or v.sysid not in self.team or v.autopilot is None:
             return
         if self.ctl.engaged and not v.autopilot.is_offboard(new) and self.outcome is None:
+            if v.sysid in self._stale_reported and v.autopilot.is_hold(new):
+                # Its setpoints stopped with its telemetry: this is the vehicle's own
+                # offboard-loss failsafe, not a pilot. It rejoins when its link is back.
+                self.event(
+                    "failsafe",
+                    v.sysid,
+                    f"{v.autopilot.mode_name(new)} by its offboard-loss failsafe while lost",
+                )
+                return
+            if v.sysid in self._rejoining:
+                return  # the rejoin task watches the mode itself
             self.release(
                 v,
                 f"left {v.autopilot.mode_name(old)} for {v.autopilot.mode_name(new)}"
@@ -385,33 +397,33 @@ class _Engagement:
             # Positions decide: a late heartbeat alone (1 Hz, easily delayed) is no reason
             # to drop a pursuer whose telemetry is flowing; a dead link stops both.
             stale = not fresh[i]
-            if stale and sysid not in self._stale_reported:
-                # Out of the team, but still streamed (level, hover thrust): a short gap
-                # must not trip the vehicle's own setpoint-loss failsafe.
+            if stale and sysid not in self._stale_reported and sysid not in self._rejoining:
+                # Out of the team and no more setpoints: a vehicle whose position we do not
+                # know is better off in its own failsafe (PX4 holds position after
+                # COM_OF_LOSS_T) than coasting on blind attitude setpoints.
                 self._stale_reported[sysid] = now_s
                 self.ctl.team_mask[i] = False
+                self.ctl.streaming.discard(sysid)
                 self.event(
                     "stale",
                     sysid,
                     f"no telemetry for {self.tel.position_age_s(sysid, now_s):.1f} s"
-                    f" (heartbeat {hb_age:.1f} s): out of the team",
+                    f" (heartbeat {hb_age:.1f} s): out of the team, no more setpoints",
                 )
-            elif stale and now_s - self._stale_reported[sysid] > self.cfg.heartbeat_timeout_s:
-                # Lost for good: hand it to its own hold mode and never fly it again.
+            elif (
+                not stale
+                and sysid in self._stale_reported
+                and v.t_heartbeat_s > self._stale_reported[sysid]
+            ):
+                # Back: positions again and a heartbeat since it went stale (so the mode
+                # we know is its mode now, not the one from before the gap).
                 del self._stale_reported[sysid]
-                self.release(
-                    v,
-                    f"lost: no usable telemetry for {self.cfg.heartbeat_timeout_s:.0f}"
-                    " s; commanded to hold",
-                )
-                self._side_tasks.append(asyncio.get_running_loop().create_task(self._hold(v)))
-            elif not stale and sysid in self._stale_reported:
-                del self._stale_reported[sysid]
-                self.ctl.team_mask[i] = True
-                self.event("fresh", sysid, "telemetry back: rejoins the team")
+                self._rejoining.add(sysid)
+                task = asyncio.get_running_loop().create_task(self._rejoin(v))
+                self._side_tasks.append(task)
         # A stale vehicle stays counted in the team until it is released; the capture rule
         # only counts fresh ones (TeamState.p_active).
-        n_fresh = len(self.team - set(self._stale_reported))
+        n_fresh = len(self.team - set(self._stale_reported) - self._rejoining)
         if n_fresh >= self.sc.capture.count:
             self._undermanned_since = None
             return
@@ -427,6 +439,36 @@ class _Engagement:
                 f"only {n_fresh} pursuer(s) with live telemetry; the capture "
                 f"rule needs {self.sc.capture.count}",
             )
+
+    async def _rejoin(self, v: Vehicle) -> None:
+        """A lost pursuer whose link is back: into OFFBOARD again if its failsafe took it
+        to hold, then back in the team; a pilot's mode (anything else) releases it."""
+        assert v.autopilot is not None  # only pursuers with a profile are in the team
+        i = self.p_index[v.sysid]
+        try:
+            if self.outcome is not None or v.released:
+                return
+            if not v.autopilot.is_offboard(v.custom_mode):
+                if not v.autopilot.is_hold(v.custom_mode):
+                    self.release(v, f"back in {v.mode_name} (not its failsafe): released")
+                    return
+                self.ctl.streaming.add(v.sysid)  # level setpoints first, as PX4 wants
+                await self.b.clock.sleep(self.cfg.stream_before_s)
+                try:
+                    await set_mode(
+                        self.reg, v, v.autopilot.offboard_mode(), policy=self.cfg.commands
+                    )
+                except CommandError as exc:
+                    self.ctl.streaming.discard(v.sysid)
+                    self.release(v, f"link back but cannot re-enter offboard: {exc}")
+                    return
+                if self.outcome is not None:
+                    return
+            self.ctl.streaming.add(v.sysid)
+            self.ctl.team_mask[i] = True
+            self.event("rejoined", v.sysid, f"telemetry back, in {v.mode_name}: rejoins the team")
+        finally:
+            self._rejoining.discard(v.sysid)
 
     async def _hold(self, v: Vehicle) -> None:
         assert v.autopilot is not None  # only pursuers with a profile are commanded

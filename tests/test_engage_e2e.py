@@ -198,10 +198,11 @@ async def test_lost_vehicle_leaves_the_team_and_the_rest_fly_on() -> None:
             p.close()
     stale = [e for e in result.events if e.kind == "stale"]
     assert [e.sysid for e in stale] == [4]
-    # After a heartbeat timeout of silence it is released and sent to hold, for good.
-    assert result.released == [4] and 4 in result.held
-    lost = next(e for e in result.events if e.kind == "released")
-    assert lost.sysid == 4 and "lost" in lost.text
+    # No more setpoints: its own offboard-loss failsafe holds it (not a pilot: not
+    # released); it would rejoin if its positions came back; held at the end.
+    assert result.released == [] and 4 in result.held
+    fs = next(e for e in result.events if e.kind == "failsafe")
+    assert fs.sysid == 4 and "LOITER" in fs.text
     assert result.outcome in ("timeout", "captured", "escaped"), result.reason
     assert result.duration_s > 5.0  # the other four flew on
 
