@@ -499,6 +499,7 @@ class _Engagement:
     async def run(self) -> EngagementResult:
         self.reg.mode_listeners.append(self.on_mode)
         self.ctl.listeners.append(self.on_tick)
+        self.ctl.on_event = lambda kind, text: self.event(kind, None, text)
         task = asyncio.current_task()
         try:
             await self.discover()
@@ -519,6 +520,7 @@ class _Engagement:
             await self.hold_all()
             self.reg.mode_listeners.remove(self.on_mode)
             self.ctl.listeners.remove(self.on_tick)
+            self.ctl.on_event = None
         r = self.result
         r.outcome = self.outcome or "aborted"
         r.duration_s = duration
