@@ -38,6 +38,7 @@ from sitl_mock.kinematics import thrust_direction
 from sitl_mock.scenario import Scenario
 from sitl_mock.world import TeamState, limits_of
 from swarmctl.registry import Registry
+from swarmctl.safety import SafetyLayer
 from swarmctl.telemetry import TelemetryStore
 
 __all__ = ["ATTITUDE_TYPE_MASK", "Controller", "ControllerStats", "TickListener"]
@@ -46,6 +47,8 @@ log = logging.getLogger(__name__)
 
 #: SET_ATTITUDE_TARGET type_mask: ignore the three body rates, use attitude and thrust.
 ATTITUDE_TYPE_MASK = 0b0000_0111
+#: A policy's action may exceed its bounds by float rounding, not more.
+BOUND_TOLERANCE = 1e-3
 
 #: ``listener(state, actions, t_s)`` after every tick's sends (capture judging, records).
 TickListener = Callable[[TeamState, torch.Tensor, float], None]
@@ -62,8 +65,13 @@ class ControllerStats:
     rate_hz: float
     ticks: int = 0
     deadline_misses: int = 0
-    policy_errors: int = 0
+    policy_errors: int = 0  # ticks flown by the rule-based fallback instead
+    policy_exceptions: int = 0
+    policy_nonfinite: int = 0
+    policy_out_of_bounds: int = 0
+    overruns: int = 0  # ticks that ran past the next deadline (that one is skipped)
     setpoints_sent: int = 0
+    safety: dict[str, Any] = field(default_factory=dict)
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     jitter_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
@@ -78,7 +86,12 @@ class ControllerStats:
             "latency_ms_p99": round(_pct(lat, 99), 3) if lat else None,
             "jitter_ms_p99": round(_pct(jit, 99), 3) if jit else None,
             "policy_errors": self.policy_errors,
+            "policy_exceptions": self.policy_exceptions,
+            "policy_nonfinite": self.policy_nonfinite,
+            "policy_out_of_bounds": self.policy_out_of_bounds,
+            "overruns": self.overruns,
             "setpoints_sent": self.setpoints_sent,
+            "safety": dict(self.safety),
         }
 
 
@@ -108,6 +121,10 @@ class Controller:
         self.period_s = 1.0 / self.rate_hz
         self.bounds = limits_of(scenario.pursuer).bounds
         self.stats = ControllerStats(rate_hz=self.rate_hz)
+        #: geofence and separation between policy and link (replaceable: tests, config)
+        self.safety = SafetyLayer(scenario, self.bounds)
+        #: ``on_event(kind, text)``: fallback ticks and such (the engagement's event log)
+        self.on_event: Callable[[str, str], None] | None = None
         n_p, n_e = len(telemetry.pursuer_ids), len(telemetry.target_ids)
         #: pursuers that receive setpoints (sysids); the engagement manages it
         self.streaming: set[int] = set()
@@ -139,7 +156,9 @@ class Controller:
         )
         act = self._actions(state)[0]
         q_ned_from_thrust_dir(thrust_direction(act[:, 0], act[:, 1]), act[:, 1])
-        self.stats.policy_errors = 0
+        st = self.stats
+        st.policy_errors = st.policy_exceptions = st.policy_nonfinite = 0
+        st.policy_out_of_bounds = 0
 
     def engage(self) -> None:
         self.engaged = True
@@ -170,26 +189,61 @@ class Controller:
             self.stats.jitter_ms.append(max(late_s, 0.0) / clock.speedup * 1e3)
             self.tick()
             k += 1
+            over_s = clock.now() - (t0 + k * self.period_s)
+            if over_s > 0:
+                # This tick ran past the next deadline: count it, skip the deadlines it
+                # ate, and start the next tick on the schedule, not late.
+                skipped = int(over_s // self.period_s) + 1
+                self.stats.overruns += 1
+                self.stats.deadline_misses += skipped
+                k += skipped
 
     # ------------------------------------------------------------------ one tick
     def _actions(self, state: TeamState) -> torch.Tensor:
         if self._pending is not None:
             log.info("policy swapped: %s -> %s", self.policy.name, self._pending.name)
             self.policy, self._pending = self._pending, None
+        why = None
         try:
             with torch.inference_mode():
                 act = self.policy.act(state)
-            if tuple(act.shape) != tuple(state.p_pos.shape) or not bool(torch.isfinite(act).all()):
-                raise ValueError(f"bad actions: shape {tuple(act.shape)} or non-finite")
-        except Exception:
+            why = self._insane(act, state)
+        except Exception as exc:
+            self.stats.policy_exceptions += 1
+            why = f"raised {type(exc).__name__}: {exc}"
+            if self.stats.policy_exceptions <= 5:
+                log.exception("policy %s failed", self.policy.name)
+        if why is not None:
             self.stats.policy_errors += 1
-            if self.stats.policy_errors <= 5:
-                log.exception(
-                    "policy %s failed; the rule-based pursuer flies this tick", self.policy.name
+            n = self.stats.policy_errors
+            if n <= 5 or n % 100 == 0:
+                log.warning(
+                    "policy %s %s; the rule-based pursuer flies this tick", self.policy.name, why
                 )
+                if self.on_event is not None:
+                    self.on_event(
+                        "fallback",
+                        f"policy {self.policy.name} {why}: the rule-based pursuer flies "
+                        f"this tick ({n} so far)",
+                    )
             with torch.inference_mode():
                 act = self.fallback.act(state)
         return self.bounds.clamp(act)
+
+    def _insane(self, act: Any, state: TeamState) -> str | None:
+        """Why ``act`` must not fly (None: it may): shape, non-finite, out of bounds."""
+        if not isinstance(act, torch.Tensor) or tuple(act.shape) != tuple(state.p_pos.shape):
+            self.stats.policy_exceptions += 1
+            return f"returned shape {tuple(getattr(act, 'shape', ()))}"
+        if not bool(torch.isfinite(act).all()):
+            self.stats.policy_nonfinite += 1
+            return "returned non-finite actions"
+        low = torch.tensor(self.bounds.low(), dtype=act.dtype) - BOUND_TOLERANCE
+        high = torch.tensor(self.bounds.high(), dtype=act.dtype) + BOUND_TOLERANCE
+        if bool(((act < low) | (act > high)).any()):
+            self.stats.policy_out_of_bounds += 1
+            return "returned out-of-bound actions"
+        return None
 
     def tick(self) -> None:
         t_wall = time.perf_counter()
@@ -204,7 +258,11 @@ class Controller:
         yaw = state.p_rpy[0, :, 2]
         level = torch.stack((torch.full_like(yaw, math.pi / 2), yaw, torch.ones_like(yaw)), -1)
         if self.engaged:
-            act = torch.where(state.p_active[0].unsqueeze(-1), self._actions(state)[0], level)
+            safe = self.safety.apply(
+                state.p_pos[0], state.p_vel[0], state.p_active[0], self._actions(state)[0]
+            )
+            self.stats.safety = self.safety.stats.as_dict()
+            act = torch.where(state.p_active[0].unsqueeze(-1), safe, level)
         else:
             act = level
         self._send(act)

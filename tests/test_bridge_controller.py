@@ -19,6 +19,7 @@ from sitl_mock.world import TeamState
 from swarmctl.controller import ATTITUDE_TYPE_MASK, Controller
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry
+from swarmctl.safety import SafetyConfig, SafetyLayer
 from swarmctl.telemetry import TelemetryStore
 
 torch.set_num_threads(1)
@@ -75,6 +76,9 @@ async def _rig(policy: Any, clock: ScaledClock) -> tuple[Any, ...]:
         while tel.stats.positions < 4:
             await asyncio.sleep(0.01)
     ctl = Controller(SC, policy, registry=reg, telemetry=tel, clock=clock)
+    # The encoding is under test here, not the safety layer (10 m apart would trip the
+    # separation): tests/test_safety_*.py cover that.
+    ctl.safety = SafetyLayer(SC, ctl.bounds, SafetyConfig(enabled=False))
     return ctl, link, sock, tel
 
 
@@ -125,8 +129,10 @@ async def test_tick_encodes_attitude_and_thrust_per_streaming_pursuer() -> None:
         await link.__aexit__(None, None, None)
 
 
-async def test_out_of_bounds_actions_are_clamped_and_thrust_saturates() -> None:
+async def test_out_of_bounds_actions_hand_the_tick_to_the_fallback() -> None:
     ctl, link, sock, _ = await _rig(Fixed([0.0, 0.5, 9.0]), ScaledClock(1.0))
+    events: list[tuple[str, str]] = []
+    ctl.on_event = lambda kind, text: events.append((kind, text))
     try:
         ctl.streaming = {1}
         ctl.team_mask[:] = True
@@ -135,8 +141,10 @@ async def test_out_of_bounds_actions_are_clamped_and_thrust_saturates() -> None:
         (m,) = await _recv_setpoints(sock, 1)
         d, _ = thrust_dir_yaw_from_q_ned(torch.tensor(m.q))
         tilt = math.degrees(math.acos(float(d[2])))
-        assert tilt == pytest.approx(SC.pursuer.tilt_max_deg, abs=1e-3)
-        assert m.thrust == pytest.approx(min(1.0, SC.pursuer.n_max * SC.pursuer.hover_thrust))
+        assert tilt <= SC.pursuer.tilt_max_deg + 1e-3
+        assert 0.0 <= m.thrust <= 1.0
+        assert ctl.stats.policy_out_of_bounds == 1 and ctl.stats.policy_errors == 1
+        assert [k for k, _ in events] == ["fallback"] and "out-of-bound" in events[0][1]
     finally:
         sock.close()
         await link.__aexit__(None, None, None)

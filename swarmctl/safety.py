@@ -1,0 +1,220 @@
+"""The safety layer between the policy and the links: geofence and pursuer separation.
+
+Applied every tick to the team's actions (physical ``(a_theta, a_psi, a_n)``, ENU), after
+the policy (or its rule-based fallback) and before encoding:
+
+- **Separation**: when two pursuers are closer than ``min_separation_m`` plus the distance
+  their closing speed needs to stop, each one's commanded acceleration loses its
+  component toward the other and gains a repulsive one away from it at the vehicle's
+  full lateral authority.
+- **Geofence**: the scenario's arena cylinder shrunk by ``fence_margin_m`` (wall, floor
+  and ceiling). When a pursuer's stopping point (braking distance at full authority plus
+  ``reaction_s`` of flight at its current speed, which covers the attitude lag and the
+  link latency) lies outside, the offending component of its commanded acceleration is
+  replaced by full authority back inside. The fence wins over separation: it acts last.
+
+Why accelerations: an action is a thrust vector, ``g (a_n u - e_z)`` is the acceleration
+it commands, so corrections add in that space and map back one-to-one onto an action
+(elevation, azimuth, load factor), then onto the vehicle's bounds (tilt, n_max).
+Counters say how often each correction acted; the controller exposes them in its stats.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from sitl_mock.kinematics import GRAVITY_M_S2, ActionBounds
+from sitl_mock.scenario import Scenario
+
+__all__ = ["SafetyConfig", "SafetyLayer", "SafetyStats"]
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """``fence_margin_m``: how far inside the arena's wall, floor and ceiling the fence
+    stands; ``min_separation_m``: the closest two pursuers may come; ``reaction_s``: the
+    flight time before a correction bites (attitude lag, latency, one tick)."""
+
+    enabled: bool = True
+    fence_margin_m: float = 20.0
+    min_separation_m: float = 15.0
+    reaction_s: float = 0.8
+
+    def __post_init__(self) -> None:
+        for name in ("fence_margin_m", "min_separation_m", "reaction_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"safety {name} must be a finite number >= 0, got {v!r}")
+
+
+@dataclass
+class SafetyStats:
+    ticks: int = 0
+    geofence_corrections: int = 0  # pursuer-ticks bent back by the fence
+    separation_corrections: int = 0  # pursuer-ticks pushed apart
+    min_separation_seen_m: float = math.inf  # closest pair of active pursuers seen
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks,
+            "geofence_corrections": self.geofence_corrections,
+            "separation_corrections": self.separation_corrections,
+            "min_separation_seen_m": (
+                round(self.min_separation_seen_m, 2)
+                if math.isfinite(self.min_separation_seen_m)
+                else None
+            ),
+        }
+
+
+class SafetyLayer:
+    """Corrects a team's actions for one tick; see the module doc."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        bounds: ActionBounds,
+        config: SafetyConfig | None = None,
+        *,
+        tilt_max_rad: float | None = None,
+    ) -> None:
+        self.config = config or SafetyConfig()
+        self.bounds = bounds
+        arena = scenario.arena
+        m = self.config.fence_margin_m
+        if arena.alt_max_m - arena.alt_min_m <= 2 * m or arena.radius_m <= m:
+            raise ValueError(
+                f"safety fence_margin_m {m} leaves no room in the arena "
+                f"(radius {arena.radius_m} m, {arena.alt_min_m}..{arena.alt_max_m} m)"
+            )
+        self.fence_radius_m = arena.radius_m - m
+        self.floor_m = arena.alt_min_m + m
+        self.ceiling_m = arena.alt_max_m - m
+        n_max = bounds.n_max
+        tilt = tilt_max_rad if tilt_max_rad is not None else math.pi / 2 - bounds.theta_min_rad
+        # Level-flight lateral authority: bounded by the tilt and by n_max.
+        self.a_lat_m_s2 = GRAVITY_M_S2 * min(math.sqrt(max(n_max**2 - 1.0, 0.0)), math.tan(tilt))
+        self.a_up_m_s2 = GRAVITY_M_S2 * max(n_max - 1.0, 0.05)
+        self.a_down_m_s2 = 0.5 * GRAVITY_M_S2  # half a g down: throttle back, never free fall
+        self.stats = SafetyStats()
+
+    # ------------------------------------------------------------------ public
+    def apply(
+        self,
+        pos_enu_m: torch.Tensor,
+        vel_enu_m_s: torch.Tensor,
+        active: torch.Tensor,
+        action: torch.Tensor,
+    ) -> torch.Tensor:
+        """Corrected actions ``(Np, 3)`` for the pursuers in ``active`` (others unchanged)."""
+        self.stats.ticks += 1
+        if not self.config.enabled:
+            return action
+        p = pos_enu_m.detach().to(torch.float64).numpy()
+        v = vel_enu_m_s.detach().to(torch.float64).numpy()
+        on = active.detach().numpy().astype(bool) & np.isfinite(p).all(1) & np.isfinite(v).all(1)
+        a = action.detach().to(torch.float64).numpy().copy()
+        acc = self._accel(a)
+        touched = np.zeros(len(a), dtype=bool)
+        self._separate(p, v, on, acc, touched)
+        self._fence(p, v, on, acc, touched)
+        if not touched.any():
+            return action
+        out = a.copy()
+        out[touched] = self._action(acc[touched], a[touched, 1])
+        res = torch.from_numpy(out).to(action.dtype)
+        return self.bounds.clamp(res)
+
+    # ------------------------------------------------------------------ parts
+    @staticmethod
+    def _accel(a: np.ndarray) -> np.ndarray:
+        """Commanded ENU acceleration ``g (n u - e_z)`` of each action."""
+        th, psi, n = a[:, 0], a[:, 1], a[:, 2]
+        u = np.stack((np.cos(th) * np.cos(psi), np.cos(th) * np.sin(psi), np.sin(th)), -1)
+        acc = GRAVITY_M_S2 * n[:, None] * u
+        acc[:, 2] -= GRAVITY_M_S2
+        return acc
+
+    def _action(self, acc: np.ndarray, psi_keep: np.ndarray) -> np.ndarray:
+        """The action of each acceleration, fitted into n_max and the tilt limit; vertical
+        first (altitude is what keeps a vehicle off the ground)."""
+        w = acc / GRAVITY_M_S2
+        w[:, 2] += 1.0
+        b = self.bounds
+        wz = np.clip(w[:, 2], 1e-3, b.n_max)
+        w_xy = w[:, :2]
+        h = np.linalg.norm(w_xy, axis=1)
+        tilt = math.pi / 2 - b.theta_min_rad
+        h_cap = np.minimum(np.sqrt(np.maximum(b.n_max**2 - wz**2, 0.0)), wz * math.tan(tilt))
+        scale = np.where(h > h_cap, h_cap / np.maximum(h, 1e-12), 1.0)
+        w_xy = w_xy * scale[:, None]
+        h = h * scale
+        n = np.sqrt(h**2 + wz**2)
+        theta = np.arctan2(wz, h)
+        psi = np.where(h > 1e-6, np.arctan2(w_xy[:, 1], w_xy[:, 0]), psi_keep)
+        return np.stack((theta, psi, n), -1)
+
+    def _separate(
+        self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
+    ) -> None:
+        d_min = self.config.min_separation_m
+        idx = np.flatnonzero(on)
+        if len(idx) < 2:
+            return
+        st = self.stats
+        push = np.zeros_like(acc)
+        for ii, i in enumerate(idx):
+            for j in idx[ii + 1 :]:
+                r = p[i] - p[j]
+                d = float(np.linalg.norm(r))
+                st.min_separation_seen_m = min(st.min_separation_seen_m, d)
+                if d_min <= 0:
+                    continue
+                nrm = r / d if d > 1e-6 else np.array([0.0, 0.0, 1.0])
+                closing = max(-float(np.dot(v[i] - v[j], nrm)), 0.0)
+                # Both brake: relative deceleration twice one vehicle's authority.
+                stop = closing**2 / (4.0 * self.a_lat_m_s2) + closing * self.config.reaction_s
+                if d - stop < d_min:
+                    push[i] += nrm
+                    push[j] -= nrm
+        for i in idx:
+            norm = float(np.linalg.norm(push[i]))
+            if norm < 1e-9:
+                continue
+            nrm = push[i] / norm
+            toward = float(np.dot(acc[i], nrm))
+            # Drop the part of the command that closes in, add full authority away.
+            acc[i] = acc[i] - min(toward, 0.0) * nrm + self.a_lat_m_s2 * nrm
+            touched[i] = True
+            st.separation_corrections += 1
+
+    def _fence(
+        self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
+    ) -> None:
+        t_r = self.config.reaction_s
+        for i in np.flatnonzero(on):
+            bent = False
+            r = math.hypot(p[i, 0], p[i, 1])
+            e_r = p[i, :2] / r if r > 1e-6 else np.zeros(2)
+            v_out = max(float(np.dot(v[i, :2], e_r)), 0.0)
+            if r + v_out**2 / (2 * self.a_lat_m_s2) + v_out * t_r > self.fence_radius_m:
+                # All lateral authority inward: tangential motion can wait.
+                acc[i, :2] = -self.a_lat_m_s2 * e_r
+                bent = True
+            vz = float(v[i, 2])
+            down = max(-vz, 0.0)
+            up = max(vz, 0.0)
+            if p[i, 2] - down**2 / (2 * self.a_up_m_s2) - down * t_r < self.floor_m:
+                acc[i, 2] = max(acc[i, 2], self.a_up_m_s2)
+                bent = True
+            elif p[i, 2] + up**2 / (2 * self.a_down_m_s2) + up * t_r > self.ceiling_m:
+                acc[i, 2] = min(acc[i, 2], -self.a_down_m_s2)
+                bent = True
+            if bent:
+                touched[i] = True
+                self.stats.geofence_corrections += 1
