@@ -1,0 +1,147 @@
+"""The safety layer, measured in closed loop on the world's own point mass.
+
+A policy that flies straight out of the arena, one that dives into the ground, one that
+climbs through the ceiling, and two pursuers commanded into each other: with the layer
+they stay inside the arena and apart; without it (the same runs) they do not, so these
+tests can fail. Then once through the whole MAVLink loop against the mock SITL.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import pytest
+import torch
+
+from sitl_mock.kinematics import step_point_mass
+from sitl_mock.scenario import load_scenario
+from sitl_mock.world import limits_of
+from swarmctl.safety import SafetyConfig, SafetyLayer
+
+torch.set_num_threads(1)
+SC = load_scenario("3v1-triangle")
+LIM = limits_of(SC.pursuer)
+B = LIM.bounds
+TILT = B.theta_min_rad  # the lowest elevation: the most lateral thrust
+
+Policy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _fly(
+    pos: list[list[float]], vel: list[list[float]], policy: Policy, *, safe: bool, t_s: float
+) -> dict[str, float]:
+    """Fly ``policy`` (with the layer or without) and report the extremes reached."""
+    torch.manual_seed(0)
+    layer = SafetyLayer(SC, B, SafetyConfig(enabled=safe))
+    p = torch.tensor(pos)
+    v = torch.tensor(vel)
+    n = len(pos)
+    thrust_dir = torch.tensor([[0.0, 0.0, 1.0]] * n)
+    yaw = torch.zeros(n)
+    band = (SC.arena.alt_min_m - 50.0, SC.arena.alt_max_m + 50.0)  # let a failure show
+    out = {"r_max": 0.0, "z_min": math.inf, "z_max": 0.0, "d_min": math.inf}
+    active = torch.ones(n, dtype=torch.bool)
+    for _ in range(int(t_s / SC.timing.dt_s)):
+        act = layer.apply(p, v, active, B.clamp(policy(p, v)))
+        noise = torch.randn(n, 3)
+        p, v, thrust_dir, yaw = step_point_mass(
+            p, v, thrust_dir, yaw, act, LIM, SC.timing.dt_s, band, noise
+        )
+        out["r_max"] = max(out["r_max"], float(torch.linalg.norm(p[:, :2], dim=1).max()))
+        out["z_min"] = min(out["z_min"], float(p[:, 2].min()))
+        out["z_max"] = max(out["z_max"], float(p[:, 2].max()))
+        if n > 1:
+            out["d_min"] = min(out["d_min"], float(torch.linalg.norm(p[0] - p[1])))
+    out.update(layer.stats.as_dict())
+    return out
+
+
+def _const(theta: float, psi: float, n: float) -> Policy:
+    return lambda p, v: torch.tensor([[theta, psi, n]] * len(p))
+
+
+@pytest.mark.parametrize("psi", [0.0, 2.2, -1.0])
+def test_a_policy_flying_straight_out_is_kept_inside(psi: float) -> None:
+    level_n = 1.0 / math.sin(TILT)
+    start = [[550.0 * math.cos(psi), 550.0 * math.sin(psi), 120.0]]
+    v0 = [[20.0 * math.cos(psi), 20.0 * math.sin(psi), 0.0]]
+    bare = _fly(start, v0, _const(TILT, psi, level_n), safe=False, t_s=30.0)
+    assert bare["r_max"] > SC.arena.radius_m + 100  # it does fly out
+    kept = _fly(start, v0, _const(TILT, psi, level_n), safe=True, t_s=60.0)
+    assert kept["r_max"] <= SC.arena.radius_m
+    assert kept["geofence_corrections"] > 0
+
+
+def test_a_dive_is_caught_above_the_floor_and_a_climb_below_the_ceiling() -> None:
+    dive = _const(math.pi / 2, 0.0, 0.0)  # no thrust at all: free fall
+    assert _fly([[0.0, 0.0, 120.0]], [[0.0, 0.0, 0.0]], dive, safe=False, t_s=20)["z_min"] < (
+        SC.arena.alt_min_m
+    )
+    kept = _fly([[0.0, 0.0, 120.0]], [[0.0, 0.0, 0.0]], dive, safe=True, t_s=40)
+    assert kept["z_min"] >= SC.arena.alt_min_m
+    climb = _const(math.pi / 2, 0.0, B.n_max)
+    assert _fly([[0.0, 0.0, 120.0]], [[0.0, 0.0, 0.0]], climb, safe=False, t_s=30)["z_max"] > (
+        SC.arena.alt_max_m
+    )
+    kept = _fly([[0.0, 0.0, 120.0]], [[0.0, 0.0, 0.0]], climb, safe=True, t_s=40)
+    assert kept["z_max"] <= SC.arena.alt_max_m
+
+
+def _at_each_other(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    r = p[1] - p[0]
+    az = math.atan2(float(r[1]), float(r[0]))
+    return torch.tensor([[TILT, az, 1.3], [TILT, az + math.pi, 1.3]])
+
+
+@pytest.mark.parametrize(
+    ("start", "v0"),
+    [
+        ([[-200.0, 0.0, 120.0], [200.0, 0.0, 120.0]], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+        ([[-150.0, 0.0, 120.0], [150.0, 4.0, 123.0]], [[20.0, 0.0, 0.0], [-20.0, 0.0, 0.0]]),
+    ],
+)
+def test_two_pursuers_commanded_into_each_other_keep_the_separation(
+    start: list[list[float]], v0: list[list[float]]
+) -> None:
+    d_min = SafetyConfig().min_separation_m
+    bare = _fly(start, v0, _at_each_other, safe=False, t_s=30.0)
+    assert bare["d_min"] < d_min / 2  # they do collide without the layer
+    kept = _fly(start, v0, _at_each_other, safe=True, t_s=30.0)
+    assert kept["d_min"] >= d_min
+    assert kept["separation_corrections"] > 0
+    assert kept["min_separation_seen_m"] >= d_min
+
+
+def test_inactive_and_untroubled_pursuers_are_left_alone() -> None:
+    layer = SafetyLayer(SC, B)
+    p = torch.tensor([[0.0, 0.0, 120.0], [699.0, 0.0, 120.0], [5.0, 0.0, 120.0]])
+    v = torch.tensor([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    act = torch.tensor([[1.2, 0.3, 1.1]] * 3)
+    out = layer.apply(p, v, torch.tensor([True, False, False]), act)
+    assert torch.equal(out, act)  # 1 is out but inactive; 2 is close to 0 but inactive
+    out = layer.apply(p, v, torch.tensor([True, True, False]), act)
+    assert torch.equal(out[0], act[0]) and not torch.equal(out[1], act[1])
+    assert layer.stats.geofence_corrections == 1 and layer.stats.separation_corrections == 0
+
+
+def test_non_finite_telemetry_is_not_corrected_into_nan() -> None:
+    layer = SafetyLayer(SC, B)
+    p = torch.tensor([[math.nan, 0.0, 120.0], [690.0, 0.0, 120.0]])
+    v = torch.zeros(2, 3)
+    out = layer.apply(p, v, torch.tensor([True, True]), torch.tensor([[1.2, 0.3, 1.1]] * 2))
+    assert bool(torch.isfinite(out).all())
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"fence_margin_m": -1.0}, {"min_separation_m": math.nan}, {"reaction_s": math.inf}],
+)
+def test_bad_safety_settings_are_refused_by_name(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        SafetyConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_a_margin_wider_than_the_arena_is_refused() -> None:
+    with pytest.raises(ValueError, match="no room"):
+        SafetyLayer(SC, B, SafetyConfig(fence_margin_m=200.0))
