@@ -17,10 +17,10 @@ from policy.errors import (
     CheckpointIncompatible,
     CheckpointNonFinite,
 )
-from policy.learned import LearnedPolicy, load_policy
+from policy.learned import LearnedPolicy, load_policy, shipped_checkpoint
 from policy.registry import PolicySpecError, resolve_policy
 from policy.train import TrainConfig, _Run
-from sitl_mock import load_scenario
+from sitl_mock import builtin_scenarios, load_scenario
 from sitl_mock.world import BatchedWorld
 
 torch.set_num_threads(1)
@@ -154,3 +154,19 @@ def test_maddpg_needs_its_team_size(tmp_path: Path) -> None:
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="cannot read"):
         read_checkpoint(tmp_path / "nope.safetensors")
+
+
+@pytest.mark.parametrize("algo", ["brnn", "maddpg"])
+@pytest.mark.parametrize("name", builtin_scenarios())
+def test_shipped_checkpoints_load_and_fly(algo: str, name: str) -> None:
+    sc = load_scenario(name)
+    path = shipped_checkpoint(algo, name)
+    assert path is not None, f"no {algo} checkpoint shipped for {name}"
+    pol = resolve_policy(algo, sc)
+    assert pol.name == algo
+    ck = read_checkpoint(path)
+    assert ck.meta["scenario"]["name"] == name
+    assert ck.meta["scenario"]["version"] == sc.version
+    act = pol.act(BatchedWorld(sc, 2, seed=0).team_state())
+    assert act.shape == (2, sc.n_pursuers, 3)
+    assert bool(torch.isfinite(act).all())
