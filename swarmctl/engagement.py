@@ -143,6 +143,7 @@ class _Engagement:
         self.outcome: Outcome | None = None
         self._stale_reported: dict[int, float] = {}  # sysid -> when it went stale
         self._rejoining: set[int] = set()  # back from a gap, being switched in again
+        self._back_at: dict[int, float] = {}  # sysid -> when it last rejoined
         self._side_tasks: list[asyncio.Task[None]] = []
         self._undermanned_since: float | None = None
 
@@ -331,14 +332,20 @@ class _Engagement:
         if v.role != "pursuer" or v.sysid not in self.team or v.autopilot is None:
             return
         if self.ctl.engaged and not v.autopilot.is_offboard(new) and self.outcome is None:
-            if v.sysid in self._stale_reported and v.autopilot.is_hold(new):
+            back_s = self.b.clock.now() - self._back_at.get(v.sysid, -math.inf)
+            gap = v.sysid in self._stale_reported or back_s < self.cfg.heartbeat_timeout_s
+            if gap and v.autopilot.is_hold(new):
                 # Its setpoints stopped with its telemetry: this is the vehicle's own
                 # offboard-loss failsafe, not a pilot. It rejoins when its link is back.
+                self.ctl.team_mask[self.p_index[v.sysid]] = False
                 self.event(
                     "failsafe",
                     v.sysid,
-                    f"{v.autopilot.mode_name(new)} by its offboard-loss failsafe while lost",
+                    f"{v.autopilot.mode_name(new)} by its offboard-loss failsafe after a "
+                    "telemetry gap: rejoins when its link is back",
                 )
+                if v.sysid not in self._stale_reported and v.sysid not in self._rejoining:
+                    self._start_rejoin(v)
                 return
             if v.sysid in self._rejoining:
                 return  # the rejoin task watches the mode itself
@@ -398,17 +405,30 @@ class _Engagement:
             # to drop a pursuer whose telemetry is flowing; a dead link stops both.
             stale = not fresh[i]
             if stale and sysid not in self._stale_reported and sysid not in self._rejoining:
-                # Out of the team and no more setpoints: a vehicle whose position we do not
-                # know is better off in its own failsafe (PX4 holds position after
-                # COM_OF_LOSS_T) than coasting on blind attitude setpoints.
+                # Out of the team, but still streamed (level, hover thrust) for a while: a
+                # short gap must not trip the vehicle's own setpoint-loss failsafe.
                 self._stale_reported[sysid] = now_s
                 self.ctl.team_mask[i] = False
-                self.ctl.streaming.discard(sysid)
                 self.event(
                     "stale",
                     sysid,
                     f"no telemetry for {self.tel.position_age_s(sysid, now_s):.1f} s"
-                    f" (heartbeat {hb_age:.1f} s): out of the team, no more setpoints",
+                    f" (heartbeat {hb_age:.1f} s): out of the team",
+                )
+            elif (
+                stale
+                and sysid in self.ctl.streaming
+                and now_s - self._stale_reported.get(sysid, now_s) > self.cfg.heartbeat_timeout_s
+            ):
+                # Lost: no more setpoints. A vehicle whose position we do not know is
+                # better off in its own failsafe (PX4 holds position after COM_OF_LOSS_T)
+                # than coasting on blind attitude setpoints.
+                self.ctl.streaming.discard(sysid)
+                self.event(
+                    "lost",
+                    sysid,
+                    f"no usable telemetry for {self.cfg.heartbeat_timeout_s:.0f} s: no more "
+                    "setpoints (its own failsafe holds it); rejoins if its link comes back",
                 )
             elif (
                 not stale
@@ -418,9 +438,7 @@ class _Engagement:
                 # Back: positions again and a heartbeat since it went stale (so the mode
                 # we know is its mode now, not the one from before the gap).
                 del self._stale_reported[sysid]
-                self._rejoining.add(sysid)
-                task = asyncio.get_running_loop().create_task(self._rejoin(v))
-                self._side_tasks.append(task)
+                self._start_rejoin(v)
         # A stale vehicle stays counted in the team until it is released; the capture rule
         # only counts fresh ones (TeamState.p_active).
         n_fresh = len(self.team - set(self._stale_reported) - self._rejoining)
@@ -439,6 +457,10 @@ class _Engagement:
                 f"only {n_fresh} pursuer(s) with live telemetry; the capture "
                 f"rule needs {self.sc.capture.count}",
             )
+
+    def _start_rejoin(self, v: Vehicle) -> None:
+        self._rejoining.add(v.sysid)
+        self._side_tasks.append(asyncio.get_running_loop().create_task(self._rejoin(v)))
 
     async def _rejoin(self, v: Vehicle) -> None:
         """A lost pursuer whose link is back: into OFFBOARD again if its failsafe took it
@@ -466,6 +488,7 @@ class _Engagement:
                     return
             self.ctl.streaming.add(v.sysid)
             self.ctl.team_mask[i] = True
+            self._back_at[v.sysid] = self.b.clock.now()
             self.event("rejoined", v.sysid, f"telemetry back, in {v.mode_name}: rejoins the team")
         finally:
             self._rejoining.discard(v.sysid)
