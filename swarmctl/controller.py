@@ -39,6 +39,7 @@ from sitl_mock.scenario import Scenario
 from sitl_mock.world import TeamState, limits_of
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyLayer
+from swarmctl.team import act_on_active
 from swarmctl.telemetry import TelemetryStore
 
 __all__ = ["ATTITUDE_TYPE_MASK", "Controller", "ControllerStats", "TickListener"]
@@ -206,7 +207,7 @@ class Controller:
         why = None
         try:
             with torch.inference_mode():
-                act = self.policy.act(state)
+                act = act_on_active(self.policy, state)
             why = self._insane(act, state)
         except Exception as exc:
             self.stats.policy_exceptions += 1
