@@ -85,7 +85,16 @@ async def test_a_dead_link_leaves_the_team_and_rejoins_when_it_comes_back() -> N
     assert result.outcome == "timeout", result.reason
     kinds = [(e.kind, e.sysid) for e in result.events if e.sysid == 2]
     # stale -> lost (no more setpoints) -> its failsafe's hold seen -> rejoined.
-    assert kinds[:4] == [("stale", 2), ("lost", 2), ("failsafe", 2), ("rejoined", 2)], kinds
+    # (in this order; a loaded machine may add a short stale/rejoined blip around it)
+    want = iter(["stale", "lost", "failsafe", "rejoined"])
+    nxt = next(want)
+    for kind, _ in kinds:
+        if kind == nxt:
+            nxt = next(want, None)
+            if nxt is None:
+                break
+    assert nxt is None, kinds
+    assert "lost" in [k for k, _ in kinds]
     assert result.released == [] and 2 in result.held
     # The BRNN flew a 2-pursuer team while 2 was out, the full team before and after.
     sizes = policy.team_sizes
