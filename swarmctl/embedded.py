@@ -70,6 +70,9 @@ async def fly_embedded(
             autopilot=autopilot,
             signing_key=signing_key,
             faults=faults,
+            # The engagement starts from the scenario's deployment, as a batched-world
+            # episode does: no head start for the evaders during discovery.
+            start_on_engage=True,
         ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)

@@ -256,7 +256,18 @@ def test_after_the_fuzzing_the_mock_still_answers(running: RunningMock) -> None:
         assert c["datagrams_lost"] > 0
     assert c["messages_rx"] > 10
     if c["signing"] is not None:
-        assert min(c["unsigned"], c["bad_signature"], c["replayed"]) > 0
+        assert min(c["unsigned"], c["bad_signature"]) > 0
+        # Whether the fuzzer's duplicated frames survive intact (and are not lost by the
+        # lossy variant) is chance; the replay rule is probed with one deliberate replay.
+        probe = SIGNER.sign_frame(
+            bytes(mavlink.MAVLink_ping_message(1, 7, 0, 0).pack(mavlink.MAVLink(None, 254, 190)))
+        )
+        for _ in range(10):  # the lossy variant drops a fifth of the datagrams
+            running.send(probe)
+            c = running.call(running._snapshot)
+            if c["replayed"] > 0:
+                break
+        assert c["replayed"] > 0
     msg = mavlink.MAVLink_command_long_message(2, 1, 31010, 0, 0, 0, 0, 0, 0, 0, 0)
     frame = bytes(msg.pack(mavlink.MAVLink(None, 254, 190)))
     if running.call(lambda: running.sitl is not None and running.sitl.signing is not None):

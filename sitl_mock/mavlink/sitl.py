@@ -115,6 +115,7 @@ class MockSitl:
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
         faults: FaultConfig | Mapping[str, Any] | None = None,
+        start_on_engage: bool = False,
     ) -> None:
         """
         ``gcs``: where the shared link sends (None: only to peers that wrote to it).
@@ -131,6 +132,11 @@ class MockSitl:
         ``faults``: a :class:`~sitl_mock.mavlink.faults.FaultConfig` (or its fields as
         a mapping): loss, latency, telemetry rate drop, dead links, refused mode
         changes, GPS glitches, in simulated time with their own seeded generator.
+        ``start_on_engage``: the world (evaders included) stays paused, telemetry still
+        flowing, until the first pursuer flies an attitude setpoint in OFFBOARD/GUIDED;
+        so an engagement starts from the scenario's deployment exactly as the batched
+        world starts an episode, and the evaders get no head start while a ground
+        station discovers the fleet and switches modes.
         """
         if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
             raise SitlConfigError("speedup", speedup, "must be a positive number")
@@ -173,6 +179,9 @@ class MockSitl:
         self.gcs = gcs
         self.api_base_port = api_base_port
         self.keep_flying = keep_flying
+        self.start_on_engage = start_on_engage
+        self._engaged = not start_on_engage
+        self._last_kinds: list[str] = []
         self._bind_host = bind_host
         self._gcs_bind_port = gcs_bind_port
         self.signing = signing
@@ -376,6 +385,7 @@ class MockSitl:
     def reset_episode(self) -> None:
         """A new deployment (next draw of the seeded world): every pursuer armed, holding."""
         self.world.reset()
+        self._engaged = not self.start_on_engage
         self._start_episode()
 
     def _start_episode(self) -> None:
@@ -492,6 +502,11 @@ class MockSitl:
         world = self.world
         now = self.clock.now()
         action = self._actions(now)
+        if not self._engaged:
+            if not any(k in ("attitude", "attitude_climb") for k in self._last_kinds):
+                self._snapshot()
+                return
+            self._engaged = True
         if bool(world.running[0]):
             world.step(action.unsqueeze(0))
             self.sim_steps += 1
@@ -510,6 +525,7 @@ class MockSitl:
         limits = world.p_limits
         demands = [p.demand(now_s) for p in self.pursuers]
         kinds = [d.kind for d in demands]
+        self._last_kinds = kinds
         pos, vel, yaw = world.p_pos[0], world.p_vel[0], world.p_yaw[0]
         dtype = pos.dtype
         out = torch.empty(len(demands), 3, dtype=dtype)
