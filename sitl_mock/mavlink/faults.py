@@ -217,6 +217,11 @@ class FaultInjector:
         return due - now_wall_s
 
     # ------------------------------------------------------------ vehicles
+    def add_kill(self, window: KillWindow) -> None:
+        """A dead-link window added while running (a bench's "lost at t = 10 s of the
+        engagement", whose start the mock cannot know in advance)."""
+        self._kills.setdefault(window.system_id, []).append(window)
+
     def dead(self, system_id: int, t_s: float) -> bool:
         windows = self._kills.get(system_id)
         return windows is not None and any(w.active(t_s) for w in windows)
