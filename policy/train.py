@@ -218,7 +218,7 @@ class _Run:
             "teams": {"pursuers": sc.n_pursuers, "evaders": sc.n_evaders},
             "scenario": {"name": sc.name, "version": sc.version, "dt_s": sc.timing.dt_s},
             "training": {
-                **self.cfg.model_dump(),
+                "config": self.cfg.model_dump(),
                 "env_steps": self.env_steps,
                 "episodes": self.episodes,
                 "updates": self.updates,
@@ -261,7 +261,7 @@ class _Run:
             ck = read_checkpoint(path)
         except CheckpointError as exc:
             raise TrainingError(f"--resume: {exc}") from exc
-        old = {k: v for k, v in ck.meta["training"].items() if k in TrainConfig.model_fields}
+        old = ck.meta["training"].get("config", {})
         for key in ("scenario", "algo", "hidden", "head"):
             if old.get(key) != getattr(self.cfg, key):
                 raise TrainingError(f"--resume: the run in {self.out} has {key}={old.get(key)!r}")

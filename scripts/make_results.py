@@ -44,19 +44,31 @@ METHOD = """## How the learned policies were trained
   (`policy/env.py`), BRNN actor-critic (`policy/networks.py`), MADDPG
   (`policy/maddpg.py`), one DDPG learner for both (`policy/ddpg.py`), loop and config
   (`policy/train.py`). Each checkpoint records its training config and git commit.
-- Recipe (both algorithms, same budget in episodes): demonstrations by a scripted
-  pursuer (pure pursuit on 3v1-fan, lead pursuit `intercept` on 3v1-triangle and 5v2:
-  the better of the two in `docs/calibration-table.md`), behaviour cloning of the actor,
-  critic warm-up, then DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of
-  128 episodes, actor every 2nd update, Gaussian noise 0.2 → 0.03) with the actor loss
+- Recipe (both algorithms, same recipe and budget in episodes per scenario):
+  demonstrations by a scripted pursuer (pure pursuit on 3v1-fan, lead pursuit
+  `intercept` on 3v1-triangle and 5v2: the better of the two in
+  `docs/calibration-table.md`), behaviour cloning of the actor, critic warm-up, then
+  DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes, actor
+  every 2nd update, Gaussian noise 0.2 → 0.03) with the actor loss
   `-2.5 Q / mean|Q| + 0.2 |μ(s) - μ_bc(s)|²` (TD3+BC-style anchor to the cloned actor).
-  The shipped actor is the best of the greedy probes (200 episodes on seeds disjoint from
-  the evaluation seeds) taken every minute.
+  The shipped actor is the best of the greedy probes (200 episodes on seeds disjoint
+  from the evaluation seeds, one a minute). Budgets: 1100 episodes on 3v1-fan (best of
+  seeds 0 and 1 by probe, for each algorithm), 1400 on 3v1-triangle (longer cloning
+  phase), 700 on 5v2; `scripts/train_policies.sh` runs it all (about 50 minutes here).
+- What DDPG added: on 3v1-fan it took BRNN from the clone of pure pursuit (74.5-79 %
+  probe) to 93.5 % (seed 0) and 100 % (seed 1, shipped: 99.9 % on the 1000 evaluation
+  episodes) within 1100 episodes; MADDPG's runs fell below their clone and recovered
+  to 86 % probe at best (shipped, 82.5 % on evaluation). On 3v1-triangle and 5v2 the
+  best probe of both algorithms was the cloned actor before DDPG: within these budgets
+  DDPG fine-tuning lowered success there, so those checkpoints are behaviour clones of
+  the intercept reference and do not exceed it.
 - Why the anchor: plain DDPG from the cloned actor fell from 75 % to 6 % probe success on
   3v1-fan within 3000 updates; a fixed anchor weight of 1.0 kept the actor at the clone
   (mean squared deviation 1e-3) and learned nothing; 0.2 moves it and keeps it flying.
-- Reproduce the checkpoints: `scripts/train_policies.sh` (the six `swarmctl train`
-  commands, two at a time; about 30 minutes on this 2-core machine).
+- Capture time: no learned policy got near 0.75 x the rule-based pursuer's capture time
+  on 3v1-fan or 5v2. The reward (γ 0.95 at a 0.1 s step: a 2 s horizon) pays closing
+  speed and proximity, which pure pursuit already maximises; a faster capture needs
+  cut-off manoeuvres that these budgets (some 3000 DDPG updates) did not find.
 """
 
 
@@ -254,7 +266,14 @@ def main() -> None:
         )
     lines.append(METHOD)
     sens = ROOT / "docs" / "sensitivity.md"
-    lines += ["## Sensitivity (paper §4.4, Tables 7-8)", ""]
+    lines += [
+        "## Sensitivity (paper §4.4, Tables 7-8)",
+        "",
+        "One seed per point, 400 training episodes: the spread between points is within the "
+        "spread between seeds and budgets (the same lr 1e-3, γ 0.95 reached 90.2 % with "
+        "1100 episodes in the main run), so this budget does not rank the settings.",
+        "",
+    ]
     if sens.exists():
         lines.append(sens.read_text(encoding="utf-8"))
     else:

@@ -1,30 +1,65 @@
 #!/usr/bin/env bash
 # Trains the shipped checkpoints: BRNN and MADDPG on every built-in scenario, the same
-# episode budget for both algorithms, two runs at a time (this machine has 2 cores), then
-# copies each run's best probed actor to policy/checkpoints/<algo>-<scenario>.safetensors
-# and its metrics to docs/training/. Then: .venv/bin/python scripts/make_results.py
+# episode budget and recipe for both algorithms, two runs at a time (this machine has 2
+# cores), then copies each algorithm's best probed actor to
+# policy/checkpoints/<algo>-<scenario>.safetensors and its metrics to docs/training/.
+# Then: .venv/bin/python scripts/make_results.py
 #
-# Demonstrator per scenario (cloned before DDPG, the same for both algorithms): the better
-# of the two scripted references in docs/calibration-table.md: pure pursuit (heuristic)
-# on 3v1-fan, lead pursuit (intercept) on 3v1-triangle and 5v2.
+# Per scenario (the same for both algorithms):
+# - 3v1-fan: demonstrator pure pursuit (heuristic), 1100 episodes, seeds 0 and 1; the
+#   run whose best greedy probe is higher is shipped (probe seeds are disjoint from the
+#   evaluation seeds);
+# - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
+#   longer cloning phase (1200 demonstration steps, 5000 cloning updates);
+# - 5v2: demonstrator intercept, 700 episodes, seed 0.
+# The demonstrator is the better of the two scripted references in
+# docs/calibration-table.md. About 50 minutes on this machine.
 #
 # Usage: scripts/train_policies.sh [RUNS_DIR]   (default runs/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs}
 SWARMCTL=${SWARMCTL:-.venv/bin/swarmctl}
+PY=${PY:-.venv/bin/python}
 mkdir -p "$RUNS" docs/training
+printf 'bc_env_steps = 1200\nbc_updates = 5000\n' > "$RUNS/strong_bc.toml"
 
-run() {  # scenario algo demo episodes
-  "$SWARMCTL" train --scenario "$1" --algo "$2" --demo "$3" --episodes "$4" --seed 0 \
-    --out "$RUNS/$2-$1" --quiet > "$RUNS/$2-$1.log" 2>&1
-  cp "$RUNS/$2-$1/best.safetensors" "policy/checkpoints/$2-$1.safetensors"
-  cp "$RUNS/$2-$1/metrics.csv" "docs/training/$2-$1.csv"  # the curves of RESULTS.md
+run() {  # scenario algo demo episodes seed out [extra...]
+  local sc=$1 algo=$2 demo=$3 eps=$4 seed=$5 out=$6
+  shift 6
+  "$SWARMCTL" train --scenario "$sc" --algo "$algo" --demo "$demo" --episodes "$eps" \
+    --seed "$seed" --out "$out" --quiet "$@" > "$out.log" 2>&1
 }
 
-for spec in "3v1-fan heuristic 1100" "3v1-triangle intercept 1400" "5v2 intercept 700"; do
-  set -- $spec
-  run "$1" brnn "$2" "$3" &
-  run "$1" maddpg "$2" "$3" &
+ship() {  # scenario algo run_dir...: ship the run with the highest best probe
+  local sc=$1 algo=$2
+  shift 2
+  local best
+  best=$("$PY" - "$@" <<'EOF'
+import sys
+from policy.checkpoint import read_checkpoint
+runs = sys.argv[1:]
+score = [read_checkpoint(f"{r}/best.safetensors").meta["evaluation"]["probe_success"] for r in runs]
+print(runs[max(range(len(runs)), key=score.__getitem__)])
+EOF
+)
+  cp "$best/best.safetensors" "policy/checkpoints/$algo-$sc.safetensors"
+  cp "$best/metrics.csv" "docs/training/$algo-$sc.csv"
+  echo "$algo-$sc: shipped $best"
+}
+
+for algo in brnn maddpg; do
+  run 3v1-fan $algo heuristic 1100 0 "$RUNS/$algo-3v1-fan" &
+  run 3v1-fan $algo heuristic 1100 1 "$RUNS/$algo-3v1-fan-s1" &
   wait
+  ship 3v1-fan $algo "$RUNS/$algo-3v1-fan" "$RUNS/$algo-3v1-fan-s1"
 done
+for algo in brnn maddpg; do
+  run 3v1-triangle $algo intercept 1400 0 "$RUNS/$algo-3v1-triangle" \
+    --config "$RUNS/strong_bc.toml" &
+done
+wait
+for algo in brnn maddpg; do ship 3v1-triangle $algo "$RUNS/$algo-3v1-triangle"; done
+for algo in brnn maddpg; do run 5v2 $algo intercept 700 0 "$RUNS/$algo-5v2" & done
+wait
+for algo in brnn maddpg; do ship 5v2 $algo "$RUNS/$algo-5v2"; done
