@@ -39,12 +39,16 @@ async def fly_embedded(
     target_ids: Sequence[int] | None = None,
     signing_key: bytes | None = None,
     faults: FaultConfig | None = None,
+    start_on_engage: bool = True,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
     ``on_start(bridge, sitl)`` runs once both are up (tests use it to inject faults).
     ``signing_key``: 32 bytes; the bridge and the mock both sign and verify.
     ``faults``: what the mock injects (loss, latency, dead links, ...).
+    ``start_on_engage``: the mock's world waits for the first OFFBOARD setpoint, so the
+    engagement starts from the scenario's deployment as a batched-world episode does
+    (no head start for the evaders while the bridge discovers the fleet).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
     clock = ScaledClock(speedup)
@@ -70,9 +74,7 @@ async def fly_embedded(
             autopilot=autopilot,
             signing_key=signing_key,
             faults=faults,
-            # The engagement starts from the scenario's deployment, as a batched-world
-            # episode does: no head start for the evaders during discovery.
-            start_on_engage=True,
+            start_on_engage=start_on_engage,
         ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)

@@ -167,29 +167,29 @@ class SafetyLayer:
         if len(idx) < 2:
             return
         st = self.stats
+        # Every pair at once (numpy), not a Python double loop: 200 pursuers are 19,900
+        # pairs, and the tick must stay well inside its period.
+        pi, vi = p[idx], v[idx]
+        first, second = np.triu_indices(len(idx), 1)
+        r = pi[first] - pi[second]
+        d = np.linalg.norm(r, axis=-1)
+        st.min_separation_seen_m = min(st.min_separation_seen_m, float(d.min()))
+        if d_min <= 0:
+            return
+        up = np.array([0.0, 0.0, 1.0])
+        nrm = np.where(d[:, None] > 1e-6, r / np.maximum(d, 1e-12)[:, None], up)
+        closing = np.maximum(-((vi[first] - vi[second]) * nrm).sum(axis=-1), 0.0)
+        # Both brake: relative deceleration twice one vehicle's authority.
+        stop = closing**2 / (4.0 * self.a_lat_m_s2) + closing * self.config.reaction_s
+        near = d - stop < d_min
         push = np.zeros_like(acc)
-        for ii, i in enumerate(idx):
-            for j in idx[ii + 1 :]:
-                r = p[i] - p[j]
-                d = float(np.linalg.norm(r))
-                st.min_separation_seen_m = min(st.min_separation_seen_m, d)
-                if d_min <= 0:
-                    continue
-                nrm = r / d if d > 1e-6 else np.array([0.0, 0.0, 1.0])
-                closing = max(-float(np.dot(v[i] - v[j], nrm)), 0.0)
-                # Both brake: relative deceleration twice one vehicle's authority.
-                stop = closing**2 / (4.0 * self.a_lat_m_s2) + closing * self.config.reaction_s
-                if d - stop < d_min:
-                    push[i] += nrm
-                    push[j] -= nrm
-        for i in idx:
-            norm = float(np.linalg.norm(push[i]))
-            if norm < 1e-9:
-                continue
-            nrm = push[i] / norm
-            toward = float(np.dot(acc[i], nrm))
+        np.add.at(push, idx[first[near]], nrm[near])
+        np.add.at(push, idx[second[near]], -nrm[near])
+        for i in idx[np.linalg.norm(push[idx], axis=-1) >= 1e-9]:
+            away = push[i] / float(np.linalg.norm(push[i]))
+            toward = float(np.dot(acc[i], away))
             # Drop the part of the command that closes in, add full authority away.
-            acc[i] = acc[i] - min(toward, 0.0) * nrm + self.a_lat_m_s2 * nrm
+            acc[i] = acc[i] - min(toward, 0.0) * away + self.a_lat_m_s2 * away
             touched[i] = True
             st.separation_corrections += 1
 
