@@ -17,8 +17,10 @@ ground station's identity (system 255, component 190 by default), MAVLink 2 only
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import re
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -49,6 +51,7 @@ FrameRecorder = Callable[[bytes], None]
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
+RCVBUF_BYTES = 4 << 20
 
 _URL = re.compile(r"^(udpin|udp|udpout|tcp):(\[[^\]]+\]|[^:]+):(\d{1,5})$")
 
@@ -187,6 +190,13 @@ class MavLink:
         except OSError as exc:
             raise LinkError(str(u), f"cannot open: {exc.strerror or exc}") from exc
         self._transport = transport
+        raw = transport.get_extra_info("socket")
+        if raw is not None and u.kind != "tcp":
+            # A loaded host that stalls the loop for a moment must not lose the burst of
+            # telemetry that arrived meanwhile in a small kernel buffer (Linux caps this
+            # at net.core.rmem_max).
+            with contextlib.suppress(OSError):
+                raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         sock = transport.get_extra_info("sockname")
         if sock is not None:
             self.local_address = (str(sock[0]), int(sock[1]))
