@@ -19,7 +19,9 @@ ids, refused by signing), ``datagrams_bad`` (no well-formed frame at all) or
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
+import socket
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -108,7 +110,12 @@ class UdpLink(asyncio.DatagramProtocol):
     ) -> UdpLink:
         loop = asyncio.get_running_loop()
         link = cls(name, destination, on_message, verifier=verifier, faults=faults)
-        await loop.create_datagram_endpoint(lambda: link, local_addr=bind)
+        transport, _ = await loop.create_datagram_endpoint(lambda: link, local_addr=bind)
+        raw = transport.get_extra_info("socket")
+        if raw is not None:
+            # A stalled host must not drop a burst of commands in a small kernel buffer.
+            with contextlib.suppress(OSError):
+                raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         return link
 
     @property
