@@ -476,6 +476,8 @@ class _Engagement:
                     return
                 self.ctl.streaming.add(v.sysid)  # level setpoints first, as PX4 wants
                 await self.b.clock.sleep(self.cfg.stream_before_s)
+                if self.outcome is not None or v.released:
+                    return  # ended meanwhile: hold_all holds it, never switch it back in
                 try:
                     await set_mode(
                         self.reg, v, v.autopilot.offboard_mode(), policy=self.cfg.commands
