@@ -54,14 +54,17 @@ METHOD = """## How the learned policies were trained
   The shipped actor is the best of the greedy probes (200 episodes on seeds disjoint
   from the evaluation seeds, one a minute). Budgets: 1100 episodes on 3v1-fan (best of
   seeds 0 and 1 by probe, for each algorithm), 1400 on 3v1-triangle (longer cloning
-  phase), 700 on 5v2; `scripts/train_policies.sh` runs it all (about 50 minutes here).
+  phase), on 5v2 the better by probe of 700 episodes and 450 with the longer cloning
+  phase; `scripts/train_policies.sh` runs it all (about an hour here).
 - What DDPG added: on 3v1-fan it took BRNN from the clone of pure pursuit (74.5-79 %
   probe) to 93.5 % (seed 0) and 100 % (seed 1, shipped: 99.9 % on the 1000 evaluation
   episodes) within 1100 episodes; MADDPG's runs fell below their clone and recovered
   to 86 % probe at best (shipped, 82.5 % on evaluation). On 3v1-triangle and 5v2 the
   best probe of both algorithms was the cloned actor before DDPG: within these budgets
   DDPG fine-tuning lowered success there, so those checkpoints are behaviour clones of
-  the intercept reference and do not exceed it.
+  the intercept reference and do not exceed it. On 5v2 the MADDPG clone with the longer
+  cloning phase (5000 updates) is the better clone and beats BRNN: with parameters
+  shared across five agents the BRNN clone stays further from the demonstrator.
 - Why the anchor: plain DDPG from the cloned actor fell from 75 % to 6 % probe success on
   3v1-fan within 3000 updates; a fixed anchor weight of 1.0 kept the actor at the clone
   (mean squared deviation 1e-3) and learned nothing; 0.2 moves it and keeps it flying.

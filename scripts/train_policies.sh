@@ -11,9 +11,10 @@
 #   evaluation seeds);
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
 #   longer cloning phase (1200 demonstration steps, 5000 cloning updates);
-# - 5v2: demonstrator intercept, 700 episodes, seed 0.
+# - 5v2: demonstrator intercept, seed 0, two recipes: 700 episodes, and 450 episodes with
+#   the longer cloning phase; the run with the higher best probe is shipped.
 # The demonstrator is the better of the two scripted references in
-# docs/calibration-table.md. About 50 minutes on this machine.
+# docs/calibration-table.md. About an hour on this machine.
 #
 # Usage: scripts/train_policies.sh [RUNS_DIR]   (default runs/)
 set -euo pipefail
@@ -62,4 +63,8 @@ wait
 for algo in brnn maddpg; do ship 3v1-triangle $algo "$RUNS/$algo-3v1-triangle"; done
 for algo in brnn maddpg; do run 5v2 $algo intercept 700 0 "$RUNS/$algo-5v2" & done
 wait
-for algo in brnn maddpg; do ship 5v2 $algo "$RUNS/$algo-5v2"; done
+for algo in brnn maddpg; do
+  run 5v2 $algo intercept 450 0 "$RUNS/$algo-5v2-bc5k" --config "$RUNS/strong_bc.toml" &
+done
+wait
+for algo in brnn maddpg; do ship 5v2 $algo "$RUNS/$algo-5v2" "$RUNS/$algo-5v2-bc5k"; done
