@@ -3,10 +3,10 @@
 Applied every tick to the team's actions (physical ``(a_theta, a_psi, a_n)``, ENU), after
 the policy (or its rule-based fallback) and before encoding:
 
-- **Separation**: when two pursuers are closer than ``min_separation_m`` plus the distance
-  their closing speed needs to stop, each one's commanded acceleration loses its
-  component toward the other and gains a repulsive one away from it at the vehicle's
-  full lateral authority.
+- **Separation**: when two pursuers are closer than ``min_separation_m``, or their
+  closest approach within ``horizon_s`` (on current velocities) would be, each one's
+  commanded acceleration loses its component toward the other and gains one at full
+  lateral authority that widens the miss (straight apart when already too close).
 - **Geofence**: the scenario's arena cylinder shrunk by ``fence_margin_m`` (wall, floor
   and ceiling). When a pursuer's stopping point (braking distance at full authority plus
   ``reaction_s`` of flight at its current speed, which covers the attitude lag and the
@@ -41,12 +41,17 @@ class SafetyConfig:
     flight time before a correction bites (attitude lag, latency, one tick)."""
 
     enabled: bool = True
-    fence_margin_m: float = 20.0
-    min_separation_m: float = 15.0
+    # 0: the fence stands on the arena's own wall, floor and ceiling. The world already
+    # clamps every vehicle to that band; a fence inside it kept pursuers 20 m (plus their
+    # stopping distance) below evaders hugging the ceiling, out of capture range, and cut
+    # the rule-based pursuer's 3v1-fan success from 77 % to 50 % in the batched world.
+    fence_margin_m: float = 0.0
+    min_separation_m: float = 8.0  # well inside capture radius x 2: teams still close in
     reaction_s: float = 0.8
+    horizon_s: float = 2.0  # how far ahead pursuer-pursuer closest approaches are predicted
 
     def __post_init__(self) -> None:
-        for name in ("fence_margin_m", "min_separation_m", "reaction_s"):
+        for name in ("fence_margin_m", "min_separation_m", "reaction_s", "horizon_s"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"safety {name} must be a finite number >= 0, got {v!r}")
@@ -177,11 +182,25 @@ class SafetyLayer:
         if d_min <= 0:
             return
         up = np.array([0.0, 0.0, 1.0])
-        nrm = np.where(d[:, None] > 1e-6, r / np.maximum(d, 1e-12)[:, None], up)
-        closing = np.maximum(-((vi[first] - vi[second]) * nrm).sum(axis=-1), 0.0)
-        # Both brake: relative deceleration twice one vehicle's authority.
-        stop = closing**2 / (4.0 * self.a_lat_m_s2) + closing * self.config.reaction_s
-        near = d - stop < d_min
+        away_now = np.where(d[:, None] > 1e-6, r / np.maximum(d, 1e-12)[:, None], up)
+        # Closest approach within the horizon on the current velocities: only a real near
+        # miss acts. Two pursuers converging on one evader from opposite sides is the
+        # team's job; their paths crossing is not (a closing-speed rule fired on the
+        # former and cut the rule-based pursuer's captures from 88 % to 10 %).
+        w = vi[first] - vi[second]
+        ww = (w * w).sum(axis=-1)
+        t_star = np.clip(-(r * w).sum(axis=-1) / np.maximum(ww, 1e-9), 0.0, self.config.horizon_s)
+        miss = r + w * t_star[:, None]
+        d_star = np.linalg.norm(miss, axis=-1)
+        side = np.cross(w, up)  # dead head-on: sideways, opposite for the two
+        n_side = np.linalg.norm(side, axis=-1)
+        sideways = np.where(n_side[:, None] > 1e-9, side / np.maximum(n_side, 1e-12)[:, None], up)
+        widen = np.where(
+            d_star[:, None] > 1e-3, miss / np.maximum(d_star, 1e-12)[:, None], sideways
+        )
+        guard = 1.1 * d_min  # a 10 % buffer: the noise on a vehicle is not predicted
+        nrm = np.where((d < guard)[:, None], away_now, widen)
+        near = (d < guard) | (d_star < guard)
         push = np.zeros_like(acc)
         np.add.at(push, idx[first[near]], nrm[near])
         np.add.at(push, idx[second[near]], -nrm[near])
