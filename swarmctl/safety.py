@@ -7,11 +7,12 @@ the policy (or its rule-based fallback) and before encoding:
   closest approach within ``horizon_s`` (on current velocities) would be, each one's
   commanded acceleration loses its component toward the other and gains one at full
   lateral authority that widens the miss (straight apart when already too close).
-- **Geofence**: the scenario's arena cylinder shrunk by ``fence_margin_m`` (wall, floor
-  and ceiling). When a pursuer's stopping point (braking distance at full authority plus
-  ``reaction_s`` of flight at its current speed, which covers the attitude lag and the
-  link latency) lies outside, the offending component of its commanded acceleration is
-  replaced by full authority back inside. The fence wins over separation: it acts last.
+- **Geofence**: the scenario's arena cylinder, its wall moved in by ``fence_margin_m``,
+  its floor and ceiling by ``vertical_margin_m``. When a pursuer's stopping point
+  (braking distance at full authority plus ``reaction_s`` of flight at its current
+  speed, which covers the attitude lag and the link latency) lies outside, the
+  offending component of its commanded acceleration is replaced by full authority back
+  inside. The fence wins over separation: it acts last.
 
 Why accelerations: an action is a thrust vector, ``g (a_n u - e_z)`` is the acceleration
 it commands, so corrections add in that space and map back one-to-one onto an action
@@ -36,22 +37,30 @@ __all__ = ["SafetyConfig", "SafetyLayer", "SafetyStats"]
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """``fence_margin_m``: how far inside the arena's wall, floor and ceiling the fence
-    stands; ``min_separation_m``: the closest two pursuers may come; ``reaction_s``: the
-    flight time before a correction bites (attitude lag, latency, one tick)."""
+    """``fence_margin_m``: how far inside the arena's wall the fence stands;
+    ``vertical_margin_m``: how far above its floor and below its ceiling;
+    ``min_separation_m``: the closest two pursuers may come; ``reaction_s``: the flight
+    time before a correction bites (attitude lag, latency, one tick)."""
 
     enabled: bool = True
-    # 0: the fence stands on the arena's own wall, floor and ceiling. The world already
-    # clamps every vehicle to that band; a fence inside it kept pursuers 20 m (plus their
-    # stopping distance) below evaders hugging the ceiling, out of capture range, and cut
-    # the rule-based pursuer's 3v1-fan success from 77 % to 50 % in the batched world.
-    fence_margin_m: float = 0.0
+    fence_margin_m: float = 20.0
+    # Floor and ceiling: the world already clamps every vehicle to the arena's band, and
+    # evaders hug the ceiling. A fence 20 m inside it kept pursuers (plus their stopping
+    # distance) out of capture range below them, and cut the rule-based pursuer's
+    # 3v1-fan success from 77 % to 50 % in the batched world; 2 m costs nothing.
+    vertical_margin_m: float = 2.0
     min_separation_m: float = 8.0  # well inside capture radius x 2: teams still close in
     reaction_s: float = 0.8
     horizon_s: float = 2.0  # how far ahead pursuer-pursuer closest approaches are predicted
 
     def __post_init__(self) -> None:
-        for name in ("fence_margin_m", "min_separation_m", "reaction_s", "horizon_s"):
+        for name in (
+            "fence_margin_m",
+            "vertical_margin_m",
+            "min_separation_m",
+            "reaction_s",
+            "horizon_s",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"safety {name} must be a finite number >= 0, got {v!r}")
@@ -92,14 +101,15 @@ class SafetyLayer:
         self.bounds = bounds
         arena = scenario.arena
         m = self.config.fence_margin_m
-        if arena.alt_max_m - arena.alt_min_m <= 2 * m or arena.radius_m <= m:
+        vm = self.config.vertical_margin_m
+        if arena.alt_max_m - arena.alt_min_m <= 2 * vm or arena.radius_m <= m:
             raise ValueError(
                 f"safety fence_margin_m {m} leaves no room in the arena "
                 f"(radius {arena.radius_m} m, {arena.alt_min_m}..{arena.alt_max_m} m)"
             )
         self.fence_radius_m = arena.radius_m - m
-        self.floor_m = arena.alt_min_m + m
-        self.ceiling_m = arena.alt_max_m - m
+        self.floor_m = arena.alt_min_m + vm
+        self.ceiling_m = arena.alt_max_m - vm
         n_max = bounds.n_max
         tilt = tilt_max_rad if tilt_max_rad is not None else math.pi / 2 - bounds.theta_min_rad
         # Level-flight lateral authority: bounded by the tilt and by n_max.

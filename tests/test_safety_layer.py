@@ -144,4 +144,6 @@ def test_bad_safety_settings_are_refused_by_name(bad: dict[str, float]) -> None:
 
 def test_a_margin_wider_than_the_arena_is_refused() -> None:
     with pytest.raises(ValueError, match="no room"):
-        SafetyLayer(SC, B, SafetyConfig(fence_margin_m=200.0))
+        SafetyLayer(SC, B, SafetyConfig(vertical_margin_m=200.0))
+    with pytest.raises(ValueError, match="no room"):
+        SafetyLayer(SC, B, SafetyConfig(fence_margin_m=SC.arena.radius_m))
