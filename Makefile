@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ENGAGE_ARGS ?=
 
-.PHONY: install engage mosquitto test lint calibration clean
+.PHONY: install engage mosquitto test lint calibration results clean
 
 install: $(STAMP)
 
@@ -37,6 +37,10 @@ test: install mosquitto lint
 calibration: install
 	$(VENV)/bin/swarmctl eval --scenario all --policy heuristic,intercept --episodes 1000 \
 	  --seed 0 --markdown docs/calibration-table.md
+
+# RESULTS.md and its figures (1000 episodes per policy and scenario, the shipped checkpoints).
+results: install
+	$(PY) scripts/make_results.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
