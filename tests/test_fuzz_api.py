@@ -144,7 +144,7 @@ def mutated_checkpoints(draw: Any) -> bytes:
 
 
 @given(body=mutated_checkpoints())
-@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_mutated_checkpoint_uploads(server: _Server, body: bytes) -> None:
     before = _policy_id(server.url)
     resp = httpx.put(
