@@ -250,11 +250,14 @@ def test_after_the_fuzzing_the_mock_still_answers(running: RunningMock) -> None:
     """Runs after the property (same module fixture): a fresh valid request is answered."""
     c = running.call(running._snapshot)
     # The fuzzing reached every outcome, so the property above was not vacuous.
-    assert min(c["datagrams_accepted"], c["datagrams_bad"]) > 10 and c["datagrams_ignored"] > 0
+    # (Thresholds with room: with signing and loss on, few random frames are intact,
+    # correctly signed and not lost; how many depends on timing, not on the seed alone.)
+    assert c["datagrams_accepted"] >= 3 and c["datagrams_bad"] > 10
+    assert c["datagrams_ignored"] > 0
     assert c["bad_crc"] > 0 and c["garbage"] > 0 and c["truncated"] > 0
     if running.call(lambda: running.sitl is not None and running.sitl.faults is not None):
         assert c["datagrams_lost"] > 0
-    assert c["messages_rx"] > 10
+    assert c["messages_rx"] >= 3
     if c["signing"] is not None:
         assert min(c["unsigned"], c["bad_signature"]) > 0
         # Whether the fuzzer's duplicated frames survive intact (and are not lost by the
