@@ -27,7 +27,7 @@ from sitl_mock.evader import evader_actions
 from sitl_mock.kinematics import VehicleLimits, attitude_rpy, step_point_mass
 from sitl_mock.scenario import Scenario
 
-__all__ = ["BatchedWorld", "Outcome", "StepResult", "TeamState", "limits_of"]
+__all__ = ["BatchedWorld", "Outcome", "StepResult", "TeamState", "judge", "limits_of"]
 
 
 class Outcome(enum.IntEnum):
@@ -76,6 +76,27 @@ def limits_of(cfg: object) -> VehicleLimits:
         attitude_tau_s=cfg.attitude_tau_s,  # type: ignore[attr-defined]
         accel_sigma_m_s2=cfg.accel_sigma_m_s2,  # type: ignore[attr-defined]
     )
+
+
+def judge(
+    scenario: Scenario,
+    p_pos: torch.Tensor,
+    p_active: torch.Tensor,
+    e_pos: torch.Tensor,
+    e_playing: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The capture and escape rules, once: ``(captured_now, escaped_now)``, ``(B, Ne)``.
+
+    An evader still playing is captured when at least ``capture.count`` active pursuers
+    are within ``capture.radius_m`` of it; one not captured and beyond the arena radius
+    has escaped. The world judges its own state with it and the bridge judges telemetry.
+    """
+    dist = torch.linalg.vector_norm(e_pos.unsqueeze(2) - p_pos.unsqueeze(1), dim=-1)
+    inside = (dist <= scenario.capture.radius_m) & p_active.unsqueeze(1)
+    captured = e_playing & (inside.sum(dim=-1) >= scenario.capture.count)
+    radial = torch.linalg.vector_norm(e_pos[..., :2], dim=-1)
+    escaped = e_playing & ~captured & (radial > scenario.arena.radius_m)
+    return captured, escaped
 
 
 class BatchedWorld:
@@ -315,12 +336,8 @@ class BatchedWorld:
 
     def _judge(self, run: torch.Tensor) -> StepResult:
         sc = self.scenario
-        dist = (self.e_pos.unsqueeze(2) - self.p_pos.unsqueeze(1)).norm(dim=-1)  # (B, Ne, Np)
-        inside = (dist <= sc.capture.radius_m) & self.p_active.unsqueeze(1)
         playing = self.e_active & run.view(-1, 1)
-        captured_now = playing & (inside.sum(dim=-1) >= sc.capture.count)
-        radial = torch.linalg.vector_norm(self.e_pos[..., :2], dim=-1)
-        escaped_now = playing & ~captured_now & (radial > sc.arena.radius_m)
+        captured_now, escaped_now = judge(sc, self.p_pos, self.p_active, self.e_pos, playing)
         t_now = self.t_s
         self.e_captured_at_s = torch.where(
             captured_now, t_now.view(-1, 1).expand_as(self.e_captured_at_s), self.e_captured_at_s

@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from sitl_mock.world import TeamState
+from sitl_mock.world import TeamState, judge
 from swarmctl.autopilots import ArduPilotCopter
 from swarmctl.autopilots.ardupilot import GUID_OPTIONS_THRUST_AS_THRUST
 from swarmctl.bridge import Bridge
@@ -371,17 +371,16 @@ class _Engagement:
         p = state.p_pos[0].numpy()
         e = state.e_pos[0].numpy()
         self.result.trajectory.append((t, p.copy(), e.copy()))
-        active = state.p_active[0].numpy()
         cap = self.sc.capture
+        # The world's own rules (sitl_mock.world.judge), applied to telemetry.
+        playing = torch.from_numpy(self.ctl.e_active.copy()).unsqueeze(0)
+        captured, escaped = judge(self.sc, state.p_pos, state.p_active, state.e_pos, playing)
         for j, sysid in enumerate(self.b.target_ids):
-            if not self.ctl.e_active[j]:
-                continue
-            d = np.linalg.norm(p - e[j], axis=1)
-            if int(((d <= cap.radius_m) & active).sum()) >= cap.count:
+            if bool(captured[0, j]):
                 self.ctl.e_active[j] = False
                 self.captured_at[sysid] = t
                 self.event("captured", sysid, f"evader {sysid} captured at {t:.1f} s")
-            elif math.hypot(e[j][0], e[j][1]) > self.sc.arena.radius_m:
+            elif bool(escaped[0, j]):
                 self.event("escaped", sysid, f"evader {sysid} left the arena at {t:.1f} s")
                 self.finish("escaped", f"evader {sysid} escaped")
                 return
