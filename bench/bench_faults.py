@@ -28,6 +28,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from policy.evaluate import wilson_interval
+
 CELLS: dict[str, dict[str, Any]] = {
     "base": {},
     "loss10": {"loss_pct": 10.0},
@@ -102,16 +104,6 @@ def _one(job: tuple[str, str, str, int, float]) -> dict[str, Any]:
     }
 
 
-def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return math.nan, math.nan
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return c - h, c + h
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--scenario", default="3v1-triangle")
@@ -166,7 +158,7 @@ def main() -> None:
             rs = [r for r in rows if r["policy"] == p and r["cell"] == c]
             n = len(rs)
             k = sum(r["outcome"] == "captured" for r in rs)
-            lo, hi = _wilson(k, n)
+            lo, hi = wilson_interval(k, n) if n else (math.nan, math.nan)
             rate = k / n if n else math.nan
             if c == "base":
                 base_rate = rate
