@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import math
 import multiprocessing as mp
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -70,6 +72,7 @@ def _bridge_episode(args: tuple[str, str, int, float]) -> dict[str, Any]:
         "capture_time_s": max(times) if res.outcome == "captured" else None,  # type: ignore[type-var]
         "head_start_s": head.get("s", math.nan),
         "misses": res.loop.get("deadline_misses", 0),
+        "ticks": res.loop.get("ticks", 0),
         "reason": res.reason,
     }
 
@@ -102,7 +105,9 @@ def main() -> None:
     ap.add_argument("--policy", default="heuristic")
     ap.add_argument("--seed", type=int, default=0, help="first seed")
     ap.add_argument("--workers", type=int, default=1, help="engagements flown in parallel")
+    ap.add_argument("--json", type=Path, default=None, help="write every episode, both paths, here")
     args = ap.parse_args()
+    dump: dict[str, Any] = {"args": vars(args) | {"json": str(args.json)}, "scenarios": {}}
     torch.set_num_threads(1)
     seeds = list(range(args.seed, args.seed + args.episodes))
     print(
@@ -111,17 +116,23 @@ def main() -> None:
     )
     print(
         f"{'scenario':<14} {'path':<7} {'n':>4} {'success':>8} {'95 % CI':>14} "
-        f"{'capture s':>10} {'agree':>6} {'head s':>7} {'misses':>7}"
+        f"{'capture s':>10} {'agree':>6} {'head s':>7} {'miss/tick':>9}"
     )
     for name in args.scenarios.split(","):
         t0 = time.perf_counter()
         world = [_world_episode(name, args.policy, s) for s in seeds]
         jobs = [(name, args.policy, s, args.speedup) for s in seeds]
-        if args.workers > 1:
-            with mp.get_context("spawn").Pool(args.workers) as pool:
-                bridge = pool.map(_bridge_episode, jobs)
-        else:
-            bridge = [_bridge_episode(j) for j in jobs]
+        bridge: list[dict[str, Any]] = []
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            for r in pool.imap(_bridge_episode, jobs):
+                bridge.append(r)
+                if len(bridge) % 10 == 0:
+                    print(
+                        f"  {name}: {len(bridge)}/{len(jobs)} engagements, "
+                        f"{time.perf_counter() - t0:.0f} s",
+                        flush=True,
+                    )
+        dump["scenarios"][name] = {"world": world, "bridge": bridge}
         agree = sum(b["outcome"] == w["outcome"] for b, w in zip(bridge, world, strict=True))
         for label, rows in (("world", world), ("bridge", bridge)):
             sr, (lo, hi), ct, n = _summary(rows)
@@ -129,7 +140,8 @@ def main() -> None:
             if label == "bridge":
                 heads = [r["head_start_s"] for r in rows if math.isfinite(r["head_start_s"])]
                 head = sum(heads) / len(heads) if heads else math.nan
-                extra = f"{agree:>6} {head:>7.2f} {sum(r['misses'] for r in rows):>7}"
+                ticks = sum(r["ticks"] for r in rows) or 1
+                extra = f"{agree:>6} {head:>7.2f} {sum(r['misses'] for r in rows) / ticks:>7.4f}"
             print(
                 f"{name:<14} {label:<7} {n:>4} {100 * sr:>7.1f}% "
                 f"{f'{100 * lo:.1f}-{100 * hi:.1f}':>14} "
@@ -147,6 +159,8 @@ def main() -> None:
         )
         for r in aborted[:3]:
             print(f"    aborted seed {r['seed']}: {r['reason']}")
+        if args.json is not None:
+            args.json.write_text(json.dumps(dump, indent=1))
 
 
 if __name__ == "__main__":
