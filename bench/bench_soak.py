@@ -8,7 +8,10 @@ memory (VmRSS) after the first engagement (the warm baseline) and at the end, it
 engagements started and resolved (each must end as captured, escaped or timeout; an
 engagement still flying or lost counts as unresolved), outcomes, deadline misses per tick.
 
-    .venv/bin/python bench/bench_soak.py --duration-s 300 --speedup 10
+    .venv/bin/python bench/bench_soak.py --sim-s 3600 --speedup 8
+
+``--sim-s`` runs until the engagements' simulated time adds up to that much (the issue's
+"one hour of simulated engagements"); ``--duration-s`` bounds the wall time instead.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
+import math
 import sys
 import time
 from collections import Counter
@@ -56,6 +60,7 @@ async def soak(args: argparse.Namespace) -> int:
     outcomes: Counter[str] = Counter()
     started = resolved = 0
     misses = ticks = 0
+    sim_s = 0.0
     rss_warm = None
     rss_samples: list[tuple[float, float]] = []
     t0 = time.monotonic()
@@ -63,7 +68,7 @@ async def soak(args: argparse.Namespace) -> int:
     async with plane:
         client = httpx.AsyncClient(base_url=plane.url or "", timeout=30)
         async with client:
-            while time.monotonic() - t0 < args.duration_s:
+            while time.monotonic() - t0 < args.duration_s and sim_s < args.sim_s:
                 r = await client.post("/engagements", json={"seed": started}, headers=auth)
                 if r.status_code != 202:
                     print(f"start refused: {r.status_code} {r.text[:200]}", flush=True)
@@ -84,6 +89,7 @@ async def soak(args: argparse.Namespace) -> int:
                 ):
                     resolved += 1
                 outcomes[str(eng.get("outcome"))] += 1
+                sim_s += float(eng.get("t_engagement_s") or 0.0)
                 loop = status.get("loop") or {}
                 misses += int(loop.get("deadline_misses") or 0)
                 ticks += int(loop.get("ticks") or 0)
@@ -95,14 +101,17 @@ async def soak(args: argparse.Namespace) -> int:
                 if started % 5 == 0:
                     print(
                         f"  {time.monotonic() - t0:6.0f} s: {started} engagements, "
-                        f"RSS {rss:.1f} MiB",
+                        f"{sim_s:.0f} simulated s, RSS {rss:.1f} MiB",
                         flush=True,
                     )
     rss_end = rss_samples[-1][1] if rss_samples else float("nan")
     warm = rss_warm if rss_warm is not None else float("nan")
     print()
     print(f"scenario {sc.label}, policy {args.policy}, speedup {args.speedup}")
-    print(f"wall {time.monotonic() - t0:.0f} s, engagements started {started}, resolved {resolved}")
+    print(
+        f"wall {time.monotonic() - t0:.0f} s, simulated engagement time {sim_s:.0f} s, "
+        f"engagements started {started}, resolved {resolved}"
+    )
     print(f"outcomes: {dict(outcomes)}")
     print(f"deadline misses: {misses} of {ticks} ticks ({misses / max(ticks, 1) * 100:.2f} %)")
     print(
@@ -119,11 +128,16 @@ async def soak(args: argparse.Namespace) -> int:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--duration-s", type=float, default=300.0, help="wall seconds to run")
+    ap.add_argument("--duration-s", type=float, default=float("inf"), help="wall seconds, at most")
+    ap.add_argument(
+        "--sim-s", type=float, default=float("inf"), help="simulated engagement seconds to fly"
+    )
     ap.add_argument("--scenario", default="3v1-triangle")
     ap.add_argument("--policy", default="heuristic", help="heuristic, brnn, a checkpoint")
     ap.add_argument("--speedup", type=float, default=10.0)
     args = ap.parse_args()
+    if not (math.isfinite(args.duration_s) or math.isfinite(args.sim_s)):
+        ap.error("give --sim-s (simulated seconds) or --duration-s (wall seconds)")
     if not 0 < args.speedup <= 15:
         ap.error("--speedup must be in (0, 15]")
     raise SystemExit(asyncio.run(soak(args)))
