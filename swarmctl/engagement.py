@@ -37,6 +37,7 @@ from swarmctl.errors import (
     ParamError,
     SwarmctlError,
 )
+from swarmctl.link import LinkEvent
 from swarmctl.protocol import (
     MAV_PARAM_TYPE_INT32,
     CommandPolicy,
@@ -154,6 +155,10 @@ class _Engagement:
         log.info("%s %s: %s", kind, sysid if sysid is not None else "-", text)
         if self.on_event is not None:
             self.on_event(ev)
+
+    def on_link(self, ev: LinkEvent) -> None:
+        """A tcp link dropped, failed to connect or came back (swarmctl.link)."""
+        self.event(f"link-{ev.kind}", None, f"{ev.url}: {ev.text}")
 
     def finish(self, outcome: Outcome, reason: str) -> None:
         if self.outcome is None:
@@ -523,6 +528,8 @@ class _Engagement:
     async def run(self) -> EngagementResult:
         self.reg.mode_listeners.append(self.on_mode)
         self.ctl.listeners.append(self.on_tick)
+        for link in self.b.links:
+            link.listeners.append(self.on_link)
         self.ctl.on_event = lambda kind, text: self.event(kind, None, text)
         task = asyncio.current_task()
         try:
@@ -544,6 +551,8 @@ class _Engagement:
             await self.hold_all()
             self.reg.mode_listeners.remove(self.on_mode)
             self.ctl.listeners.remove(self.on_tick)
+            for link in self.b.links:
+                link.listeners.remove(self.on_link)
             self.ctl.on_event = None
         r = self.result
         r.outcome = self.outcome or "aborted"

@@ -5,7 +5,15 @@ One :class:`MavLink` per connection URL, written as mavutil writes them:
 - ``udpin:HOST:PORT`` (also ``udp:``): listen; replies go to whoever sent to us, and each
   vehicle is answered at the address its heartbeats come from;
 - ``udpout:HOST:PORT``: send to a fixed peer (the PX4 API-link layout, 14540 + i);
-- ``tcp:HOST:PORT``: a stream connection.
+- ``tcp:HOST:PORT``: a stream connection. It reconnects by itself (as mavutil's
+  ``autoreconnect`` does, but with bounded exponential backoff and jitter, see
+  :class:`Reconnect`): a refused connection at open is retried ``start_attempts`` times
+  before :class:`~swarmctl.errors.LinkError`; a connection that drops later (the peer
+  closed it, a reset) is retried until :meth:`MavLink.close`. Every drop, failed attempt
+  and reconnection is counted in :class:`LinkStats`, logged and passed to the link's
+  ``listeners`` as a :class:`LinkEvent`. Bytes of a frame cut off by the drop are
+  discarded with the old connection's parser; sends while disconnected are dropped and
+  counted in ``send_errors`` (a setpoint stream must never queue up stale setpoints).
 
 No thread per vehicle and no blocking call: frames are decoded in the endpoint's
 ``datagram_received`` / ``data_received`` callbacks with pymavlink's ``parse_buffer`` and
@@ -19,6 +27,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
+import random
 import re
 import socket
 import time
@@ -32,11 +42,15 @@ from sitl_mock.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError, LinkUrlError
 
 __all__ = [
+    "DEFAULT_RECONNECT",
     "Address",
+    "LinkEvent",
+    "LinkListener",
     "LinkStats",
     "LinkUrl",
     "MavLink",
     "MessageHandler",
+    "Reconnect",
     "mavlink2",
     "parse_link_url",
 ]
@@ -54,6 +68,70 @@ GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
 RCVBUF_BYTES = 4 << 20
 
 _URL = re.compile(r"^(udpin|udp|udpout|tcp):(\[[^\]]+\]|[^:]+):(\d{1,5})$")
+
+
+@dataclass(frozen=True)
+class Reconnect:
+    """Bounded exponential backoff of a ``tcp`` link (wall seconds: the network's time).
+
+    The n-th retry in a row waits ``min(max_delay_s, initial_delay_s * factor**(n-1))``,
+    spread by ±``jitter`` (a fraction) so a fleet of links does not retry in lockstep.
+    The count restarts once a new connection has delivered a valid MAVLink frame (a
+    peer that accepts and at once closes is still backed off). At open, ``start_attempts``
+    connection attempts (mavutil's ``mavtcp`` makes 6) before the open fails; after a
+    drop, attempts go on until the link is closed. Each attempt is bounded by
+    ``connect_timeout_s`` (an unreachable host would otherwise hang on SYN retries).
+    """
+
+    initial_delay_s: float = 0.5
+    max_delay_s: float = 8.0
+    factor: float = 2.0
+    jitter: float = 0.1
+    start_attempts: int = 6
+    connect_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not (0 < self.initial_delay_s <= self.max_delay_s):
+            raise ValueError(
+                f"Reconnect: need 0 < initial_delay_s <= max_delay_s, got "
+                f"{self.initial_delay_s} and {self.max_delay_s}"
+            )
+        if not self.factor >= 1.0:
+            raise ValueError(f"Reconnect: factor must be >= 1, got {self.factor}")
+        if not 0.0 <= self.jitter < 1.0:
+            raise ValueError(f"Reconnect: jitter must be in [0, 1), got {self.jitter}")
+        if self.start_attempts < 1:
+            raise ValueError(f"Reconnect: start_attempts must be >= 1, got {self.start_attempts}")
+        if not self.connect_timeout_s > 0:
+            raise ValueError(
+                f"Reconnect: connect_timeout_s must be > 0, got {self.connect_timeout_s}"
+            )
+
+    def delay_s(self, retry: int, rng: random.Random) -> float:
+        """The wait before retry number ``retry`` (1, 2, ...) in a row."""
+        base = min(self.max_delay_s, self.initial_delay_s * self.factor ** max(retry - 1, 0))
+        return base * (1.0 + self.jitter * rng.uniform(-1.0, 1.0))
+
+
+DEFAULT_RECONNECT = Reconnect()
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """What happened to a stream connection: ``disconnected`` (``reason`` says why),
+    ``connect-failed`` (an attempt failed; ``retry_in_s`` until the next one) or
+    ``connected`` (``attempt`` 1 at open; a reconnection after a drop has ``reconnect``)."""
+
+    url: str
+    kind: Literal["connected", "disconnected", "connect-failed"]
+    text: str
+    attempt: int = 0
+    retry_in_s: float | None = None
+    reconnect: bool = False
+
+
+#: ``listener(event)``: called on the event loop for every :class:`LinkEvent`.
+LinkListener = Callable[[LinkEvent], None]
 
 
 @dataclass(frozen=True)
@@ -97,6 +175,10 @@ class LinkStats:
     dropped: int = 0
     handler_errors: int = 0
     send_errors: int = 0
+    # tcp: connections that dropped, failed connection attempts, reconnections made.
+    disconnects: int = 0
+    connect_failures: int = 0
+    reconnects: int = 0
     # Signing on: frames refused by the verify-first verifier (sitl_mock.signing).
     unsigned: int = 0
     mavlink1: int = 0
@@ -119,6 +201,9 @@ class LinkStats:
             "dropped": self.dropped,
             "handler_errors": self.handler_errors,
             "send_errors": self.send_errors,
+            "disconnects": self.disconnects,
+            "connect_failures": self.connect_failures,
+            "reconnects": self.reconnects,
             "unsigned": self.unsigned,
             "mavlink1": self.mavlink1,
             "bad_signature": self.bad_signature,
@@ -145,8 +230,17 @@ class MavLink:
         source_component: int = GCS_COMPID,
         recorder: FrameRecorder | None = None,
         signing: SigningConfig | None = None,
+        reconnect: Reconnect | None = DEFAULT_RECONNECT,
     ) -> None:
+        """``reconnect``: the backoff of a ``tcp`` link (None: one attempt at open, and a
+        dropped connection closes the link for good); ignored by UDP links."""
         self.url = url if isinstance(url, LinkUrl) else parse_link_url(url)
+        self.reconnect = reconnect
+        self.listeners: list[LinkListener] = []
+        self._rng = random.Random()
+        self._retry = 0  # tcp: failed attempts in a row since the last frame-bearing connection
+        self._closing = False
+        self._reconnect_task: asyncio.Task[None] | None = None
         # Signing: outgoing frames signed; incoming ones verified signature-first (never
         # pymavlink's own check, which a forged future timestamp locks out).
         self.signer = Signer(signing) if signing is not None else None
@@ -159,6 +253,7 @@ class MavLink:
         )
         self._parsers: dict[Address, Any] = {}
         self._transport: asyncio.BaseTransport | None = None
+        self._protocol: _StreamProtocol | None = None
         self._peers: dict[Address, float] = {}  # address -> last receive (monotonic)
         self._default_peer: Address | None = None
         self._warned_ids: set[int] = set()
@@ -167,46 +262,181 @@ class MavLink:
 
     # ------------------------------------------------------------------ lifecycle
     async def __aenter__(self) -> MavLink:
-        if self._transport is not None:
+        if self._transport is not None or self._closing:
             raise LinkError(str(self.url), "already open (a MavLink is not reentrant)")
         loop = asyncio.get_running_loop()
         u = self.url
         transport: Any  # a DatagramTransport or a stream Transport, by the URL's kind
+        if u.kind == "tcp":
+            self._default_peer = (u.host, u.port)
+            await self._open_tcp()
+            return self
         try:
             if u.kind == "udpin":
                 transport, _ = await loop.create_datagram_endpoint(
                     lambda: _DatagramProtocol(self), local_addr=(u.host, u.port)
                 )
-            elif u.kind == "udpout":
+            else:
                 transport, _ = await loop.create_datagram_endpoint(
                     lambda: _DatagramProtocol(self), remote_addr=(u.host, u.port)
-                )
-                self._default_peer = (u.host, u.port)
-            else:
-                transport, _ = await loop.create_connection(
-                    lambda: _StreamProtocol(self), u.host, u.port
                 )
                 self._default_peer = (u.host, u.port)
         except OSError as exc:
             raise LinkError(str(u), f"cannot open: {exc.strerror or exc}") from exc
         self._transport = transport
         raw = transport.get_extra_info("socket")
-        if raw is not None and u.kind != "tcp":
+        if raw is not None:
             # A loaded host that stalls the loop for a moment must not lose the burst of
             # telemetry that arrived meanwhile in a small kernel buffer (Linux caps this
             # at net.core.rmem_max).
             with contextlib.suppress(OSError):
                 raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-        sock = transport.get_extra_info("sockname")
-        if sock is not None:
-            self.local_address = (str(sock[0]), int(sock[1]))
+        self._set_local(transport)
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        """Close the link for good: no more reconnection attempts (also mid-backoff)."""
+        self._closing = True
+        task, self._reconnect_task = self._reconnect_task, None
+        if task is not None and task is not asyncio.current_task():
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
         if self._transport is not None:
             self._transport.close()
         self._transport = None
         self.closed.set()
+
+    @property
+    def connected(self) -> bool:
+        """A transport is up (UDP: open; tcp: connected, not between reconnections)."""
+        return self._transport is not None and not self._transport.is_closing()
+
+    def _set_local(self, transport: asyncio.BaseTransport) -> None:
+        sock = transport.get_extra_info("sockname")
+        if sock is not None:
+            self.local_address = (str(sock[0]), int(sock[1]))
+
+    # ------------------------------------------------------------------ tcp connection
+    def _notify(self, event: LinkEvent) -> None:
+        for listener in list(self.listeners):
+            try:
+                listener(event)
+            except Exception:  # a failing listener must never stop the reconnection
+                log.exception("%s: link listener failed on %s", self.url, event.kind)
+
+    async def _connect_tcp(self) -> None:
+        """One connection attempt; OSError or TimeoutError when it fails."""
+        loop = asyncio.get_running_loop()
+        u = self.url
+        timeout_s = self.reconnect.connect_timeout_s if self.reconnect is not None else None
+        async with asyncio.timeout(timeout_s):
+            transport, protocol = await loop.create_connection(
+                lambda: _StreamProtocol(self), u.host, u.port
+            )
+        if self._closing:  # closed while the attempt was in flight
+            transport.close()
+            raise ConnectionAbortedError("link closed")
+        if transport.is_closing() or self._protocol is not protocol:
+            # Dropped between connection_made and here: an attempt that failed.
+            transport.close()
+            raise ConnectionResetError("connection dropped at once")
+        protocol.established = True
+        raw = transport.get_extra_info("socket")
+        if raw is not None:
+            with contextlib.suppress(OSError):
+                raw.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._set_local(transport)
+
+    @staticmethod
+    def _why(exc: BaseException) -> str:
+        if isinstance(exc, TimeoutError):
+            return "connection attempt timed out"
+        if isinstance(exc, OSError):
+            # asyncio words a refusal "Connect call failed (addr)": say what the errno says.
+            return os.strerror(exc.errno) if exc.errno else str(exc.strerror or exc)
+        return str(exc) or type(exc).__name__
+
+    def _failed_attempt(self, exc: BaseException, attempt: int, retry_in_s: float | None) -> None:
+        self.stats.connect_failures += 1
+        why = self._why(exc)
+        text = f"connection attempt {attempt} failed ({why})" + (
+            f"; next in {retry_in_s:.2f} s" if retry_in_s is not None else ""
+        )
+        log.warning("%s: %s", self.url, text)
+        self._notify(LinkEvent(str(self.url), "connect-failed", text, attempt, retry_in_s))
+
+    async def _open_tcp(self) -> None:
+        """Connect at open: ``start_attempts`` tries with backoff, then LinkError."""
+        policy = self.reconnect
+        attempts = policy.start_attempts if policy is not None else 1
+        for attempt in range(1, attempts + 1):
+            try:
+                await self._connect_tcp()
+            except (OSError, TimeoutError) as exc:
+                last = attempt == attempts
+                self._retry += 1
+                delay = None if last or policy is None else policy.delay_s(self._retry, self._rng)
+                self._failed_attempt(exc, attempt, delay)
+                if last:
+                    tries = f" after {attempts} attempts" if attempts > 1 else ""
+                    raise LinkError(str(self.url), f"cannot open: {self._why(exc)}{tries}") from exc
+                assert delay is not None  # not the last attempt, so policy is set
+                await asyncio.sleep(delay)
+                continue
+            text = f"connected to {self.url.host}:{self.url.port}"
+            log.info("%s: %s", self.url, text)
+            self._notify(LinkEvent(str(self.url), "connected", text, attempt))
+            return
+
+    def _connection_lost(self, protocol: _StreamProtocol, exc: Exception | None) -> None:
+        if protocol is not self._protocol:
+            return  # a late callback of a connection already replaced
+        self._transport = None
+        self._protocol = None
+        # A frame cut off by the drop must not be completed by the next connection's bytes.
+        self._parsers.clear()
+        if not protocol.established:
+            return  # lost during the attempt: _connect_tcp reports it as a failed attempt
+        if self._closing:
+            self.closed.set()
+            return
+        self.stats.disconnects += 1
+        reason = f"connection lost ({self._why(exc)})" if exc is not None else "peer closed"
+        if self.reconnect is None:
+            log.warning("%s: %s; reconnection is off: link closed", self.url, reason)
+            self._notify(LinkEvent(str(self.url), "disconnected", reason))
+            self.closed.set()
+            return
+        log.warning("%s: %s; reconnecting", self.url, reason)
+        self._notify(LinkEvent(str(self.url), "disconnected", reason))
+        self._reconnect_task = asyncio.get_running_loop().create_task(
+            self._reconnect_loop(), name=f"reconnect {self.url}"
+        )
+
+    async def _reconnect_loop(self) -> None:
+        """After a drop: retry with backoff until connected or closed."""
+        policy = self.reconnect
+        assert policy is not None  # only started with reconnection on
+        attempt = 0
+        while not self._closing:
+            self._retry += 1
+            await asyncio.sleep(policy.delay_s(self._retry, self._rng))
+            attempt += 1
+            try:
+                await self._connect_tcp()
+            except (OSError, TimeoutError) as exc:
+                self._failed_attempt(exc, attempt, policy.delay_s(self._retry + 1, self._rng))
+                continue
+            self.stats.reconnects += 1
+            text = f"reconnected to {self.url.host}:{self.url.port} (attempt {attempt})"
+            log.warning("%s: %s", self.url, text)
+            self._notify(LinkEvent(str(self.url), "connected", text, attempt, reconnect=True))
+            break
+        self._reconnect_task = None
 
     # ------------------------------------------------------------------ receiving
     def _parser_for(self, addr: Address) -> Any:
@@ -250,6 +480,7 @@ class MavLink:
             if self.verifier is not None and not self._signed_ok(msg):
                 continue
             st.received += 1
+            self._retry = 0  # a connection that carries MAVLink: the backoff starts afresh
             if self.recorder is not None:
                 self.recorder(bytes(msg.get_msgbuf()))
             if self.handler is not None:
@@ -339,12 +570,22 @@ class _DatagramProtocol(asyncio.DatagramProtocol):
 
 
 class _StreamProtocol(asyncio.Protocol):
+    """One tcp connection of a link; the link reads only from its current one."""
+
     def __init__(self, link: MavLink) -> None:
         self.link = link
+        self.established = False  # set once the connection attempt has succeeded
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        # Current from its first byte: data may arrive before create_connection returns.
+        self.link._protocol = self
+        self.link._transport = transport
 
     def data_received(self, data: bytes) -> None:
-        peer = self.link._default_peer or ("tcp", 0)
-        self.link.feed(data, peer, datagram=False)
+        link = self.link
+        if self is not link._protocol:
+            return  # bytes of a replaced connection: never mixed into the new one
+        link.feed(data, link._default_peer or ("tcp", 0), datagram=False)
 
     def connection_lost(self, exc: Exception | None) -> None:
-        self.link.closed.set()
+        self.link._connection_lost(self, exc)

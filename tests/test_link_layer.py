@@ -147,7 +147,7 @@ async def test_tcp_stream_reassembles_split_frames() -> None:
 
 async def test_open_failure_is_a_link_error() -> None:
     with pytest.raises(LinkError) as err:
-        async with MavLink("tcp:127.0.0.1:1"):
+        async with MavLink("tcp:127.0.0.1:1", reconnect=None):  # one attempt, no backoff
             pass
     assert "tcp:127.0.0.1:1" in str(err.value)
 
