@@ -5,7 +5,8 @@ this one:
 
 - critic: per-agent TD targets ``y_i = r_i + γ (1 - terminal) Q'_i(s', μ'(s'))``
   (eq. 19), squared error averaged over active agents (eq. 21); a time-limit cut is
-  not terminal, so it bootstraps;
+  not terminal, so it bootstraps; for an n-step transition (``policy.replay.NStep``)
+  ``r_i`` is the discounted sum over its ``steps`` and the bootstrap ``γ^steps``;
 - actor: ascend ``Σ_i Q_i(s, μ(s))`` with every agent's action taken from the actor, so
   the gradient reaches agent j's action through every agent's Q (eq. 23); optionally
   plus ``anchor_weight`` times the squared distance to a frozen copy of the initial
@@ -73,7 +74,8 @@ class DDPGLearner:
     def update_critic(self, b: Batch) -> float:
         with torch.no_grad():
             q_next = self.critic_target(b.next_obs, self.actor_target(b.next_obs))
-            y = b.reward + self.gamma * b.not_terminal.unsqueeze(1) * q_next
+            discount = self.gamma**b.steps * b.not_terminal  # gamma for one-step transitions
+            y = b.reward + discount.unsqueeze(1) * q_next
         q = self.critic(b.obs, b.action)
         loss = _masked_mean((q - y) ** 2, b.mask)
         self.critic_opt.zero_grad(set_to_none=True)

@@ -36,6 +36,9 @@ class Transition:
     terminal: torch.Tensor  # (B,) ended by capture or escape (no bootstrap)
     done: torch.Tensor  # (B,) ended for any reason (the episode was reset)
     mask: torch.Tensor  # (B, Np) pursuers active at the step's start
+    #: (B,) env steps the reward sums over (``None``: one); an n-step transition
+    #: (``policy.replay.NStep``) bootstraps with ``gamma ** steps``.
+    steps: torch.Tensor | None = None
 
 
 @dataclass

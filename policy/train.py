@@ -11,14 +11,18 @@ Reads top to bottom (CleanRL style):
    Both algorithms get the same phase, so the comparison stays fair;
 2. critic warm-up: ``critic_warmup_updates`` critic-only updates on that data, so the
    first actor gradients come from a critic that has seen something;
-3. DDPG: every env step adds ``n_envs`` transitions and runs ``updates_per_step``
-   updates; exploration noise decays linearly from ``noise_start`` to ``noise_end``,
-   the anchor to the cloned actor from ``anchor_weight`` to ``anchor_weight_end``;
-   the actor is updated every ``policy_delay`` critic updates (TD3).
+3. DDPG: every env step adds ``n_envs`` transitions (``n_step``-step returns when
+   ``n_step > 1``, demonstrations included) and runs ``updates_per_step`` updates;
+   exploration noise decays linearly from ``noise_start`` to ``noise_end``, the anchor
+   to the cloned actor from ``anchor_weight`` to ``anchor_weight_end``; the actor is
+   updated every ``policy_delay`` critic updates (TD3).
 
 A greedy probe (no noise, fresh seeded episodes) runs every ``probe_every_s``; the
-best probed actor is ``best.safetensors``. Metrics go to ``metrics.csv``; the full
-training state (networks, targets, optimisers, counters) to ``resume.safetensors``.
+best probed actor is ``best.safetensors`` (``probe_min_success`` picks the fastest
+probe above a success rate instead of the most successful one). Metrics go to
+``metrics.csv`` and, when the ``tensorboard`` package is installed, the same scalars to
+TensorBoard event files in ``tensorboard/``; the full training state (networks,
+targets, optimisers, counters) to ``resume.safetensors``.
 Resuming restores networks, optimisers and schedules; the replay buffer and the
 episodes in flight start afresh (they are too large to checkpoint).
 """
@@ -41,11 +45,11 @@ from torch import nn
 from policy.action_head import ActionHead, action_to_unit, unit_to_action
 from policy.checkpoint import git_commit, read_checkpoint, write_checkpoint
 from policy.ddpg import DDPGLearner, make_networks
-from policy.env import PursuitEnv
+from policy.env import PursuitEnv, Transition
 from policy.errors import CheckpointError, TrainingError
 from policy.learned import action_meta
 from policy.obs import ObsSpec, build_observations
-from policy.replay import ReplayBuffer
+from policy.replay import NStep, ReplayBuffer
 from policy.reward import RewardConfig
 from sitl_mock.scenario import Scenario
 from sitl_mock.world import BatchedWorld, Outcome, limits_of
@@ -67,6 +71,9 @@ class TrainConfig(BaseModel):
     lr_actor: float = Field(1e-3, gt=0)
     lr_critic: float = Field(1e-3, gt=0)
     gamma: float = Field(0.95, gt=0, le=1)
+    n_step: int = Field(
+        1, ge=1, le=200, description="env steps per TD target (n-step returns); 1: one-step"
+    )
     tau: float = Field(0.01, gt=0, le=1, description="soft update coefficient κ")
     batch_size: int = Field(256, ge=1)
     buffer_size: int = Field(400_000, ge=1)
@@ -89,6 +96,14 @@ class TrainConfig(BaseModel):
     episodes: int | None = Field(None, ge=1)
     probe_every_s: float = Field(60.0, gt=0)
     probe_episodes: int = Field(200, ge=1)
+    probe_min_success: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="best actor: the fastest probe at or above this success rate "
+        "(a probe below it ranks after every probe at or above it); None: the highest "
+        "success rate, then the fastest",
+    )
     checkpoint_every_s: float = Field(120.0, gt=0)
     reward: RewardConfig = RewardConfig()
 
@@ -128,6 +143,21 @@ _CSV_FIELDS = [
     "probe_success",
     "probe_capture_time_s",
 ]
+
+
+#: metrics.csv columns that are no TensorBoard scalar (the step axis, a label).
+_TB_SKIP = frozenset({"env_steps", "phase"})
+
+
+def _tensorboard_writer(path: Path) -> Any:
+    """A ``SummaryWriter`` on ``path`` when the ``tensorboard`` package is installed
+    (the optional extra ``swarmctl[tensorboard]``), else ``None``: the same scalars as
+    metrics.csv, one event per CSV row, against env steps."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(log_dir=str(path))
 
 
 def _opt_tensors(prefix: str, opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], Any]:
@@ -312,6 +342,13 @@ def train(
     elif (out / "resume.safetensors").exists():
         raise TrainingError(f"{out} holds a run already: pass --resume or choose another --out")
     lr, env, buf = run.learner, run.env, run.buffer
+    nstep = NStep(cfg.n_step, cfg.gamma)
+
+    def store(tr: Transition) -> None:
+        out_tr = nstep.push(tr)
+        if out_tr is not None:
+            buf.add(out_tr)
+
     limits = limits_of(scenario.pursuer)
     t0 = time.monotonic() - run.elapsed_s
     win_success: deque[float] = deque(maxlen=200)
@@ -328,6 +365,7 @@ def train(
     writer = csv.DictWriter(csv_file, fieldnames=_CSV_FIELDS)
     if new_csv:
         writer.writeheader()
+    tb = _tensorboard_writer(out / "tensorboard")
     last_probe = last_ckpt = last_log = time.monotonic()
 
     def budget_fraction() -> float:
@@ -372,6 +410,10 @@ def train(
         }
         writer.writerow(row)
         csv_file.flush()
+        if tb is not None:
+            for key, value in row.items():
+                if key not in _TB_SKIP and not math.isnan(value):
+                    tb.add_scalar(f"train/{key}", value, global_step=run.env_steps)
         if on_progress is not None:
             on_progress(
                 Progress(
@@ -398,7 +440,7 @@ def train(
             device=run.device,
         )
         run.probe_last = (sr, ct)
-        if (sr, -ct if not math.isnan(ct) else -math.inf) > (run.best[0], -run.best[1]):
+        if _probe_key(sr, ct, cfg.probe_min_success) > _probe_key(*run.best, cfg.probe_min_success):
             run.best = (sr, ct)
             run.save_actor(
                 "best.safetensors",
@@ -424,7 +466,7 @@ def train(
                         target.shape, generator=run.noise_gen, device=run.device
                     )
                     tr = env.step((target + noise).clamp(-1.0, 1.0))
-                    buf.add(tr)
+                    store(tr)
                     obs_l.append(tr.obs)
                     act_l.append(target)
                     mask_l.append(tr.mask.float())
@@ -469,7 +511,7 @@ def train(
                         unit.shape, generator=run.noise_gen, device=run.device
                     )
                 unit = unit.clamp(-1.0, 1.0)
-            buf.add(env.step(unit))
+            store(env.step(unit))
             run.env_steps += 1
             harvest()
             if len(buf) >= cfg.batch_size:
@@ -503,8 +545,23 @@ def train(
         run.save_resume()
     finally:
         csv_file.close()
+        if tb is not None:
+            tb.close()
     best = out / "best.safetensors"
     return best if best.exists() else out / "final.safetensors"
+
+
+def _probe_key(
+    success: float, capture_time_s: float, min_success: float | None
+) -> tuple[float, ...]:
+    """Rank of a probe for ``best.safetensors`` (higher is better; see
+    ``TrainConfig.probe_min_success``)."""
+    fast = -capture_time_s if not math.isnan(capture_time_s) else -math.inf
+    if min_success is None:
+        return (success, fast)
+    if success >= min_success:
+        return (1.0, fast, success)
+    return (0.0, success, fast)
 
 
 def _mean(xs: deque[float]) -> float:
