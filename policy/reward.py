@@ -14,6 +14,9 @@
 - capture (eq. 11): ``+capture_reward`` to every active pursuer when an evader is
   captured (a capture needs several pursuers at once, so the team shares it), and
   ``escape_penalty`` (negative) to every pursuer when one escapes.
+- time cost (not in the paper, off by default): ``-time_cost_per_s * dt`` to every
+  active pursuer every step, so a longer discount horizon pays for a faster capture
+  instead of for loitering near the evader.
 
 Every constant is a per-step reward unless its name carries a unit.
 """
@@ -46,6 +49,9 @@ class RewardConfig(BaseModel):
     near_cap: float = Field(2.0, ge=1.0, description="largest D_near / D ratio rewarded")
     capture_reward: float = Field(10.0, ge=0, description="to each pursuer per captured evader")
     escape_penalty: float = Field(-10.0, le=0, description="to each pursuer per escaped evader")
+    time_cost_per_s: float = Field(
+        0.0, ge=0, description="reward taken from each active pursuer per second of pursuit"
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> RewardConfig:
@@ -97,5 +103,5 @@ def compute_reward(
     n_caught = step.captured_now.sum(dim=1).to(dense.dtype)  # (B,)
     n_escaped = step.escaped_now.sum(dim=1).to(dense.dtype)
     sparse = cfg.capture_reward * n_caught + cfg.escape_penalty * n_escaped
-    reward = dense + sparse.unsqueeze(1)
+    reward = dense + sparse.unsqueeze(1) - cfg.time_cost_per_s * scenario.timing.dt_s
     return reward * before.p_active.to(dense.dtype)

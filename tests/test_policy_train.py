@@ -1,5 +1,5 @@
 """Tiny-budget smoke runs of ``swarmctl train`` for both algorithms, resume included;
-the training knobs (n-step returns, probe selection) and TensorBoard logging."""
+the training knobs (n-step returns, probe selection, time cost) and TensorBoard logging."""
 
 from __future__ import annotations
 
@@ -18,8 +18,10 @@ from policy.ddpg import DDPGLearner, make_networks
 from policy.env import Transition
 from policy.learned import load_policy
 from policy.replay import NStep, ReplayBuffer
+from policy.reward import RewardConfig, compute_reward
 from policy.train import TrainConfig, _probe_key
 from sitl_mock import load_scenario
+from sitl_mock.world import BatchedWorld
 from swarmctl.cli import app
 
 torch.set_num_threads(1)
@@ -231,3 +233,19 @@ def test_n_step_run_records_its_knobs(tmp_path: Path) -> None:
     _train(out, "brnn", "--config", str(tmp_path / "knobs.toml"))
     cfg = read_checkpoint(out / "final.safetensors").meta["training"]["config"]
     assert cfg["n_step"] == 4 and cfg["probe_min_success"] == 0.5
+
+
+def test_time_cost_is_per_second_and_per_active_pursuer() -> None:
+    sc = load_scenario("3v1-fan")
+    world = BatchedWorld(sc, 2, seed=0)
+    world.p_active[1, 2] = False
+    before = world.team_state()
+    step = world.step(torch.zeros(2, 3, 3))
+    after = world.team_state()
+    base = compute_reward(before, after, step, sc, RewardConfig())
+    cost = compute_reward(before, after, step, sc, RewardConfig(time_cost_per_s=0.5))
+    expected = torch.full((2, 3), -0.5 * sc.timing.dt_s)
+    expected[1, 2] = 0.0  # a lost pursuer gets nothing
+    assert torch.allclose(cost - base, expected)
+    with pytest.raises(ValidationError, match="time_cost_per_s"):
+        RewardConfig(time_cost_per_s=-1.0)
