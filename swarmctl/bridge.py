@@ -21,6 +21,7 @@ from sitl_mock.signing import SigningConfig
 from swarmctl.controller import Controller
 from swarmctl.link import FrameRecorder, MavLink, mavlink2
 from swarmctl.registry import Registry, default_roster
+from swarmctl.safety import SafetyConfig
 from swarmctl.telemetry import TelemetryStore
 
 __all__ = ["Bridge"]
@@ -47,8 +48,10 @@ class Bridge:
         stale_after_s: float = 1.0,
         recorder: FrameRecorder | None = None,
         signing: SigningConfig | None = None,
+        safety: SafetyConfig | None = None,
     ) -> None:
-        """``signing``: MAVLink 2 signing on every link (sign out, verify in)."""
+        """``signing``: MAVLink 2 signing on every link (sign out, verify in);
+        ``safety``: the safety layer's settings (None: the defaults)."""
         if not urls:
             raise ValueError("at least one connection URL is needed")
         self.scenario = scenario
@@ -72,6 +75,7 @@ class Bridge:
             telemetry=self.telemetry,
             clock=self.clock,
             rate_hz=rate_hz,
+            safety=safety,
         )
         self._stack: contextlib.AsyncExitStack | None = None
         self._tasks: list[asyncio.Task[Any]] = []

@@ -14,17 +14,28 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from policy.checkpoint import MAX_CHECKPOINT_BYTES
+from sitl_mock.mavlink.faults import FaultConfig
 from swarmctl.errors import SwarmctlError
+from swarmctl.safety import SafetyConfig, SafetySettingError
 
 __all__ = [
     "ApiSettings",
     "ConfigError",
     "EngagementSettings",
     "MqttSettings",
+    "SafetySettings",
     "ServeSettings",
     "VehiclesSettings",
     "load_config",
@@ -101,6 +112,49 @@ class EngagementSettings(_Section):
     )
 
 
+_SAFE = SafetyConfig()
+
+
+class SafetySettings(_Section):
+    """The safety layer between the policy and the links (:mod:`swarmctl.safety`).
+
+    Each value is checked on its own here; against the arena (a fence at most half its
+    radius inside the wall, ...) when ``serve`` starts and when an engagement starts.
+    """
+
+    enabled: bool = Field(
+        default=_SAFE.enabled, description="false: no geofence, no separation (warned loudly)"
+    )
+    fence_margin_m: float = Field(
+        default=_SAFE.fence_margin_m, description="geofence this far inside the arena's wall"
+    )
+    vertical_margin_m: float = Field(
+        default=_SAFE.vertical_margin_m, description="and above its floor, below its ceiling"
+    )
+    min_separation_m: float = Field(
+        default=_SAFE.min_separation_m, description="closest two pursuers may come (0: off)"
+    )
+    reaction_s: float = Field(
+        default=_SAFE.reaction_s, description="flight before a correction bites (<= 5 s)"
+    )
+    horizon_s: float = Field(
+        default=_SAFE.horizon_s, description="near misses predicted this far ahead (<= 30 s)"
+    )
+
+    @field_validator(
+        "fence_margin_m", "vertical_margin_m", "min_separation_m", "reaction_s", "horizon_s"
+    )
+    @classmethod
+    def _usable(cls, v: float, info: ValidationInfo) -> float:
+        try:
+            return SafetyConfig.check_value(str(info.field_name), v)
+        except SafetySettingError as exc:
+            raise ValueError(exc.problem) from None
+
+    def to_config(self) -> SafetyConfig:
+        return SafetyConfig(**self.model_dump())
+
+
 class ServeSettings(BaseSettings):
     """Everything ``swarmctl serve`` reads."""
 
@@ -112,6 +166,12 @@ class ServeSettings(BaseSettings):
     mqtt: MqttSettings = Field(default_factory=MqttSettings)
     vehicles: VehiclesSettings = Field(default_factory=VehiclesSettings)
     engagement: EngagementSettings = Field(default_factory=EngagementSettings)
+    safety: SafetySettings = Field(default_factory=SafetySettings)
+    faults: FaultConfig = Field(
+        default_factory=FaultConfig,
+        description="what the embedded mock SITL injects (sitl_mock.mavlink.faults); "
+        "refused with vehicles.connect",
+    )
 
     @classmethod
     def settings_customise_sources(
@@ -134,7 +194,7 @@ def _describe(exc: ValidationError) -> list[str]:
     out = []
     for err in exc.errors():
         field = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"]
+        msg = str(err["msg"]).removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key (check its spelling; see deploy/swarmctl.toml)"
         out.append(f"{field}: {msg}")

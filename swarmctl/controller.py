@@ -38,7 +38,7 @@ from sitl_mock.kinematics import thrust_direction
 from sitl_mock.scenario import Scenario
 from sitl_mock.world import TeamState, limits_of
 from swarmctl.registry import Registry
-from swarmctl.safety import SafetyLayer
+from swarmctl.safety import SafetyConfig, SafetyLayer
 from swarmctl.team import act_on_active
 from swarmctl.telemetry import TelemetryStore
 
@@ -108,6 +108,7 @@ class Controller:
         telemetry: TelemetryStore,
         clock: ScaledClock,
         rate_hz: float | None = None,
+        safety: SafetyConfig | None = None,
     ) -> None:
         self.scenario = scenario
         self.policy = policy
@@ -123,7 +124,8 @@ class Controller:
         self.bounds = limits_of(scenario.pursuer).bounds
         self.stats = ControllerStats(rate_hz=self.rate_hz)
         #: geofence and separation between policy and link (replaceable: tests, config)
-        self.safety = SafetyLayer(scenario, self.bounds)
+        self.safety = SafetyLayer(scenario, self.bounds, safety)
+        self.stats.safety = self.safety.stats.as_dict()  # its settings before the first tick
         #: ``on_event(kind, text)``: fallback ticks and such (the engagement's event log)
         self.on_event: Callable[[str, str], None] | None = None
         n_p, n_e = len(telemetry.pursuer_ids), len(telemetry.target_ids)

@@ -19,6 +19,7 @@ from sitl_mock.signing import SigningConfig
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
 from swarmctl.link import FrameRecorder
+from swarmctl.safety import SafetyConfig
 
 __all__ = ["fly_embedded"]
 
@@ -40,6 +41,7 @@ async def fly_embedded(
     signing_key: bytes | None = None,
     faults: FaultConfig | None = None,
     start_on_engage: bool = True,
+    safety: SafetyConfig | None = None,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
@@ -49,6 +51,7 @@ async def fly_embedded(
     ``start_on_engage``: the mock's world waits for the first OFFBOARD setpoint, so the
     engagement starts from the scenario's deployment as a batched-world episode does
     (no head start for the evaders while the bridge discovers the fleet).
+    ``safety``: the bridge's safety layer settings (None: the defaults).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
     clock = ScaledClock(speedup)
@@ -62,6 +65,7 @@ async def fly_embedded(
         pursuer_ids=pursuer_ids,
         target_ids=target_ids,
         signing=signing,
+        safety=safety,
     )
     async with bridge:
         local = bridge.links[0].local_address

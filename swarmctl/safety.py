@@ -23,7 +23,7 @@ Counters say how often each correction acted; the controller exposes them in its
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,15 +32,40 @@ import torch
 from sitl_mock.kinematics import GRAVITY_M_S2, ActionBounds
 from sitl_mock.scenario import Scenario
 
-__all__ = ["SafetyConfig", "SafetyLayer", "SafetyStats"]
+__all__ = ["SAFETY_KEYS", "SafetyConfig", "SafetyLayer", "SafetySettingError", "SafetyStats"]
+
+
+#: The numeric settings and their absolute upper bounds (the scenario's come on top, in
+#: :meth:`SafetyConfig.check`): a reaction time or horizon beyond these is a typo.
+_ABS_MAX = {"reaction_s": 5.0, "horizon_s": 30.0}
+SAFETY_KEYS = (
+    "enabled",
+    "fence_margin_m",
+    "vertical_margin_m",
+    "min_separation_m",
+    "reaction_s",
+    "horizon_s",
+)
+
+
+class SafetySettingError(ValueError):
+    """One unusable safety setting: ``key`` (the field's name), ``problem`` (why, with the
+    bound). Callers rename the key to what the user typed (a flag, a config key)."""
+
+    def __init__(self, key: str, problem: str) -> None:
+        self.key = key
+        self.problem = problem
+        super().__init__(f"safety {key}: {problem}")
 
 
 @dataclass(frozen=True)
 class SafetyConfig:
     """``fence_margin_m``: how far inside the arena's wall the fence stands;
     ``vertical_margin_m``: how far above its floor and below its ceiling;
-    ``min_separation_m``: the closest two pursuers may come; ``reaction_s``: the flight
-    time before a correction bites (attitude lag, latency, one tick)."""
+    ``min_separation_m``: the closest two pursuers may come (0: separation off);
+    ``reaction_s``: the flight time before a correction bites (attitude lag, latency,
+    one tick); ``horizon_s``: how far ahead near misses are predicted.
+    ``enabled=False`` flies the policy's actions unchanged (counted, never corrected)."""
 
     enabled: bool = True
     fence_margin_m: float = 20.0
@@ -54,20 +79,51 @@ class SafetyConfig:
     horizon_s: float = 2.0  # how far ahead pursuer-pursuer closest approaches are predicted
 
     def __post_init__(self) -> None:
-        for name in (
-            "fence_margin_m",
-            "vertical_margin_m",
-            "min_separation_m",
-            "reaction_s",
-            "horizon_s",
-        ):
+        if not isinstance(self.enabled, bool):
+            raise SafetySettingError("enabled", f"must be true or false, got {self.enabled!r}")
+        for name in SAFETY_KEYS[1:]:
+            self.check_value(name, getattr(self, name))
+
+    @staticmethod
+    def check_value(name: str, v: object) -> float:
+        """``v`` as a number if it is usable for ``name`` regardless of the scenario."""
+        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise SafetySettingError(name, f"must be a finite number >= 0, got {v!r}")
+        top = _ABS_MAX.get(name)
+        if top is not None and v > top:
+            raise SafetySettingError(name, f"must be at most {top:g} s, got {v:g}")
+        return float(v)
+
+    def check(self, scenario: Scenario) -> SafetyConfig:
+        """``self`` if it makes sense in ``scenario``'s arena, else the first setting
+        that does not, with its bound: a fence at most half the arena's radius inside
+        the wall, floor and ceiling margins at most a quarter of the height band each,
+        a separation at most half its radius (wider, a team cannot fit in the arena)."""
+        a = scenario.arena
+        bounds = (
+            ("fence_margin_m", a.radius_m / 2, f"half the arena radius ({a.radius_m:g} m)"),
+            (
+                "vertical_margin_m",
+                (a.alt_max_m - a.alt_min_m) / 4,
+                f"a quarter of the arena's height band ({a.alt_min_m:g}..{a.alt_max_m:g} m)",
+            ),
+            ("min_separation_m", a.radius_m / 2, f"half the arena radius ({a.radius_m:g} m)"),
+        )
+        for name, top, what in bounds:
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"safety {name} must be a finite number >= 0, got {v!r}")
+            if v > top:
+                raise SafetySettingError(
+                    name, f"must be at most {what} = {top:g} m in {scenario.name}, got {v:g}"
+                )
+        return self
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in SAFETY_KEYS}
 
 
 @dataclass
 class SafetyStats:
+    settings: dict[str, Any] = field(default_factory=dict)  # the SafetyConfig in effect
     ticks: int = 0
     geofence_corrections: int = 0  # pursuer-ticks bent back by the fence
     separation_corrections: int = 0  # pursuer-ticks pushed apart
@@ -75,6 +131,7 @@ class SafetyStats:
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "settings": dict(self.settings),
             "ticks": self.ticks,
             "geofence_corrections": self.geofence_corrections,
             "separation_corrections": self.separation_corrections,
@@ -116,7 +173,7 @@ class SafetyLayer:
         self.a_lat_m_s2 = GRAVITY_M_S2 * min(math.sqrt(max(n_max**2 - 1.0, 0.0)), math.tan(tilt))
         self.a_up_m_s2 = GRAVITY_M_S2 * max(n_max - 1.0, 0.05)
         self.a_down_m_s2 = 0.5 * GRAVITY_M_S2  # half a g down: throttle back, never free fall
-        self.stats = SafetyStats()
+        self.stats = SafetyStats(settings=self.config.as_dict())
 
     # ------------------------------------------------------------------ public
     def apply(

@@ -28,7 +28,7 @@ KEY_HEX = bytes(range(1, 33)).hex()
 )
 def test_bad_fault_and_signing_options_are_named(argv: list[str], words: str) -> None:
     r = CliRunner().invoke(app, ["engage", "--scenario", "3v1-fan", *argv])
-    assert r.exit_code == 2 and words in r.output, r.output
+    assert r.exit_code == 2 and words in " ".join(r.output.split()), r.output  # rich wraps
 
 
 def test_a_short_key_file_is_refused(tmp_path: Path) -> None:

@@ -115,7 +115,9 @@ def test_without_a_token_nothing_mutates(case: Any, server: _Server) -> None:
     resp = case.call(base_url=server.url, timeout=30)
     _specific(resp)
     if case.method.upper() != "GET":
-        assert resp.status_code in (401, 405, 422), (case.method, case.path, resp.status_code)
+        # 400: a body FastAPI cannot decode at all (b"\x80") is refused before the token
+        # dependency runs, like a 422; neither mutates (checked below).
+        assert resp.status_code in (400, 401, 405, 422), (case.method, case.path, resp.status_code)
     assert _policy_id(server.url) == before
 
 

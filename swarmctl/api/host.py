@@ -50,9 +50,10 @@ log = logging.getLogger(__name__)
 
 State = Literal["idle", "starting", "running", "stopping", "finished"]
 
-#: ``launcher(scenario, policy, seed, on_event, on_start)`` flies one engagement.
+#: ``launcher(scenario, policy, seed, on_event, on_start, request)`` checks the request's
+#: settings at once (raising a :class:`HostError`) and returns the flight to await.
 Launcher = Callable[
-    [Scenario, Policy, int, Callable[[Event], None], Callable[..., None]],
+    [Scenario, Policy, int, Callable[[Event], None], Callable[..., None], StartEngagement],
     Coroutine[Any, Any, EngagementResult],
 ]
 
@@ -277,14 +278,17 @@ class EngagementHost:
             ) from exc
         if self.flying:  # another start won the race while the policy was rebuilt
             raise StartRefused(f"an engagement is already {self.state}: stop it first")
+        # The request's safety settings and faults are checked here, before any state
+        # changes (a 400 leaves the last engagement's result in place).
+        flight = self.launcher(
+            scenario, record.policy, req.seed, self.on_event, self.on_start, req
+        )
         self.result, self.stop_reason = None, None
         self.events.clear()
         self.scenario_label = scenario.label
         self._running_scenario = scenario
-        launcher = self.launcher
         task: asyncio.Task[EngagementResult] = asyncio.create_task(
-            launcher(scenario, record.policy, req.seed, self.on_event, self.on_start),
-            name=f"engagement:{scenario.name}",
+            flight, name=f"engagement:{scenario.name}"
         )
         self.track(task)
         return self.info()

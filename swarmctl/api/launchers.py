@@ -4,6 +4,10 @@
 - :func:`links_launcher`: over configured MAVLink links to real vehicles (or SITL), which
   arms and switches modes only when ``live`` is set.
 
+Each engagement's safety settings and (embedded only) mock faults are serve's config with
+the start request's keys over it, validated when the request arrives (400 naming the key
+and its bound), before anything flies.
+
 With a ``record_dir`` every engagement leaves a flight record in its own folder
 ``<record_dir>/<UTC time>-<scenario>/``: the .tlog (every frame, as it is flown), then
 ``result.json`` and ``trajectory.png`` when it ends, also when it ends by SIGTERM.
@@ -13,18 +17,24 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import time
-from collections.abc import AsyncIterator, Callable, Sequence
+from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
 from pathlib import Path
 from typing import Any
 
 from policy.base import Policy
 from sitl_mock.clock import ScaledClock
+from sitl_mock.mavlink.faults import FaultConfig
 from sitl_mock.scenario import Scenario
-from swarmctl.api.host import Launcher
+from swarmctl.api.host import HostError, Launcher
+from swarmctl.api.models import StartEngagement
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
+from swarmctl.safety import SafetyConfig
 
-__all__ = ["embedded_launcher", "links_launcher"]
+__all__ = ["BadStartRequest", "EmbeddedLauncher", "embedded_launcher", "links_launcher"]
+
+log = logging.getLogger(__name__)
 
 
 @contextlib.asynccontextmanager
@@ -51,6 +61,135 @@ async def _flight_record(
             await asyncio.to_thread(write_record, folder, results[0], *ids)
 
 
+class BadStartRequest(HostError):
+    """The start request's safety settings or faults cannot fly this scenario (400)."""
+
+    status_code = 400
+    code = "bad_settings"
+
+
+def _settings(
+    scenario: Scenario,
+    request: StartEngagement | None,
+    safety: SafetyConfig | None,
+    faults: FaultConfig | None,
+    *,
+    embedded: bool,
+) -> tuple[SafetyConfig, FaultConfig | None]:
+    """This engagement's safety settings and faults: the request's keys over the
+    launcher's (serve's config), validated by the builders ``engage`` uses."""
+    from swarmctl.faults_cli import FaultOptionError, build_faults, build_safety
+
+    req = request or StartEngagement()
+    try:
+        safe = build_safety(
+            req.overrides("safety"), scenario, names=lambda k: f"safety.{k}", base=safety
+        )
+        flt = faults
+        asked = req.overrides("faults")
+        if asked or faults is not None:
+            flt = build_faults(
+                asked,
+                embedded=embedded,
+                scenario=scenario,
+                names=lambda k: f"faults.{k}",
+                base=faults,
+                where="vehicles.connect (real vehicles)",
+            )
+    except FaultOptionError as exc:
+        raise BadStartRequest(str(exc)) from None
+    if not safe.enabled:
+        log.warning(
+            "SAFETY LAYER OFF for this %s engagement: no geofence, no pursuer separation",
+            scenario.name,
+        )
+    return safe, flt
+
+
+class EmbeddedLauncher:
+    """Flies each engagement against a fresh embedded mock SITL (see the module doc).
+
+    ``safety`` and ``faults``: serve's settings, which a start request's keys overlay.
+    ``last_mock_counters``: the mock's :meth:`~sitl_mock.mavlink.MockSitl.counters` at
+    the end of the latest engagement (its fault counters: datagrams lost, delayed, ...).
+    """
+
+    def __init__(
+        self,
+        *,
+        speedup: float = 1.0,
+        rate_hz: float | None = None,
+        config: EngagementConfig | None = None,
+        record_dir: Path | None = None,
+        signing_key: bytes | None = None,
+        safety: SafetyConfig | None = None,
+        faults: FaultConfig | None = None,
+    ) -> None:
+        self.speedup = speedup
+        self.rate_hz = rate_hz
+        self.config = config
+        self.record_dir = record_dir
+        self.signing_key = signing_key
+        self.safety = safety
+        self.faults = faults
+        self.last_mock_counters: dict[str, Any] | None = None
+
+    def __call__(
+        self,
+        scenario: Scenario,
+        policy: Policy,
+        seed: int,
+        on_event: Callable[[Event], None],
+        on_start: Callable[..., None],
+        request: StartEngagement | None = None,
+    ) -> Coroutine[Any, Any, EngagementResult]:
+        """Checks the request now (a :class:`BadStartRequest`), flies when awaited."""
+        safety, faults = _settings(scenario, request, self.safety, self.faults, embedded=True)
+        return self._fly(scenario, policy, seed, on_event, on_start, safety, faults)
+
+    async def _fly(
+        self,
+        scenario: Scenario,
+        policy: Policy,
+        seed: int,
+        on_event: Callable[[Event], None],
+        on_start: Callable[..., None],
+        safety: SafetyConfig,
+        faults: FaultConfig | None,
+    ) -> EngagementResult:
+        from swarmctl.embedded import fly_embedded
+        from swarmctl.registry import default_roster
+
+        mock: list[Any] = []
+
+        def started(bridge: Any, sitl: Any) -> None:
+            mock.append(sitl)
+            on_start(bridge, sitl)
+
+        ids = default_roster(scenario)
+        try:
+            async with _flight_record(self.record_dir, scenario, ids) as (rec, out):
+                result = await fly_embedded(
+                    scenario,
+                    policy,
+                    seed=seed,
+                    speedup=self.speedup,
+                    rate_hz=self.rate_hz,
+                    config=self.config,
+                    recorder=rec,
+                    on_event=on_event,
+                    on_start=started,
+                    signing_key=self.signing_key,
+                    faults=faults,
+                    safety=safety,
+                )
+                out.append(result)
+                return result
+        finally:
+            if mock:
+                self.last_mock_counters = mock[0].counters()
+
+
 def embedded_launcher(
     *,
     speedup: float = 1.0,
@@ -58,34 +197,18 @@ def embedded_launcher(
     config: EngagementConfig | None = None,
     record_dir: Path | None = None,
     signing_key: bytes | None = None,
-) -> Launcher:
-    async def launch(
-        scenario: Scenario,
-        policy: Policy,
-        seed: int,
-        on_event: Callable[[Event], None],
-        on_start: Callable[..., None],
-    ) -> EngagementResult:
-        from swarmctl.embedded import fly_embedded
-        from swarmctl.registry import default_roster
-
-        async with _flight_record(record_dir, scenario, default_roster(scenario)) as (rec, out):
-            result = await fly_embedded(
-                scenario,
-                policy,
-                seed=seed,
-                speedup=speedup,
-                rate_hz=rate_hz,
-                config=config,
-                recorder=rec,
-                on_event=on_event,
-                on_start=on_start,
-                signing_key=signing_key,
-            )
-            out.append(result)
-            return result
-
-    return launch
+    safety: SafetyConfig | None = None,
+    faults: FaultConfig | None = None,
+) -> EmbeddedLauncher:
+    return EmbeddedLauncher(
+        speedup=speedup,
+        rate_hz=rate_hz,
+        config=config,
+        record_dir=record_dir,
+        signing_key=signing_key,
+        safety=safety,
+        faults=faults,
+    )
 
 
 def links_launcher(
@@ -98,13 +221,25 @@ def links_launcher(
     takeoff: bool = False,
     record_dir: Path | None = None,
     signing_key: bytes | None = None,
+    safety: SafetyConfig | None = None,
 ) -> Launcher:
-    async def launch(
+    def launch(
         scenario: Scenario,
         policy: Policy,
         seed: int,
         on_event: Callable[[Event], None],
         on_start: Callable[..., None],
+        request: StartEngagement | None = None,
+    ) -> Coroutine[Any, Any, EngagementResult]:
+        safe, _ = _settings(scenario, request, safety, None, embedded=False)
+        return fly(scenario, policy, on_event, on_start, safe)
+
+    async def fly(
+        scenario: Scenario,
+        policy: Policy,
+        on_event: Callable[[Event], None],
+        on_start: Callable[..., None],
+        safe: SafetyConfig,
     ) -> EngagementResult:
         from swarmctl.bridge import Bridge
         from swarmctl.faults_cli import signing_config
@@ -123,6 +258,7 @@ def links_launcher(
                 target_ids=target_ids,
                 recorder=rec,
                 signing=signing_config(signing_key),
+                safety=safe,
             )
             async with bridge:
                 on_start(bridge)

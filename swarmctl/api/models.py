@@ -6,6 +6,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from sitl_mock.mavlink.faults import FaultConfig
+from swarmctl.config import SafetySettings
+
 __all__ = [
     "EngagementInfo",
     "ErrorBody",
@@ -68,6 +71,23 @@ class StartEngagement(_Model):
         default=None, description="built-in scenario name or TOML path (default: the configured)"
     )
     seed: int = Field(default=0, ge=0, description="mock SITL deployment seed")
+    safety: SafetySettings | None = Field(
+        default=None,
+        description="safety layer settings of this engagement: the keys given replace "
+        "serve's [safety] ones; checked against the scenario's arena (400 names the key "
+        "and its bound)",
+    )
+    faults: FaultConfig | None = Field(
+        default=None,
+        description="what the embedded mock injects in this engagement: the keys given "
+        'replace serve\'s [faults] ones (e.g. {"loss_pct": 10, "kill": ["2@10-20"]}); '
+        "refused (400) when serve flies real vehicles",
+    )
+
+    def overrides(self, part: Literal["safety", "faults"]) -> dict[str, Any]:
+        """The keys of ``safety`` or ``faults`` this request set (what overlays serve's)."""
+        m = getattr(self, part)
+        return {} if m is None else {k: getattr(m, k) for k in m.model_fields_set}
 
 
 class StatusInfo(_Model):

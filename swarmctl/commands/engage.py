@@ -132,6 +132,7 @@ async def _fly(
                     target_ids=args["targets"],
                     signing_key=args.get("signing_key"),
                     faults=args.get("faults"),
+                    safety=args.get("safety"),
                 ))
             bridge = Bridge(
                 scenario,
@@ -143,6 +144,7 @@ async def _fly(
                 pursuer_ids=args["pursuers"],
                 target_ids=args["targets"],
                 signing=signing_config(args.get("signing_key")),
+                safety=args.get("safety"),
             )
             async with bridge:
                 start(bridge)
@@ -206,6 +208,34 @@ def engage(
             help="Mock fault: SYSID@S[-S]: the vehicle's link dead from S (until S); repeatable.",
         ),
     ] = None,
+    reorder: bool = typer.Option(False, "--reorder", help="Mock fault: jitter may reorder."),
+    telemetry_rate_factor: float = typer.Option(
+        1.0, "--telemetry-rate-factor", help="Mock fault: streams at this fraction of rate."
+    ),
+    telemetry_rate_from_s: float = typer.Option(
+        0.0, "--telemetry-rate-from-s", help="Mock fault: when the rate drop starts (sim s)."
+    ),
+    refuse_modes: Annotated[
+        list[int] | None,
+        typer.Option("--refuse-modes", help="Mock fault: this pursuer refuses mode changes."),
+    ] = None,
+    gps_glitch: Annotated[
+        list[str] | None,
+        typer.Option("--gps-glitch", help="Mock fault: SYSID@S[-S]:M: reported position jump."),
+    ] = None,
+    fault_seed: int = typer.Option(None, "--fault-seed", help="Seed of the mock's faults."),
+    fence_margin_m: float = typer.Option(
+        None, "--fence-margin-m", help="Safety: geofence this far inside the arena wall (20)."
+    ),
+    vertical_margin_m: float = typer.Option(
+        None, "--vertical-margin-m", help="Safety: and above floor / below ceiling (2)."
+    ),
+    separation_m: float = typer.Option(
+        None, "--separation-m", help="Safety: closest two pursuers may come, m (8; 0: off)."
+    ),
+    no_safety: bool = typer.Option(
+        False, "--no-safety", help="DANGER: no geofence, no separation (warned loudly)."
+    ),
 ) -> None:
     """Fly one engagement: the policy at the control rate, SET_ATTITUDE_TARGET over MAVLink."""
     import torch
@@ -248,13 +278,45 @@ def engage(
             f"scenario {sc.name} flies {sc.n_pursuers} pursuers and {sc.n_evaders} targets; "
             f"got {len(p_ids)} pursuer id(s) and {len(t_ids)} target id(s)"
         )
-    from swarmctl.faults_cli import FaultOptionError, engage_faults, read_signing_key
+    from swarmctl.faults_cli import (
+        FaultOptionError,
+        build_safety,
+        engage_faults,
+        read_signing_key,
+    )
 
+    margins = (fence_margin_m, vertical_margin_m, separation_m)
+    if no_safety and any(v is not None for v in margins):
+        fail("--no-safety turns the safety layer off: its margins cannot be set with it")
+    fault_values = {
+        "loss_pct": loss,
+        "latency_ms": latency_ms,
+        "jitter_ms": jitter_ms,
+        "reorder": reorder,
+        "telemetry_rate_factor": telemetry_rate_factor,
+        "telemetry_rate_from_s": telemetry_rate_from_s,
+        "kill": kill_vehicle or [],
+        "refuse_modes": refuse_modes or [],
+        "gps_glitch": gps_glitch or [],
+        "seed": fault_seed,
+    }
+    safety_values = {
+        "fence_margin_m": fence_margin_m,
+        "vertical_margin_m": vertical_margin_m,
+        "min_separation_m": separation_m,
+    }
     try:
         key = read_signing_key(signing_key)
-        faults = engage_faults(loss, latency_ms, jitter_ms, kill_vehicle, embedded=not connect)
+        faults = engage_faults(fault_values, embedded=not connect, scenario=sc)
+        safety = build_safety(safety_values | {"enabled": not no_safety}, sc)
     except FaultOptionError as exc:
         fail(str(exc))
+    if no_safety:
+        Console(stderr=True).print(
+            "[bold red]WARNING: --no-safety: the safety layer is OFF. No geofence, no "
+            "pursuer separation: the policy's commands go to the "
+            f"{'REAL VEHICLES' if connect else 'vehicles'} unchanged.[/]"
+        )
     from swarmctl.api.engage_hook import check_options
 
     try:
@@ -289,6 +351,7 @@ def engage(
         "targets": t_ids,
         "signing_key": key,
         "faults": faults,
+        "safety": safety,
     }
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

@@ -24,12 +24,70 @@ from swarmctl.commands._common import fail
 log = logging.getLogger(__name__)
 
 
+def build_launcher(settings: Any, scenario: Any, err: Console) -> Any:
+    """The launcher of ``settings`` (embedded mock, or the configured links), its safety
+    settings and faults checked against the default ``scenario`` (exit 2 naming the key;
+    each engagement's scenario is checked again when it starts)."""
+    from swarmctl.api.launchers import embedded_launcher, links_launcher
+    from swarmctl.engagement import EngagementConfig
+    from swarmctl.faults_cli import (
+        FaultOptionError,
+        build_faults,
+        build_safety,
+        read_signing_key,
+    )
+
+    eng, veh = settings.engagement, settings.vehicles
+    try:
+        signing_key = read_signing_key(veh.signing_key_file)
+    except FaultOptionError as exc:
+        fail(f"vehicles.signing_key_file: {exc.problem}")
+    try:
+        safety = build_safety(
+            settings.safety.model_dump(), scenario, names=lambda k: f"safety.{k}"
+        )
+        faults = build_faults(
+            settings.faults.model_dump(),
+            embedded=not veh.connect,
+            scenario=scenario,
+            names=lambda k: f"faults.{k}",
+            where="vehicles.connect (real vehicles)",
+        )
+    except FaultOptionError as exc:
+        fail(str(exc))
+    if not safety.enabled:
+        err.print(
+            "[bold red]WARNING: safety.enabled = false: the safety layer is OFF. No "
+            "geofence, no pursuer separation: the policy's commands go to the vehicles "
+            "unchanged.[/]"
+        )
+    if veh.connect:
+        return links_launcher(
+            veh.connect,
+            live=veh.live,
+            rate_hz=eng.rate_hz,
+            pursuer_ids=veh.pursuers,
+            target_ids=veh.targets,
+            takeoff=veh.takeoff,
+            record_dir=eng.record_dir,
+            signing_key=signing_key,
+            safety=safety,
+        )
+    return embedded_launcher(
+        speedup=eng.speedup,
+        rate_hz=eng.rate_hz,
+        config=EngagementConfig(),
+        record_dir=eng.record_dir,
+        signing_key=signing_key,
+        safety=safety,
+        faults=faults,
+    )
+
+
 async def _serve(settings: Any, err: Console) -> int:
     from swarmctl.api.host import EngagementHost
-    from swarmctl.api.launchers import embedded_launcher, links_launcher
     from swarmctl.api.models import StartEngagement
     from swarmctl.api.plane import ControlPlane, ControlPlaneConfig
-    from swarmctl.engagement import EngagementConfig
     from swarmctl.hotswap import builtin_record
 
     eng, veh = settings.engagement, settings.vehicles
@@ -42,31 +100,7 @@ async def _serve(settings: Any, err: Console) -> int:
         record = builtin_record(eng.policy, scenario)
     except PolicySpecError as exc:
         fail(str(exc))
-    from swarmctl.faults_cli import FaultOptionError, read_signing_key
-
-    try:
-        signing_key = read_signing_key(veh.signing_key_file)
-    except FaultOptionError as exc:
-        fail(f"vehicles.signing_key_file: {exc.problem}")
-    if veh.connect:
-        launcher = links_launcher(
-            veh.connect,
-            live=veh.live,
-            rate_hz=eng.rate_hz,
-            pursuer_ids=veh.pursuers,
-            target_ids=veh.targets,
-            takeoff=veh.takeoff,
-            record_dir=eng.record_dir,
-            signing_key=signing_key,
-        )
-    else:
-        launcher = embedded_launcher(
-            speedup=eng.speedup,
-            rate_hz=eng.rate_hz,
-            config=EngagementConfig(),
-            record_dir=eng.record_dir,
-            signing_key=signing_key,
-        )
+    launcher = build_launcher(settings, scenario, err)
     host = EngagementHost(scenario, launcher=launcher)
     cfg = ControlPlaneConfig(
         api_host=settings.api.host,
@@ -84,6 +118,9 @@ async def _serve(settings: Any, err: Console) -> int:
             res = host.result
             held = res.held if res is not None else []
             err.print(f"engagement ended: {ev.text}; held {held}", highlight=False)
+            mock = getattr(launcher, "last_mock_counters", None)
+            if mock and mock.get("faults"):
+                err.print(f"  mock faults injected: {mock['faults']}", highlight=False)
 
     host.event_sinks.append(report)
     stop = asyncio.Event()
