@@ -18,6 +18,7 @@ from policy.base import Policy
 from sitl_mock.clock import ScaledClock
 from sitl_mock.scenario import Scenario
 from sitl_mock.signing import SigningConfig
+from swarmctl.adsb import AdsbTracker
 from swarmctl.controller import Controller
 from swarmctl.link import FrameRecorder, MavLink, mavlink2
 from swarmctl.registry import Registry, default_roster
@@ -49,9 +50,14 @@ class Bridge:
         recorder: FrameRecorder | None = None,
         signing: SigningConfig | None = None,
         safety: SafetyConfig | None = None,
+        adsb_icao: Sequence[int] | None = None,
+        adsb_receivers: Sequence[int] = (),
     ) -> None:
         """``signing``: MAVLink 2 signing on every link (sign out, verify in);
-        ``safety``: the safety layer's settings (None: the defaults)."""
+        ``safety``: the safety layer's settings (None: the defaults);
+        ``adsb_icao``: track the targets from ADSB_VEHICLE instead of their own telemetry,
+        target i being ICAO address ``adsb_icao[i]``, as reported by any pursuer or by a
+        ground receiver in ``adsb_receivers`` (system ids)."""
         if not urls:
             raise ValueError("at least one connection URL is needed")
         self.scenario = scenario
@@ -62,8 +68,21 @@ class Bridge:
         self.telemetry = TelemetryStore(
             scenario.origin, self.pursuer_ids, self.target_ids, stale_after_s=stale_after_s
         )
+        # ADS-B: target i is the aircraft with ICAO address adsb_icao[i] (swarmctl.adsb).
+        self.adsb: AdsbTracker | None = None
+        if adsb_icao is not None:
+            if len(adsb_icao) != len(self.target_ids):
+                raise ValueError(
+                    f"{len(adsb_icao)} ICAO address(es) for {len(self.target_ids)} target(s)"
+                )
+            by_target = dict(zip(self.target_ids, adsb_icao, strict=True))
+            self.adsb = AdsbTracker(self.telemetry, by_target, receivers=adsb_receivers)
         self.registry = Registry(
-            self.pursuer_ids, self.target_ids, clock=self.clock, telemetry=self.telemetry
+            self.pursuer_ids,
+            self.target_ids,
+            clock=self.clock,
+            telemetry=self.telemetry,
+            adsb=self.adsb,
         )
         self.links = [
             MavLink(u, self.registry.handle, recorder=recorder, signing=signing) for u in urls

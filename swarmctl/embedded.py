@@ -16,6 +16,7 @@ from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.faults import FaultConfig
 from sitl_mock.scenario import Scenario
 from sitl_mock.signing import SigningConfig
+from swarmctl.adsb import mock_icao
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
 from swarmctl.link import FrameRecorder
@@ -41,6 +42,8 @@ async def fly_embedded(
     signing_key: bytes | None = None,
     faults: FaultConfig | None = None,
     start_on_engage: bool = True,
+    adsb: bool = False,
+    adsb_icao: Sequence[int] | None = None,
     safety: SafetyConfig | None = None,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
@@ -51,6 +54,9 @@ async def fly_embedded(
     ``start_on_engage``: the mock's world waits for the first OFFBOARD setpoint, so the
     engagement starts from the scenario's deployment as a batched-world episode does
     (no head start for the evaders while the bridge discovers the fleet).
+    ``adsb``: the mock reports its evaders only as ADSB_VEHICLE (from pursuer 1's
+    receiver) and the bridge tracks them from those, target j being ICAO
+    ``adsb_icao[j]`` (default: the mock's own addresses, in scenario order).
     ``safety``: the bridge's safety layer settings (None: the defaults).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
@@ -65,6 +71,7 @@ async def fly_embedded(
         pursuer_ids=pursuer_ids,
         target_ids=target_ids,
         signing=signing,
+        adsb_icao=(adsb_icao or mock_icao(scenario.n_evaders)) if adsb else None,
         safety=safety,
     )
     async with bridge:
@@ -79,6 +86,7 @@ async def fly_embedded(
             signing_key=signing_key,
             faults=faults,
             start_on_engage=start_on_engage,
+            adsb=adsb,
         ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)

@@ -181,6 +181,10 @@ class _Engagement:
 
     async def discover(self) -> None:
         await self.wait_for(self.reg.missing, self.cfg.discover_timeout_s, "heartbeat")
+        adsb = self.reg.adsb
+        if adsb is not None:
+            what = f"ADSB_VEHICLE report ({adsb.describe()})"
+            await self.wait_for(adsb.missing, self.cfg.discover_timeout_s, what)
         self.event(
             "discovered",
             None,
@@ -188,7 +192,8 @@ class _Engagement:
             + ", ".join(
                 f"{v.sysid}={v.autopilot.name if v.autopilot else '?'}"
                 for v in self.reg.vehicles.values()
-            ),
+            )
+            + (f"; targets by ADS-B: {adsb.describe()}" if adsb is not None else ""),
         )
         for v in self.reg.pursuers():
             if v.autopilot is None:
@@ -198,7 +203,7 @@ class _Engagement:
                 )
         now = self.b.clock.now
         await self.wait_for(
-            lambda: [s for s in self.reg.vehicles if not self.tel.fresh_one(s, now())],
+            lambda: [s for s in self.reg.tracked_ids() if not self.tel.fresh_one(s, now())],
             self.cfg.position_timeout_s,
             "usable position (GLOBAL_POSITION_INT)",
         )
@@ -566,6 +571,8 @@ class _Engagement:
         r.links = self.b.link_stats()
         r.registry = self.reg.stats.as_dict()
         r.telemetry = self.tel.stats.as_dict()
+        if self.reg.adsb is not None:
+            r.telemetry["adsb"] = self.reg.adsb.stats.as_dict()
         return r
 
 

@@ -9,6 +9,12 @@ as the mock numbers them) or from the operator (``--pursuers 2,3,4 --targets 101
 
 Inbound messages go through a dispatch table keyed by message type; types the bridge
 does not use map to a no-op.
+
+Targets tracked by ADS-B (:class:`~swarmctl.adsb.AdsbTracker`) have no system id of
+their own: their ids (101.. by default) only label the store's slots, they never bind,
+and a MAVLink system that claims one is as unknown as any other. Their ADSB_VEHICLE
+reports are taken from every bound pursuer (its onboard receiver) and from the
+tracker's ``receivers`` (ground receivers, which need not send a heartbeat).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from typing import Any, Literal
 
 from sitl_mock.clock import ScaledClock
 from sitl_mock.scenario import Scenario
+from swarmctl.adsb import AdsbTracker
 from swarmctl.autopilots import Autopilot, autopilot_for
 from swarmctl.link import Address, MavLink
 from swarmctl.telemetry import TelemetryStore
@@ -121,14 +128,18 @@ class Registry:
         *,
         clock: ScaledClock,
         telemetry: TelemetryStore,
+        adsb: AdsbTracker | None = None,
     ) -> None:
+        """``adsb``: the targets it maps are tracked from ADSB_VEHICLE, not telemetry."""
         self.pursuer_ids = list(pursuer_ids)
         self.target_ids = list(target_ids)
         overlap = set(self.pursuer_ids) & set(self.target_ids)
         if overlap:
             raise ValueError(f"system id(s) {sorted(overlap)} are both pursuer and target")
+        self.adsb = adsb
+        by_adsb = set(adsb.target_ids) if adsb is not None else set()
         self._roles: dict[int, Role] = {s: "pursuer" for s in self.pursuer_ids}
-        self._roles.update({s: "target" for s in self.target_ids})
+        self._roles.update({s: "target" for s in self.target_ids if s not in by_adsb})
         self.clock = clock
         self.telemetry = telemetry
         self.vehicles: dict[int, Vehicle] = {}
@@ -145,6 +156,7 @@ class Registry:
             "COMMAND_ACK": self._on_ack,
             "PARAM_VALUE": self._on_param,
             "STATUSTEXT": self._on_statustext,
+            "ADSB_VEHICLE": self._on_adsb,
         }
 
     # ------------------------------------------------------------------ inbound
@@ -152,6 +164,11 @@ class Registry:
         """The link's message handler."""
         sysid = msg.get_srcSystem()
         role = self._roles.get(sysid)
+        adsb = self.adsb
+        if adsb is not None and sysid in adsb.receivers and role is None:
+            if msg.get_type() == "ADSB_VEHICLE":
+                adsb.handle(msg, self.clock.now())
+            return  # a ground receiver: its other messages mean nothing to the bridge
         if role is None:
             if sysid not in self.stats.unknown_sysid_set and sysid != 255:
                 log.warning("ignoring system id %d: neither a pursuer nor a target", sysid)
@@ -239,13 +256,23 @@ class Registry:
             if not fut.done():
                 fut.set_result(msg)
 
+    def _on_adsb(self, v: Vehicle, msg: Any) -> None:
+        if self.adsb is not None and v.role == "pursuer":
+            self.adsb.handle(msg, self.clock.now())
+
     def _on_statustext(self, v: Vehicle, msg: Any) -> None:
         log.info("vehicle %d says: %s", v.sysid, msg.text)
 
     # ------------------------------------------------------------------ queries
     def missing(self, ids: Iterable[int] | None = None) -> list[int]:
+        """Vehicles (by default every pursuer and every target tracked by its own
+        telemetry) that have not bound yet; ADS-B targets never bind (see ``adsb``)."""
         wanted = list(ids) if ids is not None else self.pursuer_ids + self.target_ids
-        return [s for s in wanted if s not in self.vehicles]
+        return [s for s in wanted if s not in self.vehicles and s in self._roles]
+
+    def tracked_ids(self) -> list[int]:
+        """Every system id with a state to watch: bound vehicles and ADS-B targets."""
+        return [*self.vehicles, *(self.adsb.target_ids if self.adsb is not None else ())]
 
     def pursuers(self) -> list[Vehicle]:
         return [self.vehicles[s] for s in self.pursuer_ids if s in self.vehicles]

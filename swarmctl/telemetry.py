@@ -125,19 +125,34 @@ class TelemetryStore:
             return self._reject(sysid, f"lat/lon {lat_deg}, {lon_deg} out of range")
         if msg.lat == 0 and msg.lon == 0:
             return self._reject(sysid, "no position fix (0, 0)")
-        e, n, u = geodetic_to_enu(lat_deg, lon_deg, alt_m, self.origin)
-        if not (math.hypot(e, n) <= MAX_RANGE_M and ALT_RANGE_M[0] <= u <= ALT_RANGE_M[1]):
-            return self._reject(sysid, f"position {e:.0f}, {n:.0f}, {u:.0f} m ENU is absurd")
+        enu = geodetic_to_enu(lat_deg, lon_deg, alt_m, self.origin)
         # NED cm/s -> ENU m/s.
-        ve, vn, vu = msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01
-        if math.sqrt(ve * ve + vn * vn + vu * vu) > MAX_SPEED_M_S:
-            return self._reject(sysid, f"speed {math.sqrt(ve * ve + vn * vn + vu * vu):.0f} m/s")
-        role, i = slot
-        self.pos_enu_m[role][i] = (e, n, u)
-        self.vel_enu_m_s[role][i] = (ve, vn, vu)
-        self.t_pos_s[role][i] = now_s
+        why = self.set_position(sysid, enu, (msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01), now_s)
+        return True if why is None else self._reject(sysid, why)
+
+    def set_position(
+        self,
+        sysid: int,
+        pos_enu_m: tuple[float, float, float],
+        vel_enu_m_s: tuple[float, float, float],
+        t_s: float,
+    ) -> str | None:
+        """Store one vehicle's position and velocity, dated ``t_s``, after the
+        plausibility checks; the reason when they refuse it (nothing stored, nothing
+        counted: the caller reports it). Any track source (GLOBAL_POSITION_INT here,
+        ADSB_VEHICLE in :mod:`swarmctl.adsb`) stores through this."""
+        role, i = self._slot[sysid]
+        e, n, u = pos_enu_m
+        if not (math.hypot(e, n) <= MAX_RANGE_M and ALT_RANGE_M[0] <= u <= ALT_RANGE_M[1]):
+            return f"position {e:.0f}, {n:.0f}, {u:.0f} m ENU is absurd"
+        speed = math.sqrt(sum(v * v for v in vel_enu_m_s))
+        if not speed <= MAX_SPEED_M_S:
+            return f"speed {speed:.0f} m/s"
+        self.pos_enu_m[role][i] = pos_enu_m
+        self.vel_enu_m_s[role][i] = vel_enu_m_s
+        self.t_pos_s[role][i] = t_s
         self.stats.positions += 1
-        return True
+        return None
 
     def _attitude(self, sysid: int, slot: tuple[int, int], msg: Any, now_s: float) -> bool:
         r, p, y = msg.roll, msg.pitch, msg.yaw

@@ -42,6 +42,7 @@ from sitl_mock.frames import (
     thrust_dir_yaw_from_q_ned,
 )
 from sitl_mock.kinematics import GRAVITY_M_S2, step_point_mass, velocity_to_action
+from sitl_mock.mavlink.adsb import DEFAULT_ADSB_RATE_HZ, AdsbEvader
 from sitl_mock.mavlink.autopilots import profile_named
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
@@ -115,6 +116,8 @@ class MockSitl:
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
         faults: FaultConfig | Mapping[str, Any] | None = None,
+        adsb: bool = False,
+        adsb_rate_hz: float = DEFAULT_ADSB_RATE_HZ,
         start_on_engage: bool = False,
     ) -> None:
         """
@@ -132,6 +135,9 @@ class MockSitl:
         ``faults``: a :class:`~sitl_mock.mavlink.faults.FaultConfig` (or its fields as
         a mapping): loss, latency, telemetry rate drop, dead links, refused mode
         changes, GPS glitches, in simulated time with their own seeded generator.
+        ``adsb``: evaders are no MAVLink systems; pursuer 1's ADS-B receiver reports
+        each as ADSB_VEHICLE (ICAO ``ADSB_ICAO_BASE + j``) at ``adsb_rate_hz``
+        (simulated Hz), under its own system id (``sitl_mock.mavlink.adsb``).
         ``start_on_engage``: the world (evaders included) stays paused, telemetry still
         flowing, until the first pursuer flies an attitude setpoint in OFFBOARD/GUIDED;
         so an engagement starts from the scenario's deployment exactly as the batched
@@ -172,6 +178,8 @@ class MockSitl:
             except SigningError as exc:
                 raise SitlConfigError("signing_key", "<secret>", str(exc)) from None
         fault_cfg = _fault_config(faults, n_p, scenario.n_evaders)
+        if adsb and not (math.isfinite(adsb_rate_hz) and 0 < adsb_rate_hz <= 100):
+            raise SitlConfigError("adsb_rate_hz", adsb_rate_hz, "must be in (0, 100] Hz")
 
         self.scenario = scenario
         self.seed = seed
@@ -197,12 +205,22 @@ class MockSitl:
         self.pursuers = [
             PursuerVehicle(i + 1, i, self.profile, hover, p_rates, floor) for i in range(n_p)
         ]
-        self.evaders = [
-            EvaderVehicle(EVADER_SYSID_BASE + j, j, e_rates) for j in range(scenario.n_evaders)
+        self.adsb = adsb
+        self.evaders: list[EvaderVehicle] = [
+            AdsbEvader(EVADER_SYSID_BASE + j, j, adsb_rate_hz)
+            if adsb
+            else EvaderVehicle(EVADER_SYSID_BASE + j, j, e_rates)
+            for j in range(scenario.n_evaders)
         ]
         self.vehicles: list[SimVehicle] = [*self.pursuers, *self.evaders]
         for v in self.vehicles:
             v.encoder.signer = self.signer
+        if adsb:
+            # The receiver is pursuer 1's: its reports share that vehicle's identity,
+            # sequence and links (the outputs list itself, so links added later count).
+            for e in self.evaders:
+                e.encoder = self.pursuers[0].encoder
+                e.outputs = self.pursuers[0].outputs
         for p in self.pursuers:
             p.refuse_modes = p.system_id in fault_cfg.refuse_modes
         self._by_id: dict[int, SimVehicle] = {v.system_id: v for v in self.vehicles}
@@ -345,7 +363,7 @@ class MockSitl:
                 faults=faults,
             )
             self._link_vehicles[id(self._shared)] = dict(self._by_id)
-            for v in self.vehicles:
+            for v in [*self.pursuers, *(() if self.adsb else self.evaders)]:
                 v.outputs.append(self._gated(v, self._shared.broadcast))
             if self.api_base_port is not None:
                 for p in self.pursuers:

@@ -41,6 +41,19 @@ def _default_policy(scenario_name: str) -> tuple[str, str]:
     )
 
 
+def _adsb_targets(text: str | None) -> tuple[bool, list[int] | None]:
+    """``--targets adsb`` -> (True, None: the embedded mock's ICAO addresses);
+    ``adsb:F00000,4840D6`` -> (True, those, in target order); else (False, None)."""
+    t = (text or "").strip()
+    if t.lower() == "adsb":
+        return True, None
+    if t.lower().startswith("adsb:"):
+        from swarmctl.adsb import parse_icao_list
+
+        return True, parse_icao_list(t[5:], "--targets adsb:")
+    return False, None
+
+
 class _View:
     """The live table: per pursuer target, distance, mode and link age; recent events."""
 
@@ -131,6 +144,8 @@ async def _fly(
                     pursuer_ids=args["pursuers"],
                     target_ids=args["targets"],
                     signing_key=args.get("signing_key"),
+                    adsb=args.get("adsb", False),
+                    adsb_icao=args.get("adsb_icao"),
                     faults=args.get("faults"),
                     safety=args.get("safety"),
                 ))
@@ -144,6 +159,7 @@ async def _fly(
                 pursuer_ids=args["pursuers"],
                 target_ids=args["targets"],
                 signing=signing_config(args.get("signing_key")),
+                adsb_icao=args.get("adsb_icao"),
                 safety=args.get("safety"),
             )
             async with bridge:
@@ -185,7 +201,12 @@ def engage(
         False, "--live", help="Allow arming and mode changes of real vehicles."
     ),
     pursuers: str = typer.Option(None, "--pursuers", help="Pursuer system ids, e.g. 2,3,4."),
-    targets: str = typer.Option(None, "--targets", help="Target system ids, e.g. 101."),
+    targets: str = typer.Option(
+        None,
+        "--targets",
+        help="Target system ids, e.g. 101; or adsb[:ICAO,...]: track the targets from "
+        "ADSB_VEHICLE (hex ICAO addresses in target order; bare adsb: the embedded mock's).",
+    ),
     takeoff: bool = typer.Option(False, "--takeoff", help="Arm and take off grounded pursuers."),
     api: str = typer.Option(None, "--api", help="Serve the REST API on HOST:PORT (hot swap)."),
     token: str = typer.Option(None, "--token", help="API bearer token (or SWARMCTL_TOKEN)."),
@@ -263,9 +284,20 @@ def engage(
         fail(f"--rate must be in (0, 1000] Hz, got {rate}")
     try:
         p_ids = parse_id_list(pursuers, "--pursuers") if pursuers else None
-        t_ids = parse_id_list(targets, "--targets") if targets else None
+        adsb, adsb_icao = _adsb_targets(targets)
+        t_ids = parse_id_list(targets, "--targets") if targets and not adsb else None
     except ValueError as exc:
         fail(str(exc))
+    if adsb and connect and adsb_icao is None:
+        fail(
+            "--targets adsb with --connect needs the targets' ICAO addresses "
+            "(--targets adsb:HEX,HEX): only the embedded mock's are known"
+        )
+    if adsb_icao is not None and len(adsb_icao) != sc.n_evaders:
+        fail(
+            f"scenario {sc.name} flies {sc.n_evaders} target(s); --targets adsb: names "
+            f"{len(adsb_icao)} ICAO address(es)"
+        )
     if not connect and (p_ids or t_ids):
         fail(
             "--pursuers/--targets renumber real vehicles; the embedded mock numbers its own "
@@ -349,6 +381,8 @@ def engage(
         "rate": rate,
         "pursuers": p_ids,
         "targets": t_ids,
+        "adsb": adsb,
+        "adsb_icao": adsb_icao,
         "signing_key": key,
         "faults": faults,
         "safety": safety,

@@ -130,6 +130,17 @@ def sitl(
     fault_seed: Annotated[
         int | None, typer.Option(help="Seed of the faults' generator (default: from --seed).")
     ] = None,
+    adsb: Annotated[
+        bool,
+        typer.Option(
+            "--adsb",
+            help="Evaders are no MAVLink systems: pursuer 1's ADS-B receiver reports each "
+            "as ADSB_VEHICLE (ICAO F00000 + j); track them with engage --targets adsb:...",
+        ),
+    ] = False,
+    adsb_rate_hz: Annotated[
+        float, typer.Option(help="ADSB_VEHICLE reports per evader, simulated Hz (--adsb).")
+    ] = 2.0,
 ) -> None:
     """Run the mock SITL: every vehicle of a scenario as a MAVLink 2 system on loopback."""
     import pydantic
@@ -190,6 +201,8 @@ def sitl(
             evader_rates_hz=e_rates,
             signing_key=key,
             faults=faults,
+            adsb=adsb,
+            adsb_rate_hz=adsb_rate_hz,
         )
     except SitlConfigError as exc:
         fail(str(exc))
@@ -240,6 +253,13 @@ async def _serve(mock: MockSitl, duration_s: float) -> None:
         )
         if s.signing is not None:
             print(f"MAVLink 2 signing on (link id {s.signing.link_id})", flush=True)
+        if s.adsb:
+            icao = ",".join(f"{e.icao:06X}" for e in s.evaders)  # type: ignore[attr-defined]
+            print(
+                f"evaders by ADS-B only: ADSB_VEHICLE from system id {s.pursuer_ids[0]}, "
+                f"ICAO {icao} (engage --connect ... --targets adsb:{icao})",
+                flush=True,
+            )
         if s.faults is not None:
             active = s.fault_config.model_dump(exclude_defaults=True)
             print(f"faults: {active}", flush=True)
