@@ -44,6 +44,7 @@ async def fly_embedded(
     start_on_engage: bool = True,
     adsb: bool = False,
     adsb_icao: Sequence[int] | None = None,
+    grounded: bool = False,
     safety: SafetyConfig | None = None,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
@@ -57,6 +58,8 @@ async def fly_embedded(
     ``adsb``: the mock reports its evaders only as ADSB_VEHICLE (from pursuer 1's
     receiver) and the bridge tracks them from those, target j being ICAO
     ``adsb_icao[j]`` (default: the mock's own addresses, in scenario order).
+    ``grounded``: the mock's pursuers start landed and disarmed below their deployment
+    (``config.takeoff`` flies them up; the evaders wait meanwhile).
     ``safety``: the bridge's safety layer settings (None: the defaults).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
@@ -87,6 +90,7 @@ async def fly_embedded(
             faults=faults,
             start_on_engage=start_on_engage,
             adsb=adsb,
+            grounded=grounded,
         ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)

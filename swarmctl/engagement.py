@@ -1,7 +1,9 @@
 """One engagement, start to end, over a :class:`~swarmctl.bridge.Bridge`.
 
 Discover every vehicle (a timeout names the missing system ids), wait for position
-estimates and for the pursuers to be airborne, read each pursuer's hover thrust, prepare
+estimates and for the pursuers to be airborne (or, with ``takeoff``, fly grounded ones
+up to their deployment: see :meth:`_Engagement.take_off`), read each pursuer's hover
+thrust, prepare
 ArduPilot (GUID_OPTIONS bit 3, verified, or refuse), stream setpoints, switch to OFFBOARD
 / GUIDED (arming only when allowed), confirm every mode in the heartbeat, engage, judge
 captures and escapes from telemetry with the scenario's rules, and at the end (or on
@@ -25,7 +27,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from sitl_mock.world import TeamState, judge
+from sitl_mock.frames import enu_to_geodetic
+from sitl_mock.world import BatchedWorld, TeamState, judge
 from swarmctl.autopilots import ArduPilotCopter
 from swarmctl.autopilots.ardupilot import GUID_OPTIONS_THRUST_AS_THRUST
 from swarmctl.bridge import Bridge
@@ -42,8 +45,10 @@ from swarmctl.protocol import (
     MAV_PARAM_TYPE_INT32,
     CommandPolicy,
     arm,
+    disarm,
     read_param,
     send_command,
+    send_position_target,
     set_mode,
     set_param,
 )
@@ -57,6 +62,8 @@ Outcome = Literal["captured", "escaped", "timeout", "aborted"]
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_RESULT_TEMPORARILY_REJECTED = 1
 AIRBORNE_MIN_UP_M = 5.0
+MAV_LANDED_STATE_ON_GROUND = 1
+POSITION_SETPOINT_HZ = 10.0  # simulated; PX4 leaves OFFBOARD below about 2 Hz
 
 
 @dataclass(frozen=True)
@@ -68,8 +75,20 @@ class EngagementConfig:
     heartbeat_timeout_s: float = 3.0
     mode_retries: int = 2  # extra tries after a TEMPORARILY_REJECTED mode change
     allow_arm: bool = True  # False for real vehicles without --live
+    # --takeoff: arm, take off and fly grounded pursuers to their deployment first.
     takeoff: bool = False
+    # The deployment the take-off flies to: the scenario's draw for this seed (the one
+    # the mock SITL deploys with the same seed), in the bridge's ENU frame.
+    deployment_seed: int = 0
+    deploy_tolerance_m: float = 5.0  # within this (3D) of its deployment point: there
+    takeoff_timeout_s: float = 180.0  # simulated; take-off plus flight to the deployment
     commands: CommandPolicy = field(default_factory=CommandPolicy)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.deploy_tolerance_m) and self.deploy_tolerance_m > 0):
+            raise ValueError(f"deploy_tolerance_m must be positive, got {self.deploy_tolerance_m}")
+        if not (math.isfinite(self.takeoff_timeout_s) and self.takeoff_timeout_s > 0):
+            raise ValueError(f"takeoff_timeout_s must be positive, got {self.takeoff_timeout_s}")
 
 
 @dataclass(frozen=True)
@@ -147,6 +166,9 @@ class _Engagement:
         self._back_at: dict[int, float] = {}  # sysid -> when it last rejoined
         self._side_tasks: list[asyncio.Task[None]] = []
         self._undermanned_since: float | None = None
+        self.taking_off: set[int] = set()  # grounded pursuers the take-off flies
+        self._position_targets: dict[int, tuple[float, float, float]] = {}  # sysid -> lat/lon/alt
+        self._position_task: asyncio.Task[None] | None = None
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, sysid: int | None, text: str) -> None:
@@ -208,40 +230,206 @@ class _Engagement:
             "usable position (GLOBAL_POSITION_INT)",
         )
 
+    def _airborne(self, v: Vehicle) -> bool:
+        """Armed and flying: EXTENDED_SYS_STATE's landed state when the vehicle reports
+        one, else at least AIRBORNE_MIN_UP_M above the origin."""
+        return v.armed and not self._landed(v)
+
+    def _landed(self, v: Vehicle) -> bool:
+        if v.landed_state:
+            return v.landed_state == MAV_LANDED_STATE_ON_GROUND
+        return bool(self.tel.pos_enu_m[0][self.p_index[v.sysid]][2] <= AIRBORNE_MIN_UP_M)
+
     def _not_airborne(self) -> list[int]:
-        out = []
-        for v in self.reg.pursuers():
-            role, i = 0, self.p_index[v.sysid]
-            if not (v.armed and self.tel.pos_enu_m[role][i][2] > AIRBORNE_MIN_UP_M):
-                out.append(v.sysid)
-        return out
+        return [v.sysid for v in self.reg.pursuers() if not self._airborne(v)]
 
     async def airborne(self) -> None:
         grounded = self._not_airborne()
-        if grounded and self.cfg.takeoff:
-            if not self.cfg.allow_arm:
-                raise EngagementError(f"--takeoff would arm pursuer(s) {grounded}: add --live")
-            alt = self.sc.deployment.pursuer_alt_m
-            for sysid in grounded:
-                v = self.reg.vehicles[sysid]
-                self.commanded.add(sysid)
+        if not grounded:
+            return
+        if self.cfg.takeoff:
+            await self.take_off(grounded)
+            return
+        timeout = self.cfg.airborne_timeout_s
+        self.event(
+            "waiting",
+            None,
+            f"pursuer(s) {grounded} on the ground (or disarmed): waiting up to {timeout:.0f} s "
+            "for them to be airborne (--takeoff flies them up)",
+        )
+        try:
+            await self.wait_for(self._not_airborne, timeout, "airborne state")
+        except DiscoveryTimeout as exc:
+            raise EngagementError(
+                f"pursuer(s) {exc.missing} still on the ground (or disarmed) after "
+                f"{timeout:.0f} s: take them off first, or use --takeoff"
+            ) from None
+
+    # ------------------------------------------------------------------ take-off
+    def deployment_enu_m(self) -> np.ndarray:
+        """``(Np, 3)``: where the scenario deploys each pursuer for ``deployment_seed``
+        (the first draw of ``BatchedWorld(scenario, 1, seed)``, as the mock draws it)."""
+        world = BatchedWorld(self.sc, 1, seed=self.cfg.deployment_seed)
+        return world.p_pos[0].double().numpy()
+
+    def _distance_m(self, sysid: int, target: np.ndarray) -> float:
+        pos = self.tel.pos_enu_m[0][self.p_index[sysid]]
+        return float(np.linalg.norm(pos - target))
+
+    async def _stream_positions(self) -> None:
+        """SET_POSITION_TARGET_GLOBAL_INT to every pursuer in ``_position_targets``."""
+        clock = self.b.clock
+        t0 = clock.now()
+        period = 1.0 / POSITION_SETPOINT_HZ
+        k = 0
+        while True:
+            boot_ms = round((clock.now() - t0) * 1000.0)
+            for sysid, (lat, lon, alt) in list(self._position_targets.items()):
+                send_position_target(self.reg.vehicles[sysid], lat, lon, alt, boot_ms)
+            k += 1
+            await clock.sleep_until(t0 + k * period)
+
+    def _stop_positions(self) -> None:
+        self._position_targets.clear()
+        task, self._position_task = self._position_task, None
+        if task is not None:
+            task.cancel()
+
+    async def _set_mode_retrying(self, v: Vehicle, mode: Any) -> None:
+        """``set_mode``, retried after TEMPORARILY_REJECTED (PX4: no fresh setpoints yet)."""
+        for retry in range(self.cfg.mode_retries + 1):
+            try:
+                await set_mode(self.reg, v, mode, policy=self.cfg.commands)
+                return
+            except CommandRejected as exc:
+                if exc.result != MAV_RESULT_TEMPORARILY_REJECTED or retry == self.cfg.mode_retries:
+                    raise
+                await self.b.clock.sleep(max(self.cfg.stream_before_s, 0.5))
+
+    async def take_off(self, grounded: list[int]) -> None:
+        """``--takeoff``: fly each grounded pursuer up to its deployment point, then hold.
+
+        Per pursuer: the mode a take-off needs (Copter: GUIDED), arm, MAV_CMD_NAV_TAKEOFF
+        to its deployment altitude (PX4: AMSL; Copter: above home, taken as the scenario
+        origin's altitude), wait for the climb; then position setpoints to its deployment
+        point in OFFBOARD / GUIDED until every pursuer is within ``deploy_tolerance_m``
+        (one ``takeoff_timeout_s`` for it all: a timeout names the laggards), then the
+        hold mode, from which the engagement switches in as it does for airborne ones.
+        Any failure ends the engagement (the caller holds what flies, disarms what we
+        armed that is still on the ground).
+        """
+        if not self.cfg.allow_arm:
+            raise EngagementError(
+                f"--takeoff would arm and fly pursuer(s) {grounded}: these are not the "
+                "embedded mock's vehicles; add --live"
+            )
+        targets = self.deployment_enu_m()
+        origin = self.sc.origin
+        tol = self.cfg.deploy_tolerance_m
+        clock = self.b.clock
+        deadline = clock.now() + self.cfg.takeoff_timeout_s
+        self.event(
+            "takeoff",
+            None,
+            f"pursuers {grounded}: take-off and flight to the deployment of seed "
+            f"{self.cfg.deployment_seed} (within {tol:.0f} m)",
+        )
+
+        async def until(pred: Callable[[], bool]) -> bool:
+            while not pred():
+                if clock.now() >= deadline:
+                    return False
+                await asyncio.sleep(max(clock.wall_delay(0.1), 0.01))
+            return True
+
+        async def one(sysid: int) -> None:
+            v = self.reg.vehicles[sysid]
+            ap = v.autopilot
+            assert ap is not None  # checked in discover()
+            i = self.p_index[sysid]
+            e, n, u = (float(x) for x in targets[i])
+            self.commanded.add(sysid)
+            try:
+                first = ap.takeoff_first_mode()
+                if first is not None and v.custom_mode != first.custom_mode:
+                    await set_mode(self.reg, v, first, policy=self.cfg.commands)
                 if not v.armed:
                     await arm(self.reg, v, policy=self.cfg.commands)
+                    self.event("armed", sysid, f"armed on the ground in {v.mode_name}")
+                here = self.tel.pos_enu_m[0][i]
+                # A deployment on the floor still climbs: a take-off must go up.
+                climb_to = max(u, float(here[2]) + AIRBORNE_MIN_UP_M)
+                _, _, amsl = enu_to_geodetic(float(here[0]), float(here[1]), climb_to, origin)
                 await send_command(
                     self.reg,
                     v,
                     MAV_CMD_NAV_TAKEOFF,
-                    (0, 0, 0, math.nan, math.nan, math.nan, alt),
+                    ap.takeoff_params(amsl, climb_to),
                     policy=self.cfg.commands,
                 )
-                self.event("takeoff", sysid, f"taking off to {alt:.0f} m")
-        elif grounded:
-            self.event(
-                "waiting",
-                None,
-                f"pursuers {grounded} are not airborne yet (--takeoff flies them up)",
-            )
-        await self.wait_for(self._not_airborne, self.cfg.airborne_timeout_s, "airborne state")
+            except CommandError as exc:
+                raise EngagementError(f"pursuer {sysid}: take-off refused: {exc}") from None
+            self.event("takeoff", sysid, f"climbing to {climb_to:.0f} m")
+            if not await until(lambda: self.tel.pos_enu_m[0][i][2] >= climb_to - tol):
+                return  # the deployment wait below names it
+            self.event("climbed", sysid, f"at {self.tel.pos_enu_m[0][i][2]:.0f} m")
+            self._position_targets[sysid] = enu_to_geodetic(e, n, u, origin)
+            if self._position_task is None:
+                self._position_task = asyncio.create_task(self._stream_positions())
+            await clock.sleep(self.cfg.stream_before_s)  # a live stream before OFFBOARD
+            try:
+                await self._set_mode_retrying(v, ap.offboard_mode())
+            except CommandError as exc:
+                raise EngagementError(
+                    f"pursuer {sysid}: cannot enter {ap.offboard_mode().name} to fly to its "
+                    f"deployment: {exc}"
+                ) from None
+            self.event("deploying", sysid, f"to {e:.0f}, {n:.0f}, {u:.0f} m ENU")
+
+        def lagging() -> list[int]:
+            return [
+                s
+                for s in grounded
+                if s not in self._position_targets
+                or self._distance_m(s, targets[self.p_index[s]]) > tol
+                or not self.reg.vehicles[s].autopilot.is_offboard(  # type: ignore[union-attr]
+                    self.reg.vehicles[s].custom_mode
+                )
+            ]
+
+        self.taking_off.update(grounded)
+        tasks = [asyncio.create_task(one(s)) for s in grounded]
+        try:
+            # The first failure ends the take-off of all (no vehicle goes on climbing).
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_EXCEPTION)
+            for t in tasks:
+                if t.done() and t.exception() is not None:
+                    raise t.exception()  # type: ignore[misc]
+            if not await until(lambda: not lagging()):
+                late = lagging()
+                far = ", ".join(
+                    f"{s}: {self._distance_m(s, targets[self.p_index[s]]):.0f} m" for s in late
+                )
+                raise EngagementError(
+                    f"pursuer(s) {late} not within {tol:.0f} m of their deployment after "
+                    f"{self.cfg.takeoff_timeout_s:.0f} s ({far})"
+                )
+            for sysid in grounded:
+                v = self.reg.vehicles[sysid]
+                assert v.autopilot is not None
+                try:
+                    await set_mode(self.reg, v, v.autopilot.hold_mode(), policy=self.cfg.commands)
+                except CommandError as exc:
+                    raise EngagementError(
+                        f"pursuer {sysid}: cannot hold at its deployment: {exc}"
+                    ) from None
+                d = self._distance_m(sysid, targets[self.p_index[sysid]])
+                self.event("deployed", sysid, f"{d:.1f} m from its deployment point, holding")
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self._stop_positions()
 
     async def hover_thrusts(self) -> None:
         async def one(v: Vehicle) -> None:
@@ -305,19 +493,7 @@ class _Engagement:
             assert v.autopilot is not None
             self.commanded.add(v.sysid)
             try:
-                for retry in range(self.cfg.mode_retries + 1):
-                    try:
-                        await set_mode(
-                            self.reg, v, v.autopilot.offboard_mode(), policy=self.cfg.commands
-                        )
-                        break
-                    except CommandRejected as exc:
-                        # "Temporarily" invites a retry (PX4: no fresh setpoints yet).
-                        if exc.result != MAV_RESULT_TEMPORARILY_REJECTED or (
-                            retry == self.cfg.mode_retries
-                        ):
-                            raise
-                        await self.b.clock.sleep(max(self.cfg.stream_before_s, 0.5))
+                await self._set_mode_retrying(v, v.autopilot.offboard_mode())
                 if not v.armed:
                     await arm(self.reg, v, policy=self.cfg.commands)
             except CommandError as exc:
@@ -513,8 +689,18 @@ class _Engagement:
         except CommandError as exc:
             self.event("hold-failed", v.sysid, str(exc))
 
+    async def _disarm(self, v: Vehicle) -> bool:
+        try:
+            await disarm(self.reg, v, policy=self.cfg.commands)
+        except CommandError as exc:
+            self.event("disarm-failed", v.sysid, str(exc))
+            return False
+        self.event("disarmed", v.sysid, "still on the ground after a failed take-off")
+        return True
+
     async def hold_all(self) -> None:
         self.ctl.engaged = False  # level hover setpoints while the hold switch goes through
+        self._stop_positions()
         targets = [
             self.reg.vehicles[s]
             for s in sorted(self.commanded)
@@ -523,7 +709,14 @@ class _Engagement:
 
         async def one(v: Vehicle) -> None:
             try:
-                await self._hold(v)
+                vz = float(self.tel.vel_enu_m_s[0][self.p_index[v.sysid]][2])
+                if v.sysid in self.taking_off and self._landed(v) and abs(vz) < 0.5:
+                    if not v.armed:
+                        self.event("grounded", v.sysid, "on the ground, disarmed")
+                    elif not await self._disarm(v):  # armed by the take-off, still down
+                        await self._hold(v)  # refused (it had just lifted off): hold it
+                else:
+                    await self._hold(v)
             finally:
                 self.ctl.streaming.discard(v.sysid)
 

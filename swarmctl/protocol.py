@@ -23,8 +23,10 @@ __all__ = [
     "CommandPolicy",
     "arm",
     "confirm_mode",
+    "disarm",
     "read_param",
     "send_command",
+    "send_position_target",
     "set_mode",
     "set_param",
 ]
@@ -34,6 +36,9 @@ MAV_RESULT_IN_PROGRESS = 5
 MIN_WALL_TIMEOUT_S = 0.3
 MAV_PARAM_TYPE_REAL32 = 9
 MAV_PARAM_TYPE_INT32 = 6
+MAV_FRAME_GLOBAL_INT = 5  # SET_POSITION_TARGET_GLOBAL_INT altitude: AMSL
+# SET_POSITION_TARGET_*: use x, y, z only (ignore velocity, acceleration, yaw, yaw rate).
+POSITION_ONLY_TYPE_MASK = 8 | 16 | 32 | 64 | 128 | 256 | 1024 | 2048
 
 
 class CommandPolicy:
@@ -133,6 +138,47 @@ async def arm(registry: Registry, vehicle: Vehicle, *, policy: CommandPolicy | N
         if registry.clock.now() > deadline:
             raise CommandTimeout(vehicle.sysid, cmd, 1, what="heartbeat confirming ARMED")
         await registry.wait_change(max(registry.clock.wall_delay(0.5), 0.05))
+
+
+async def disarm(
+    registry: Registry, vehicle: Vehicle, *, policy: CommandPolicy | None = None
+) -> None:
+    """MAV_CMD_COMPONENT_ARM_DISARM(0) (never forced), acknowledged, then confirmed."""
+    cmd = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+    await send_command(registry, vehicle, cmd, (0.0,), policy=policy)
+    deadline = registry.clock.now() + 3.0
+    while vehicle.armed:
+        if registry.clock.now() > deadline:
+            raise CommandTimeout(vehicle.sysid, cmd, 1, what="heartbeat confirming DISARMED")
+        await registry.wait_change(max(registry.clock.wall_delay(0.5), 0.05))
+
+
+def send_position_target(
+    vehicle: Vehicle, lat_deg: float, lon_deg: float, alt_amsl_m: float, time_boot_ms: int = 0
+) -> None:
+    """One SET_POSITION_TARGET_GLOBAL_INT (position only, altitude AMSL): what PX4 takes in
+    OFFBOARD and ArduPilot Copter in GUIDED. A stream of them (PX4 wants > 2 Hz) is the
+    caller's job; nothing is acknowledged."""
+    vehicle.send(
+        vehicle.link.mav.set_position_target_global_int_encode(
+            time_boot_ms & 0xFFFFFFFF,
+            vehicle.sysid,
+            vehicle.compid,
+            MAV_FRAME_GLOBAL_INT,
+            POSITION_ONLY_TYPE_MASK,
+            round(lat_deg * 1e7),
+            round(lon_deg * 1e7),
+            float(alt_amsl_m),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+    )
 
 
 def _param_bytes(name: str) -> bytes:

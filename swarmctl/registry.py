@@ -83,6 +83,7 @@ class Vehicle:
     t_heartbeat_s: float = 0.0
     hover_thrust: float | None = None
     released: bool = False  # a pilot took over: the bridge never commands it again
+    landed_state: int = 0  # EXTENDED_SYS_STATE (MAV_LANDED_STATE; 0: never reported)
 
     def send(self, msg: Any) -> None:
         self.link.send(msg, self.addr)
@@ -157,6 +158,7 @@ class Registry:
             "PARAM_VALUE": self._on_param,
             "STATUSTEXT": self._on_statustext,
             "ADSB_VEHICLE": self._on_adsb,
+            "EXTENDED_SYS_STATE": self._on_extended_sys_state,
         }
 
     # ------------------------------------------------------------------ inbound
@@ -255,6 +257,9 @@ class Registry:
         for fut in self.param_waiters.pop((v.sysid, name), []):
             if not fut.done():
                 fut.set_result(msg)
+
+    def _on_extended_sys_state(self, v: Vehicle, msg: Any) -> None:
+        v.landed_state = int(msg.landed_state)
 
     def _on_adsb(self, v: Vehicle, msg: Any) -> None:
         if self.adsb is not None and v.role == "pursuer":

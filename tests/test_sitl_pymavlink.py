@@ -184,9 +184,11 @@ async def test_parameter_protocol(fleet: tuple[MockSitl, Gcs]) -> None:
     sitl, gcs = fleet
     gcs.mav.param_request_list_send(1, 1)
     got: dict[str, object] = {}
-    while len(got) < 4:
+    count = 4  # at least; the first PARAM_VALUE says how many
+    while len(got) < count:
         m = await gcs.recv_until(lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 1)
         got[m.param_id] = m
+        count = m.param_count
     hover = got["MPC_THR_HOVER"]
     assert hover.param_value == pytest.approx(sitl.scenario.pursuer.hover_thrust)
     assert hover.param_count == len(got)

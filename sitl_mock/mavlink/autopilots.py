@@ -24,6 +24,7 @@ class ModeKind(enum.Enum):
     EXTERNAL = "external"  # attitude setpoints from a companion / GCS (OFFBOARD, GUIDED)
     RTL = "rtl"  # back above home at the current altitude, then hold
     LAND = "land"  # straight down to the floor
+    TAKEOFF = "takeoff"  # climb over the take-off point to the take-off altitude, then hold
     REFUSED = "refused"  # a real mode that the mock (no RC, no mission) must refuse in flight
 
 
@@ -57,6 +58,14 @@ class AutopilotProfile:
     unknown_mode_result: int  # a DO_SET_MODE naming no mode of this autopilot
     disarm_in_air_result: int
     bytewise_int_params: bool
+    # MAV_CMD_NAV_TAKEOFF refused (disarmed, in the air, wrong mode): PX4 DENIED, Copter FAILED.
+    takeoff_refused_result: int
+    # MAV_CMD_NAV_TAKEOFF param7: PX4 reads an AMSL altitude, Copter metres above home.
+    takeoff_alt_amsl: bool
+    # Copter takes off only in GUIDED (a GUIDED sub mode); PX4 enters AUTO.TAKEOFF.
+    takeoff_in_external: bool
+    climb_speed_param: str  # the take-off climb rate
+    climb_speed_scale: float  # parameter units to m/s
 
     def mode_named(self, name: str) -> FlightMode:
         for m in self.modes:
@@ -81,6 +90,8 @@ class AutopilotProfile:
             return [
                 ParamSpec("MPC_THR_HOVER", hover_thrust, 0.1, 0.8),
                 ParamSpec("COM_OF_LOSS_T", 1.0, 0.0, 60.0),
+                ParamSpec("MPC_TKO_SPEED", 1.5, 1.0, 5.0),
+                ParamSpec("MIS_TAKEOFF_ALT", 2.5, -1.0, 80.0),
                 ParamSpec("MAV_SYS_ID", system_id, 1, 255, INT32, read_only=True),
                 ParamSpec("MAV_TYPE", mavlink.MAV_TYPE_QUADROTOR, 0, 255, INT32, read_only=True),
             ]
@@ -102,7 +113,7 @@ PX4 = AutopilotProfile(
         FlightMode("MANUAL", _px4(1), ModeKind.REFUSED),
         FlightMode("ALTCTL", _px4(2), ModeKind.REFUSED),
         FlightMode("POSCTL", _px4(3), ModeKind.REFUSED),
-        FlightMode("AUTO.TAKEOFF", _px4(4, 2), ModeKind.REFUSED),
+        FlightMode("AUTO.TAKEOFF", _px4(4, 2), ModeKind.TAKEOFF),
         FlightMode("AUTO.LOITER", _px4(4, 3), ModeKind.HOLD),
         FlightMode("AUTO.MISSION", _px4(4, 4), ModeKind.REFUSED),
         FlightMode("AUTO.RTL", _px4(4, 5), ModeKind.RTL),
@@ -123,6 +134,11 @@ PX4 = AutopilotProfile(
     unknown_mode_result=mavlink.MAV_RESULT_DENIED,
     disarm_in_air_result=mavlink.MAV_RESULT_DENIED,
     bytewise_int_params=True,
+    takeoff_refused_result=mavlink.MAV_RESULT_DENIED,
+    takeoff_alt_amsl=True,
+    takeoff_in_external=False,
+    climb_speed_param="MPC_TKO_SPEED",
+    climb_speed_scale=1.0,
 )
 
 ARDUPILOT = AutopilotProfile(
@@ -154,6 +170,11 @@ ARDUPILOT = AutopilotProfile(
     unknown_mode_result=mavlink.MAV_RESULT_FAILED,
     disarm_in_air_result=mavlink.MAV_RESULT_FAILED,
     bytewise_int_params=False,
+    takeoff_refused_result=mavlink.MAV_RESULT_FAILED,
+    takeoff_alt_amsl=False,
+    takeoff_in_external=True,
+    climb_speed_param="WPNAV_SPEED_UP",
+    climb_speed_scale=0.01,
 )
 
 

@@ -49,7 +49,14 @@ from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.faults import FaultConfig, FaultInjector
 from sitl_mock.mavlink.telemetry import Snapshot
-from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
+from sitl_mock.mavlink.vehicle import (
+    LANDED_HEIGHT_M,
+    LANDED_SPEED_M_S,
+    EvaderVehicle,
+    PursuerVehicle,
+    Reply,
+    SimVehicle,
+)
 from sitl_mock.scenario import Scenario
 from sitl_mock.signing import Signer, SigningConfig, SigningError, Verifier
 from sitl_mock.world import BatchedWorld, Outcome, TeamState
@@ -119,6 +126,7 @@ class MockSitl:
         adsb: bool = False,
         adsb_rate_hz: float = DEFAULT_ADSB_RATE_HZ,
         start_on_engage: bool = False,
+        grounded: bool = False,
     ) -> None:
         """
         ``gcs``: where the shared link sends (None: only to peers that wrote to it).
@@ -143,6 +151,11 @@ class MockSitl:
         so an engagement starts from the scenario's deployment exactly as the batched
         world starts an episode, and the evaders get no head start while a ground
         station discovers the fleet and switches modes.
+        ``grounded``: pursuers start landed, disarmed, on the floor below their
+        deployment positions (``deployment_enu_m``); a ground station arms them, takes
+        them off (MAV_CMD_NAV_TAKEOFF) and flies them up with position setpoints. It
+        implies ``start_on_engage`` for the evaders: they stay frozen while the pursuers
+        take off and fly (free flight), until the first attitude setpoint.
         """
         if not (isinstance(speedup, int | float) and math.isfinite(speedup) and speedup > 0):
             raise SitlConfigError("speedup", speedup, "must be a positive number")
@@ -187,8 +200,12 @@ class MockSitl:
         self.gcs = gcs
         self.api_base_port = api_base_port
         self.keep_flying = keep_flying
-        self.start_on_engage = start_on_engage
-        self._engaged = not start_on_engage
+        self.grounded = grounded
+        self.start_on_engage = start_on_engage or grounded
+        self._engaged = not self.start_on_engage
+        # Where the deployment puts each pursuer ((Np, 3) ENU): a grounded start sits
+        # below it, and a ground station flies each one up to it.
+        self.deployment_enu_m: torch.Tensor | None = None
         self._last_kinds: list[str] = []
         self._bind_host = bind_host
         self._gcs_bind_port = gcs_bind_port
@@ -203,7 +220,17 @@ class MockSitl:
         floor = scenario.arena.alt_min_m
         hover = scenario.pursuer.hover_thrust
         self.pursuers = [
-            PursuerVehicle(i + 1, i, self.profile, hover, p_rates, floor) for i in range(n_p)
+            PursuerVehicle(
+                i + 1,
+                i,
+                self.profile,
+                hover,
+                p_rates,
+                floor,
+                ceiling_m=scenario.arena.alt_max_m,
+                origin=scenario.origin,
+            )
+            for i in range(n_p)
         ]
         self.adsb = adsb
         self.evaders: list[EvaderVehicle] = [
@@ -401,15 +428,24 @@ class MockSitl:
                 link.close()
 
     def reset_episode(self) -> None:
-        """A new deployment (next draw of the seeded world): every pursuer armed, holding."""
+        """A new deployment (next draw of the seeded world): every pursuer armed, holding
+        (grounded: disarmed on the floor below it)."""
         self.world.reset()
         self._engaged = not self.start_on_engage
         self._start_episode()
 
     def _start_episode(self) -> None:
         now = self.clock.now()
-        pos = self.world.p_pos[0].tolist()
+        w = self.world
+        self.deployment_enu_m = w.p_pos[0].clone()
+        if self.grounded:
+            w.p_pos[0, :, 2] = self.scenario.arena.alt_min_m
+            w.p_vel[0].zero_()
+        pos = w.p_pos[0].tolist()
         for p in self.pursuers:
+            if self.grounded:
+                p.ground(tuple(pos[p.index]), now)  # type: ignore[arg-type]
+                continue
             p.armed = True
             p.mode = self.profile.mode_named(self.profile.initial_mode)
             p.mode_entered_s = now
@@ -522,6 +558,11 @@ class MockSitl:
         action = self._actions(now)
         if not self._engaged:
             if not any(k in ("attitude", "attitude_climb") for k in self._last_kinds):
+                if self.grounded:
+                    # Taking off and flying to the deployment: the pursuers fly, the
+                    # world (evaders, episode time) waits.
+                    self._free_flight(action.unsqueeze(0))
+                    self.free_flight_steps += 1
                 self._snapshot()
                 return
             self._engaged = True
@@ -553,7 +594,13 @@ class MockSitl:
             targets = torch.tensor([d.target_enu_m for d in demands], dtype=dtype)
             holding = torch.tensor([k == "hold" for k in kinds]).unsqueeze(-1)
             err = (targets - pos) * HOLD_POS_GAIN_1_S
-            vmax = min(HOLD_SPEED_MAX_M_S, limits.v_max_m_s)
+            vmax_all = min(HOLD_SPEED_MAX_M_S, limits.v_max_m_s)
+            caps = [d.speed_m_s for d in demands]
+            vmax: torch.Tensor | float = vmax_all
+            if any(c is not None for c in caps):  # a take-off climbs at its own rate
+                vmax = torch.tensor(
+                    [vmax_all if c is None else min(vmax_all, c) for c in caps], dtype=dtype
+                ).unsqueeze(-1)
             speed = err.norm(dim=-1, keepdim=True).clamp_min(1e-9)
             vel_des = torch.where(holding, err * (vmax / speed).clamp(max=1.0), 0.0)
             # Limit the demanded acceleration so the tilt never saturates: a saturated
@@ -621,8 +668,11 @@ class MockSitl:
         q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
         faults = self.faults
         t_s = self.sim_time_s
+        floor = self.scenario.arena.alt_min_m + LANDED_HEIGHT_M
         for k, v in enumerate(self.vehicles):
             e, n, u = pos[k]
+            vx, vy, vz = vel[k]
+            landed = u <= floor and vx * vx + vy * vy + vz * vz < LANDED_SPEED_M_S**2
             lat, lon, alt = geo[k]
             v.snapshot = Snapshot(
                 pos_enu_m=(e, n, u),
@@ -636,6 +686,7 @@ class MockSitl:
                 home_lat_deg=origin.lat_deg,
                 home_lon_deg=origin.lon_deg,
                 home_alt_m=origin.alt_m,
+                on_ground=landed,
             )
             glitch = faults.glitch_enu_m(v.system_id, t_s) if faults is not None else None
             v.reported = None if glitch is None else _shifted(v.snapshot, *glitch, origin)

@@ -32,6 +32,9 @@ class Snapshot:
     home_lat_deg: float
     home_lon_deg: float
     home_alt_m: float
+    # Landed (on the floor, at rest): EXTENDED_SYS_STATE says ON_GROUND. None: judged
+    # from the height above the home altitude (0.5 m) and the vertical speed.
+    on_ground: bool | None = None
 
 
 def _ms(t_s: float) -> int:
@@ -91,7 +94,11 @@ def sys_status(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
 
 def extended_sys_state(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
     del t_s
-    on_floor = s.pos_enu_m[2] <= 0.5 and abs(s.vel_enu_m_s[2]) < 0.1
+    on_floor = (
+        s.on_ground
+        if s.on_ground is not None
+        else s.pos_enu_m[2] <= 0.5 and abs(s.vel_enu_m_s[2]) < 0.1
+    )
     landed = mavlink.MAV_LANDED_STATE_ON_GROUND if on_floor else mavlink.MAV_LANDED_STATE_IN_AIR
     return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, landed)
 

@@ -3,7 +3,9 @@
 Copter reads SET_ATTITUDE_TARGET ``thrust`` as a climb rate unless GUID_OPTIONS bit 3
 (value 8) is set, so the bridge sets and verifies that bit before engaging, or refuses.
 GUID_TIMEOUT (3 s by default) is its setpoint-loss timeout. Hold is LOITER (BRAKE is
-the alternative without a position estimate). Hover thrust: MOT_THST_HOVER.
+the alternative without a position estimate). Hover thrust: MOT_THST_HOVER. Take-off:
+GUIDED, arm, MAV_CMD_NAV_TAKEOFF with param7 in metres above home; position setpoints
+(SET_POSITION_TARGET_GLOBAL_INT) are flown in GUIDED.
 """
 
 from __future__ import annotations
@@ -56,6 +58,14 @@ class ArduPilotCopter(Autopilot):
 
     def hold_mode(self) -> ModeCommand:
         return self._mode(LOITER)
+
+    def takeoff_first_mode(self) -> ModeCommand | None:
+        # Copter takes MAV_CMD_NAV_TAKEOFF in GUIDED (armed, landed) and holds there.
+        return self._mode(GUIDED)
+
+    def takeoff_params(self, alt_amsl_m: float, alt_above_home_m: float) -> tuple[float, ...]:
+        # Copter reads param7 as metres above home.
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(alt_above_home_m))
 
     def mode_name(self, custom_mode: int) -> str:
         return COPTER_MODES.get(custom_mode, f"MODE{custom_mode}")

@@ -50,6 +50,14 @@ class Autopilot:
     def is_hold(self, custom_mode: int) -> bool:
         return custom_mode == self.hold_mode().custom_mode
 
+    def takeoff_first_mode(self) -> ModeCommand | None:
+        """The mode MAV_CMD_NAV_TAKEOFF needs the vehicle in (None: any)."""
+        return None
+
+    def takeoff_params(self, alt_amsl_m: float, alt_above_home_m: float) -> tuple[float, ...]:
+        """MAV_CMD_NAV_TAKEOFF's seven parameters for a take-off to that altitude."""
+        raise NotImplementedError
+
     @staticmethod
     def is_armed(base_mode: int) -> bool:
         return bool(base_mode & MAV_MODE_FLAG_SAFETY_ARMED)

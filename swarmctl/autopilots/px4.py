@@ -2,11 +2,14 @@
 
 OFFBOARD (main 6) is entered only while a setpoint stream is alive (PX4 wants > 2 Hz
 before the switch and falls back when it stops), which is why the bridge streams first.
-Hold is AUTO.LOITER (main 4, sub 3). Hover thrust: MPC_THR_HOVER.
+Hold is AUTO.LOITER (main 4, sub 3). Hover thrust: MPC_THR_HOVER. MAV_CMD_NAV_TAKEOFF
+(armed, landed) enters AUTO.TAKEOFF and climbs to param7, an AMSL altitude, then holds
+in AUTO.LOITER; position setpoints are flown in OFFBOARD.
 """
 
 from __future__ import annotations
 
+import math
 from typing import ClassVar
 
 from swarmctl.autopilots.base import MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, Autopilot, ModeCommand
@@ -64,6 +67,11 @@ class Px4(Autopilot):
 
     def takeoff_mode(self) -> ModeCommand:
         return self._mode("AUTO.TAKEOFF", MAIN_AUTO, SUB_AUTO_TAKEOFF)
+
+    def takeoff_params(self, alt_amsl_m: float, alt_above_home_m: float) -> tuple[float, ...]:
+        # PX4 reads param7 as an AMSL altitude; NaN yaw / lat / lon: keep the current ones.
+        nan = math.nan
+        return (0.0, 0.0, 0.0, nan, nan, nan, float(alt_amsl_m))
 
     def mode_name(self, custom_mode: int) -> str:
         main = (custom_mode >> 16) & 0xFF

@@ -103,7 +103,12 @@ async def _fly(
     from swarmctl.engagement import EngagementConfig, run_engagement
     from swarmctl.faults_cli import signing_config
 
-    cfg = EngagementConfig(allow_arm=args["live"] or not args["connect"], takeoff=args["takeoff"])
+    cfg = EngagementConfig(
+        allow_arm=args["live"] or not args["connect"],
+        takeoff=args["takeoff"],
+        deployment_seed=args["seed"],
+        deploy_tolerance_m=args.get("deploy_tolerance", 5.0),
+    )
     on_event = view.on_event if view else None
     cp = args.get("control_plane")  # swarmctl.api.engage_hook: --api / --mqtt
     if cp is not None:
@@ -148,6 +153,7 @@ async def _fly(
                     adsb_icao=args.get("adsb_icao"),
                     faults=args.get("faults"),
                     safety=args.get("safety"),
+                    grounded=args.get("grounded", False),
                 ))
             bridge = Bridge(
                 scenario,
@@ -207,7 +213,24 @@ def engage(
         help="Target system ids, e.g. 101; or adsb[:ICAO,...]: track the targets from "
         "ADSB_VEHICLE (hex ICAO addresses in target order; bare adsb: the embedded mock's).",
     ),
-    takeoff: bool = typer.Option(False, "--takeoff", help="Arm and take off grounded pursuers."),
+    takeoff: bool = typer.Option(
+        False,
+        "--takeoff",
+        help="Arm, take off and fly grounded pursuers to their deployment (the scenario's "
+        "draw for --seed) before engaging; real vehicles need --live too. With the "
+        "embedded mock it implies --grounded.",
+    ),
+    grounded: bool = typer.Option(
+        False,
+        "--grounded",
+        help="Embedded mock only: its pursuers start disarmed on the ground below their "
+        "deployment (without --takeoff the engagement waits for them, then times out).",
+    ),
+    deploy_tolerance: float = typer.Option(
+        5.0,
+        "--deploy-tolerance",
+        help="--takeoff: metres from its deployment point that count as there.",
+    ),
     api: str = typer.Option(None, "--api", help="Serve the REST API on HOST:PORT (hot swap)."),
     token: str = typer.Option(None, "--token", help="API bearer token (or SWARMCTL_TOKEN)."),
     mqtt: str = typer.Option(None, "--mqtt", help="Publish telemetry to mqtt://HOST:PORT."),
@@ -278,6 +301,13 @@ def engage(
                 fail(str(exc))
         if speedup != 1.0:
             fail("--speedup only applies to the embedded mock SITL; real vehicles fly in real time")
+        if grounded:
+            fail(
+                "--grounded starts the embedded mock's pursuers on the ground; real "
+                "vehicles are where they are"
+            )
+    if not (math.isfinite(deploy_tolerance) and deploy_tolerance > 0):
+        fail(f"--deploy-tolerance must be a positive number of metres, got {deploy_tolerance}")
     if not (math.isfinite(speedup) and 0 < speedup <= 1000):
         fail(f"--speedup must be in (0, 1000], got {speedup}")
     if rate is not None and not (0 < rate <= 1000):
@@ -376,6 +406,8 @@ def engage(
         "connect": connect or [],
         "live": live,
         "takeoff": takeoff,
+        "grounded": grounded or (takeoff and not connect),
+        "deploy_tolerance": deploy_tolerance,
         "seed": seed,
         "speedup": speedup,
         "rate": rate,

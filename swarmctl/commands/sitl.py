@@ -141,6 +141,15 @@ def sitl(
     adsb_rate_hz: Annotated[
         float, typer.Option(help="ADSB_VEHICLE reports per evader, simulated Hz (--adsb).")
     ] = 2.0,
+    grounded: Annotated[
+        bool,
+        typer.Option(
+            "--grounded",
+            help="Pursuers start disarmed on the ground below their deployment; they take "
+            "MAV_CMD_NAV_TAKEOFF and position setpoints, and the evaders wait until the "
+            "first attitude setpoint in OFFBOARD/GUIDED.",
+        ),
+    ] = False,
 ) -> None:
     """Run the mock SITL: every vehicle of a scenario as a MAVLink 2 system on loopback."""
     import pydantic
@@ -203,6 +212,7 @@ def sitl(
             faults=faults,
             adsb=adsb,
             adsb_rate_hz=adsb_rate_hz,
+            grounded=grounded,
         )
     except SitlConfigError as exc:
         fail(str(exc))

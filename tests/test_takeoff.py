@@ -1,0 +1,342 @@
+"""Grounded pursuers: the mock's grounded start, and ``--takeoff`` flying them up.
+
+The mock (``MockSitl(grounded=True)``) starts every pursuer disarmed on the floor below
+its deployment position; a ground station arms it, takes it off (MAV_CMD_NAV_TAKEOFF)
+and flies it with position setpoints while the evaders wait. The bridge's take-off
+(``EngagementConfig(takeoff=True)``) does exactly that for each pursuer, then engages.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import subprocess
+import sys
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from sitl_helpers import Gcs
+
+from policy.registry import resolve_policy
+from sitl_mock.mavlink import MockSitl
+from sitl_mock.mavlink.dialect import mavlink
+from sitl_mock.mavlink.faults import FaultConfig
+from sitl_mock.scenario import Scenario, load_scenario
+from swarmctl.embedded import fly_embedded
+from swarmctl.engagement import EngagementConfig
+
+torch.set_num_threads(1)
+SPEEDUP = 5.0
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
+PX4_OFFBOARD = 6 << 16
+PX4_LOITER = (4 << 16) | (3 << 24)
+PX4_TAKEOFF = (4 << 16) | (2 << 24)
+ARDU_GUIDED = 4
+
+
+def _scenario() -> Scenario:
+    """3v1-fan deployed lower (a short climb) with a wide capture radius: short flights."""
+    sc = load_scenario("3v1-fan")
+    dep = sc.deployment.model_copy(
+        update={"pursuer_alt_m": 60.0, "evader_alt_m": 60.0, "alt_jitter_m": 5.0}
+    )
+    return sc.model_copy(
+        update={"deployment": dep, "capture": sc.capture.model_copy(update={"radius_m": 150.0})}
+    )
+
+
+def _config(**kw: Any) -> EngagementConfig:
+    return EngagementConfig(discover_timeout_s=3.0, position_timeout_s=3.0, **kw)
+
+
+@contextlib.asynccontextmanager
+async def _grounded(autopilot: str) -> AsyncIterator[tuple[MockSitl, Gcs]]:
+    gcs = Gcs()
+    try:
+        async with MockSitl(
+            _scenario(),
+            seed=4,
+            speedup=SPEEDUP,
+            gcs=("127.0.0.1", gcs.port),
+            autopilot=autopilot,  # type: ignore[arg-type]
+            grounded=True,
+        ) as sitl:
+            await gcs.wait_heartbeat(1)
+            yield sitl, gcs
+    finally:
+        gcs.close()
+
+
+async def _landed_state(gcs: Gcs, sysid: int) -> int:
+    msg = await gcs.recv_until(
+        lambda m: m.get_type() == "EXTENDED_SYS_STATE" and m.get_srcSystem() == sysid
+    )
+    return int(msg.landed_state)  # type: ignore[attr-defined]
+
+
+# ---------------------------------------------------------------------------- the mock
+@pytest.mark.parametrize(
+    ("autopilot", "refused"),
+    [("px4", mavlink.MAV_RESULT_DENIED), ("ardupilot", mavlink.MAV_RESULT_FAILED)],
+)
+async def test_grounded_start_refuses_takeoff_until_armed(autopilot: str, refused: int) -> None:
+    async with _grounded(autopilot) as (sitl, gcs):
+        floor = sitl.scenario.arena.alt_min_m
+        p = sitl.truth().p_pos[0]
+        assert deployment_xy_matches(sitl) and torch.all(p[:, 2] == floor)
+        assert not any(v.armed for v in sitl.pursuers)
+        hb = await gcs.wait_heartbeat(2)
+        assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # type: ignore[attr-defined]
+        assert await _landed_state(gcs, 2) == mavlink.MAV_LANDED_STATE_ON_GROUND
+        alt = sitl.scenario.origin.alt_m + 50.0 if autopilot == "px4" else 50.0
+        # Disarmed: the autopilot refuses the take-off, and nothing moves.
+        assert await gcs.command(2, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, alt) == refused
+        if autopilot == "ardupilot":
+            # Armed but not in GUIDED: Copter refuses too. Landed, modes change disarmed.
+            assert await gcs.command(2, ARM, 1.0) == 0
+            assert await gcs.command(2, TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == refused
+            assert await gcs.command(2, ARM, 0.0) == 0  # on the ground: disarms unforced
+            assert await gcs.command(2, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, ARDU_GUIDED) == 0
+            assert sitl.vehicle(2).mode.name == "GUIDED"
+        assert sitl.vehicle(2).counters.takeoffs_refused >= 1
+        await asyncio.sleep(0.5)
+        assert float(sitl.truth().p_pos[0, 1, 2]) == floor
+        assert sitl.world.step_count.item() == 0
+
+
+async def test_px4_takeoff_then_position_setpoints_while_the_evaders_wait() -> None:
+    async with _grounded("px4") as (sitl, gcs):
+        e0 = sitl.truth().e_pos[0].clone()
+        start = sitl.truth().p_pos[0, 0].tolist()
+        # A faster climb than PX4's default 1.5 m/s keeps the test short.
+        gcs.mav.param_set_send(1, 1, b"MPC_TKO_SPEED", 5.0, mavlink.MAV_PARAM_TYPE_REAL32)
+        await gcs.recv_until(lambda m: m.get_type() == "PARAM_VALUE")
+        assert await gcs.command(1, ARM, 1.0) == 0
+        assert sitl.vehicle(1).mode.name == "AUTO.LOITER"  # arms in its mode, on the ground
+        climb_to = start[2] + 30.0
+        amsl = sitl.scenario.origin.alt_m + climb_to  # PX4's param7 is AMSL
+        assert await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, amsl) == 0
+        hb = await gcs.recv_until(
+            lambda m: (
+                m.get_type() == "HEARTBEAT"
+                and m.get_srcSystem() == 1
+                and m.custom_mode == PX4_TAKEOFF
+            )
+        )
+        assert hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # type: ignore[attr-defined]
+        # AUTO.TAKEOFF ends in AUTO.LOITER at the altitude.
+        await gcs.recv_until(
+            lambda m: (
+                m.get_type() == "HEARTBEAT"
+                and m.get_srcSystem() == 1
+                and m.custom_mode == PX4_LOITER
+            ),
+            timeout_s=15.0,
+        )
+        z = float(sitl.truth().p_pos[0, 0, 2])
+        assert abs(z - climb_to) < 1.5, z
+        assert await _landed_state(gcs, 1) == mavlink.MAV_LANDED_STATE_IN_AIR
+        # Position setpoints (LOCAL_NED: x north, y east, z down) in OFFBOARD: 40 m east.
+        goal = (start[0] + 40.0, start[1], climb_to)
+        mask = 0b0000_1101_1111_1000  # position only
+
+        async def stream() -> None:
+            while True:
+                gcs.mav.set_position_target_local_ned_send(
+                    0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                    goal[1], goal[0], -goal[2], 0, 0, 0, 0, 0, 0, 0, 0,
+                )  # fmt: skip
+                await asyncio.sleep(0.02)
+
+        task = asyncio.create_task(stream())
+        try:
+            await asyncio.sleep(0.1)
+            assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
+            for _ in range(150):
+                p = sitl.truth().p_pos[0, 0].tolist()
+                if math.dist(p, goal) < 2.0:
+                    break
+                await asyncio.sleep(0.05)
+            assert math.dist(sitl.truth().p_pos[0, 0].tolist(), goal) < 2.0
+            assert sitl.vehicle(1).mode.name == "OFFBOARD"
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        # No head start: the world (evaders, episode time) waited all along.
+        assert sitl.world.step_count.item() == 0
+        assert float((sitl.truth().e_pos[0] - e0).norm()) == 0.0
+        # The others never left the ground.
+        assert torch.all(sitl.truth().p_pos[0, 1:, 2] == sitl.scenario.arena.alt_min_m)
+
+
+def deployment_xy_matches(sitl: MockSitl) -> bool:
+    assert sitl.deployment_enu_m is not None
+    p = sitl.truth().p_pos[0]
+    return bool(torch.allclose(p[:, :2], sitl.deployment_enu_m[:, :2]))
+
+
+# ---------------------------------------------------------------------------- the bridge
+@pytest.mark.parametrize(("autopilot", "hold"), [("px4", "AUTO.LOITER"), ("ardupilot", "LOITER")])
+async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold: str) -> None:
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+
+    def start(bridge: Any, sitl: MockSitl) -> None:
+        seen["sitl"] = sitl
+        seen["start_z"] = sitl.truth().p_pos[0, :, 2].tolist()
+        seen["armed"] = [v.armed for v in sitl.pursuers]
+
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        seed=3,
+        speedup=SPEEDUP,
+        autopilot=autopilot,  # type: ignore[arg-type]
+        config=_config(takeoff=True, deployment_seed=3),
+        grounded=True,
+        on_start=start,
+    )
+    sitl = seen["sitl"]
+    assert seen["start_z"] == [sc.arena.alt_min_m] * 3 and seen["armed"] == [False] * 3
+    # Judged to an end (which one depends on the policy and timing, not on the take-off).
+    assert result.outcome in ("captured", "escaped", "timeout"), (
+        result.reason,
+        [e.as_dict() for e in result.events],
+    )
+    if result.outcome == "captured":
+        assert sitl.outcome.name == "CAPTURED"  # the mock judged the same on its truth
+    kinds = [e.kind for e in result.events]
+    for sysid in (1, 2, 3):
+        mine = [e.kind for e in result.events if e.sysid == sysid]
+        assert mine.index("armed") < mine.index("takeoff") < mine.index("climbed")
+        assert mine.index("climbed") < mine.index("deploying") < mine.index("deployed")
+    assert kinds.index("deployed") < kinds.index("engaged")
+    if result.outcome != "timeout":
+        assert kinds.index("engaged") < kinds.index(result.outcome)
+    # The engagement started from the scenario's deployment (the mock's draw for the seed).
+    first = torch.from_numpy(result.trajectory[0][1])
+    dep = sitl.deployment_enu_m.double()
+    assert float((first - dep).norm(dim=-1).max()) < 10.0, (first, dep)
+    assert sorted(result.held) == [1, 2, 3]
+    assert all(v.mode.name == hold and v.armed for v in sitl.pursuers)
+
+
+async def test_without_takeoff_grounded_pursuers_time_out_by_name() -> None:
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        speedup=SPEEDUP,
+        config=_config(airborne_timeout_s=2.0),
+        grounded=True,
+        on_start=lambda bridge, sitl: seen.update(sitl=sitl),
+    )
+    assert result.outcome == "aborted"
+    assert "[1, 2, 3]" in result.reason and "on the ground" in result.reason, result.reason
+    assert "--takeoff" in result.reason
+    waiting = [e for e in result.events if e.kind == "waiting"]
+    assert waiting and "[1, 2, 3]" in waiting[0].text
+    sitl = seen["sitl"]  # never armed, never commanded
+    assert not any(v.armed for v in sitl.pursuers) and result.held == []
+    assert all(v.mode.name == "AUTO.LOITER" for v in sitl.pursuers)
+    assert all(v.counters.takeoffs == 0 for v in sitl.pursuers)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_refused_takeoff_ends_safely_with_the_reason(autopilot: str) -> None:
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        speedup=SPEEDUP,
+        autopilot=autopilot,  # type: ignore[arg-type]
+        config=_config(takeoff=True),
+        grounded=True,
+        faults=FaultConfig(refuse_modes=(2,)),
+        on_start=lambda bridge, sitl: seen.update(sitl=sitl),
+    )
+    assert result.outcome == "aborted"
+    assert "pursuer 2" in result.reason and "take-off refused" in result.reason, result.reason
+    sitl = seen["sitl"]
+    assert sitl.vehicle(2).counters.fault_refusals >= 1
+    await asyncio.sleep(0.3)  # let the last heartbeats settle
+    for v in sitl.pursuers:
+        # Safe: nothing is left armed on the ground; what flies, holds.
+        if v.on_ground():
+            assert not v.armed, (v.system_id, v.mode.name)
+        else:
+            assert v.armed and v.mode.kind.value == "hold", (v.system_id, v.mode.name)
+    assert not sitl.vehicle(2).armed
+    assert sitl.world.step_count.item() == 0  # the engagement never started
+
+
+async def test_takeoff_of_real_vehicles_needs_live() -> None:
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        speedup=SPEEDUP,
+        config=_config(takeoff=True, allow_arm=False),
+        grounded=True,
+        on_start=lambda bridge, sitl: seen.update(sitl=sitl),
+    )
+    assert result.outcome == "aborted" and "--live" in result.reason, result.reason
+    assert not any(v.armed for v in seen["sitl"].pursuers)
+    assert all(v.counters.commands == 0 for v in seen["sitl"].pursuers)
+
+
+def test_takeoff_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="deploy_tolerance_m"):
+        EngagementConfig(deploy_tolerance_m=0.0)
+    with pytest.raises(ValueError, match="takeoff_timeout_s"):
+        EngagementConfig(takeoff_timeout_s=math.nan)
+
+
+# ---------------------------------------------------------------------------- the command
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _swarmctl(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "swarmctl.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+
+
+def test_engage_takeoff_flies_the_embedded_mock_from_the_ground(tmp_path: Path) -> None:
+    text = _scenario().to_toml().replace('name = "3v1-fan"', 'name = "low-fan"')
+    path = tmp_path / "low-fan.toml"
+    path.write_text(text, encoding="utf-8")
+    proc = _swarmctl(
+        "engage", "--scenario", str(path), "--takeoff", "--speedup", "5", "--seed", "3",
+        "--policy", "heuristic", "--json",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["outcome"] in ("captured", "escaped", "timeout"), result["reason"]
+    kinds = [e["kind"] for e in result["events"]]
+    assert kinds.count("armed") == 3 and kinds.count("deployed") == 3
+    assert kinds.index("deployed") < kinds.index("engaged")
+    assert "seed 3" in next(e["text"] for e in result["events"] if e["kind"] == "takeoff")
+
+
+def test_engage_grounded_is_for_the_embedded_mock_only() -> None:
+    proc = _swarmctl("engage", "--connect", "udpin:127.0.0.1:0", "--grounded")
+    assert proc.returncode == 2 and "--grounded" in proc.stderr and "real" in proc.stderr
+    proc = _swarmctl("engage", "--takeoff", "--deploy-tolerance", "0")
+    assert proc.returncode == 2 and "--deploy-tolerance must be a positive" in proc.stderr
