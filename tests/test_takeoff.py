@@ -340,3 +340,23 @@ def test_engage_grounded_is_for_the_embedded_mock_only() -> None:
     assert proc.returncode == 2 and "--grounded" in proc.stderr and "real" in proc.stderr
     proc = _swarmctl("engage", "--takeoff", "--deploy-tolerance", "0")
     assert proc.returncode == 2 and "--deploy-tolerance must be a positive" in proc.stderr
+
+
+async def test_takeoff_timeout_names_the_laggards_and_holds_what_flies() -> None:
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        speedup=SPEEDUP,
+        config=_config(takeoff=True, takeoff_timeout_s=6.0),  # a 40 m climb takes ~27 s
+        grounded=True,
+        on_start=lambda bridge, sitl: seen.update(sitl=sitl),
+    )
+    assert result.outcome == "aborted"
+    assert "pursuer(s) [1, 2, 3] not within 5 m of their deployment" in result.reason, result.reason
+    assert "after 6 s" in result.reason
+    sitl = seen["sitl"]
+    assert sorted(result.held) == [1, 2, 3]  # off the ground: held where they are
+    assert all(v.armed and v.mode.name == "AUTO.LOITER" for v in sitl.pursuers)
+    assert sitl.world.step_count.item() == 0
