@@ -167,3 +167,16 @@ def test_bad_fault_config_keys_are_named(tmp_path: Path, text: str, words: str) 
 def test_engage_flags_of_the_other_faults_are_named(flags: list[str], words: str) -> None:
     r = CliRunner().invoke(app, ["engage", "--scenario", "3v1-fan", *flags])
     assert r.exit_code == 2 and words in _flat(r.output), r.output
+
+
+def test_engage_refuse_modes_reaches_the_mock(tmp_path: Path) -> None:
+    import json
+
+    argv = ["engage", "-s", str(_short_fan(tmp_path, 6.0)), "-p", "heuristic", "--json"]
+    r = CliRunner().invoke(app, [*argv, "--speedup", "4", "--refuse-modes", "2"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout[r.stdout.index("{") :])
+    refused = [e for e in out["events"] if e["kind"] == "mode-failed"]
+    assert [e["sysid"] for e in refused] == [2], out["events"]
+    assert "TEMPORARILY_REJECTED" in refused[0]["text"]
+    assert out["outcome"] != "aborted", out["reason"]  # the other two fly on
