@@ -95,7 +95,8 @@ class StatusInfo(_Model):
     loop: dict[str, Any] | None = Field(
         default=None,
         description="tick statistics: rate_hz, ticks, deadline_misses, latency_ms_p50/p99, "
-        "jitter_ms_p99, policy_errors, setpoints_sent (null between engagements)",
+        "jitter_ms_p99, policy_errors, setpoints_sent, safety (its settings in effect and "
+        "the corrections counted); null before the first engagement, then the latest one's",
     )
     policy_id: str
     policy_applied: bool = Field(
