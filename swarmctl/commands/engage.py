@@ -458,6 +458,16 @@ def _summary(result: Any, paths: dict[str, str]) -> None:
         f"{lp.get('latency_ms_p50')} ms, p99 {lp.get('latency_ms_p99')} ms, "
         f"{lp.get('deadline_misses', 0)} deadline misses"
     )
+    sf = lp.get("safety") or {}
+    cfg = sf.get("settings") or {}
+    if cfg:
+        out.print(
+            f"  safety: fence {cfg['fence_margin_m']:g} m inside the wall, separation "
+            f"{cfg['min_separation_m']:g} m: {sf.get('geofence_corrections', 0)} geofence and "
+            f"{sf.get('separation_corrections', 0)} separation corrections"
+            if cfg.get("enabled")
+            else "  safety: [bold red]OFF[/] (--no-safety)"
+        )
     if result.released:
         out.print(f"  released (pilot took over, or lost): {result.released}")
     out.print(f"  held at the end: {result.held}")
