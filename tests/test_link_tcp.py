@@ -205,3 +205,109 @@ def test_backoff_is_bounded_and_jittered() -> None:
     ):
         with pytest.raises(ValueError, match="Reconnect"):
             Reconnect(**bad)  # type: ignore[arg-type]
+
+
+class _TcpToMock:
+    """A TCP front for the mock's UDP port, as mavlink-router's TCP server is for a
+    vehicle: frames from the TCP client go out one per datagram, datagrams back to it."""
+
+    def __init__(self) -> None:
+        self.sock: socket.socket | None = None
+        self.writer: asyncio.StreamWriter | None = None
+        self.mock_addr: tuple[str, int] | None = None
+        self.connections = 0
+
+    async def open(self) -> tuple[str, int]:
+        sock = self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        asyncio.get_running_loop().add_reader(sock.fileno(), self._drain)
+        return sock.getsockname()[:2]
+
+    def _drain(self) -> None:
+        # Everything queued, not one datagram per loop pass (asyncio's datagram
+        # transport): a loaded host must not leave telemetry waiting in the socket.
+        assert self.sock is not None
+        while True:
+            try:
+                data = self.sock.recv(65536)
+            except BlockingIOError:
+                return
+            w = self.writer
+            if w is not None and not w.is_closing():
+                w.write(data)
+
+    def close(self) -> None:
+        if self.sock is not None:
+            asyncio.get_running_loop().remove_reader(self.sock.fileno())
+            self.sock.close()
+
+    async def serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.connections += 1
+        self.writer = writer
+        parser = mavlink2.MAVLink(None)
+        parser.robust_parsing = True
+        try:
+            while data := await reader.read(4096):
+                for msg in parser.parse_buffer(data) or ():
+                    if self.sock is not None and self.mock_addr is not None:
+                        self.sock.sendto(bytes(msg.get_msgbuf()), self.mock_addr)
+        except (ConnectionError, asyncio.CancelledError):
+            pass  # a reset, or the server closing at the end of the test
+        finally:
+            writer.close()
+
+    def drop(self) -> None:
+        """The TCP connection resets (a router restart, a radio bridge rebooting)."""
+        if self.writer is not None:
+            self.writer.transport.abort()
+            self.writer = None
+
+
+async def test_engagement_over_tcp_survives_a_dropped_connection() -> None:
+    from policy.registry import resolve_policy
+    from sitl_mock.clock import ScaledClock
+    from sitl_mock.mavlink import MockSitl
+    from sitl_mock.scenario import load_scenario
+    from swarmctl.bridge import Bridge
+    from swarmctl.engagement import EngagementConfig, run_engagement
+
+    sc = load_scenario("3v1-fan")
+    sc = sc.model_copy(update={"capture": sc.capture.model_copy(update={"radius_m": 150.0})})
+    clock = ScaledClock(2.0)  # the proxy's extra hop in Python: keep a loaded host ahead
+    proxy = _TcpToMock()
+    udp_addr = await proxy.open()
+    server = await asyncio.start_server(proxy.serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    bridge = Bridge(sc, [f"tcp:127.0.0.1:{port}"], resolve_policy("heuristic", sc), clock=clock)
+    bridge.links[0].reconnect = FAST
+    cfg = EngagementConfig(discover_timeout_s=5.0, position_timeout_s=5.0)
+
+    async def drop_once_engaged() -> None:
+        while not bridge.controller.engaged:
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)
+        proxy.drop()
+
+    try:
+        async with (
+            server,
+            bridge,
+            MockSitl(sc, seed=3, clock=clock, gcs=udp_addr, start_on_engage=True) as sitl,
+        ):
+            proxy.mock_addr = ("127.0.0.1", sitl.gcs_local_port)
+            dropper = asyncio.create_task(drop_once_engaged())
+            result = await run_engagement(bridge, cfg)
+            dropper.cancel()
+    finally:
+        proxy.close()
+    assert result.outcome == "captured", "\n".join(
+        [result.reason, *(str(e.as_dict()) for e in result.events), str(result.links)]
+    )
+    kinds = [e.kind for e in result.events]
+    assert "link-disconnected" in kinds and "link-connected" in kinds
+    assert kinds.index("engaged") < kinds.index("link-disconnected")
+    assert kinds.index("link-disconnected") < kinds.index("link-connected")
+    link = result.links[f"tcp:127.0.0.1:{port}"]
+    assert link["disconnects"] == 1 and link["reconnects"] == 1
+    assert proxy.connections == 2 and sorted(result.held) == [1, 2, 3]
