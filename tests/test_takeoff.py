@@ -193,6 +193,8 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
         seen["sitl"] = sitl
         seen["start_z"] = sitl.truth().p_pos[0, :, 2].tolist()
         seen["armed"] = [v.armed for v in sitl.pursuers]
+        # Pursuer 1 was parked 30 m east of its spot: it must fly there, not only climb.
+        sitl.world.p_pos[0, 0, 0] += 30.0
 
     result = await fly_embedded(
         sc,
@@ -225,6 +227,7 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
     first = torch.from_numpy(result.trajectory[0][1])
     dep = sitl.deployment_enu_m.double()
     assert float((first - dep).norm(dim=-1).max()) < 10.0, (first, dep)
+    assert sitl.vehicle(1).counters.position_setpoints > 0
     assert sorted(result.held) == [1, 2, 3]
     assert all(v.mode.name == hold and v.armed for v in sitl.pursuers)
 

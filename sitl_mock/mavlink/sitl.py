@@ -49,14 +49,7 @@ from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.faults import FaultConfig, FaultInjector
 from sitl_mock.mavlink.telemetry import Snapshot
-from sitl_mock.mavlink.vehicle import (
-    LANDED_HEIGHT_M,
-    LANDED_SPEED_M_S,
-    EvaderVehicle,
-    PursuerVehicle,
-    Reply,
-    SimVehicle,
-)
+from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
 from sitl_mock.scenario import Scenario
 from sitl_mock.signing import Signer, SigningConfig, SigningError, Verifier
 from sitl_mock.world import BatchedWorld, Outcome, TeamState
@@ -447,6 +440,7 @@ class MockSitl:
                 p.ground(tuple(pos[p.index]), now)  # type: ignore[arg-type]
                 continue
             p.armed = True
+            p.landed = False
             p.mode = self.profile.mode_named(self.profile.initial_mode)
             p.mode_entered_s = now
             p.target_enu_m = tuple(pos[p.index])  # type: ignore[assignment]
@@ -668,11 +662,11 @@ class MockSitl:
         q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
         faults = self.faults
         t_s = self.sim_time_s
-        floor = self.scenario.arena.alt_min_m + LANDED_HEIGHT_M
         for k, v in enumerate(self.vehicles):
             e, n, u = pos[k]
-            vx, vy, vz = vel[k]
-            landed = u <= floor and vx * vx + vy * vy + vz * vz < LANDED_SPEED_M_S**2
+            landed = False  # an evader never lands
+            if isinstance(v, PursuerVehicle):
+                landed = v.update_landed(u, math.sqrt(sum(c * c for c in vel[k])))
             lat, lon, alt = geo[k]
             v.snapshot = Snapshot(
                 pos_enu_m=(e, n, u),

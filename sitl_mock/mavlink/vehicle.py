@@ -234,6 +234,7 @@ class PursuerVehicle(SimVehicle):
             profile.params(system_id, hover_thrust), bytewise_ints=profile.bytewise_int_params
         )
         self.armed = True  # pursuers start in flight, and a flying vehicle is armed
+        self.landed = False
         self.mode: FlightMode = profile.mode_named(profile.initial_mode)
         self.mode_entered_s = 0.0
         self.target_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -292,16 +293,24 @@ class PursuerVehicle(SimVehicle):
         return self.snapshot.pos_enu_m if self.snapshot is not None else self.target_enu_m
 
     def on_ground(self) -> bool:
-        """Landed: on the floor and at rest (what EXTENDED_SYS_STATE reports ON_GROUND)."""
-        s = self.snapshot
-        if s is None:
-            return False
-        speed = math.sqrt(sum(v * v for v in s.vel_enu_m_s))
-        return s.pos_enu_m[2] <= self._floor_m + LANDED_HEIGHT_M and speed < LANDED_SPEED_M_S
+        """Landed (what EXTENDED_SYS_STATE reports ON_GROUND): see :meth:`update_landed`."""
+        return self.landed
+
+    def update_landed(self, up_m: float, speed_m_s: float) -> bool:
+        """The land detector, after each world step: a vehicle lands when it comes to
+        rest on the floor disarmed or landing (LAND), and is airborne once above it. A
+        fleet deployed in flight starts airborne, even one deployed at the floor."""
+        low = up_m <= self._floor_m + LANDED_HEIGHT_M
+        if not low:
+            self.landed = False
+        elif speed_m_s < LANDED_SPEED_M_S and (not self.armed or self.mode.kind is ModeKind.LAND):
+            self.landed = True
+        return self.landed
 
     def ground(self, pos_enu_m: tuple[float, float, float], now_s: float) -> None:
         """Start landed at ``pos_enu_m`` (on the floor): disarmed, in the initial mode."""
         self.armed = False
+        self.landed = True
         self.mode = self.profile.mode_named(self.profile.initial_mode)
         self.mode_entered_s = now_s
         self.target_enu_m = pos_enu_m

@@ -263,6 +263,12 @@ async def _serve(mock: MockSitl, duration_s: float) -> None:
         )
         if s.signing is not None:
             print(f"MAVLink 2 signing on (link id {s.signing.link_id})", flush=True)
+        if s.grounded:
+            print(
+                "grounded: pursuers disarmed on the floor below their deployment; the "
+                "evaders wait for the first OFFBOARD/GUIDED attitude setpoint",
+                flush=True,
+            )
         if s.adsb:
             icao = ",".join(f"{e.icao:06X}" for e in s.evaders)  # type: ignore[attr-defined]
             print(
