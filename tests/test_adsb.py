@@ -291,11 +291,11 @@ async def _engage(*args: str) -> tuple[int, str, str]:
 async def test_engage_targets_adsb_flies_to_an_outcome(tmp_path: Path) -> None:
     sc = _quick_scenario(tmp_path)
     rc, out, err = await _engage(
-        "--scenario", str(sc), "--targets", "adsb", "--speedup", "8", "--seed", "3", "--json"
+        "--scenario", str(sc), "--targets", "adsb", "--speedup", "5", "--seed", "3", "--json"
     )
-    assert rc == 0, err
     res = json.loads(out)
-    assert res["outcome"] == "captured", (res["reason"], res["events"])
+    assert res["outcome"] == "captured", (res["reason"], res["events"], err)
+    assert rc == 0
     assert res["evaders"][0]["id"] == 101 and res["evaders"][0]["captured_at_s"] > 0
     discovered = next(e for e in res["events"] if e["kind"] == "discovered")
     assert "targets by ADS-B: 101=ICAO F00000" in discovered["text"]
