@@ -53,13 +53,25 @@ METHOD = """## How the learned policies were trained
   `-2.5 Q / mean|Q| + 0.2 |μ(s) - μ_bc(s)|²` (TD3+BC-style anchor to the cloned actor).
   The shipped actor is the best of the greedy probes (200 episodes on seeds disjoint
   from the evaluation seeds, one a minute). Budgets: 1100 episodes on 3v1-fan (best of
-  seeds 0 and 1 by probe, for each algorithm), 1400 on 3v1-triangle (longer cloning
-  phase), on 5v2 the better by probe of 700 episodes and 450 with the longer cloning
-  phase; `scripts/train_policies.sh` runs it all (about an hour here).
-- What DDPG added: on 3v1-fan it took BRNN from the clone of pure pursuit (74.5-79 %
-  probe) to 93.5 % (seed 0) and 100 % (seed 1, shipped: 99.9 % on the 1000 evaluation
-  episodes) within 1100 episodes; MADDPG's runs fell below their clone and recovered
-  to 86 % probe at best (shipped, 82.5 % on evaluation). On 3v1-triangle and 5v2 the
+  seeds 0 and 1 by probe, for each algorithm) and a second stage of 1000 (below),
+  1400 on 3v1-triangle (longer cloning phase), on 5v2 the better by probe of 700
+  episodes and 450 with the longer cloning phase; `scripts/train_policies.sh` runs it
+  all (about an hour and a half here).
+- Second stage on 3v1-fan, for capture time (both algorithms, 1000 episodes each): the
+  first stage's actor is cloned (3000 updates) and trained on with 10-step returns
+  (`n_step`), γ 0.99 (a 10 s horizon instead of 2 s), a time cost of 0.1 per second per
+  pursuer (`time_cost_per_s`), the dense terms at a tenth of the first stage's (so that
+  loitering near the evader over the longer horizon does not pay more than the
+  capture), 2000 critic warm-up updates and noise 0.1 → 0.03; the shipped actor is the
+  fastest probe with at least 97 % success (`probe_min_success`). It took BRNN from
+  46.1 s (0.92 x) to 40.5 s (0.81 x) at 99.1 % success, and MADDPG from 82.5 % and
+  53.4 s to 92.5 % and 43.5 s. Both dip early (probe success 64 % for BRNN, 0 % for
+  MADDPG, after some 700-1000 updates) and recover.
+- What DDPG added: on 3v1-fan's first stage it took BRNN from the clone of pure
+  pursuit (74.5-79 % probe) to 93.5 % (seed 0) and 100 % (seed 1: 99.9 % on the 1000
+  evaluation episodes, 46.1 s) within 1100 episodes; MADDPG's runs fell below their
+  clone and recovered to 86 % probe at best (82.5 % on evaluation, 53.4 s). The
+  training curves of 3v1-fan show the second stage. On 3v1-triangle and 5v2 the
   best probe of both algorithms was the cloned actor before DDPG: within these budgets
   DDPG fine-tuning lowered success there, so those checkpoints are behaviour clones of
   the intercept reference and do not exceed it. On 5v2 the MADDPG clone with the longer
@@ -68,10 +80,17 @@ METHOD = """## How the learned policies were trained
 - Why the anchor: plain DDPG from the cloned actor fell from 75 % to 6 % probe success on
   3v1-fan within 3000 updates; a fixed anchor weight of 1.0 kept the actor at the clone
   (mean squared deviation 1e-3) and learned nothing; 0.2 moves it and keeps it flying.
-- Capture time: no learned policy got near 0.75 x the rule-based pursuer's capture time
-  on 3v1-fan or 5v2. The reward (γ 0.95 at a 0.1 s step: a 2 s horizon) pays closing
-  speed and proximity, which pure pursuit already maximises; a faster capture needs
-  cut-off manoeuvres that these budgets (some 3000 DDPG updates) did not find.
+- Capture time: no learned policy reaches 0.75 x the rule-based pursuer's capture time
+  on 3v1-fan or 5v2. With the first stage's reward (γ 0.95 at a 0.1 s step: a 2 s
+  horizon) DDPG learns what pays over 2 s, closing speed and proximity, which pure
+  pursuit already maximises; the second stage's horizon of 10 s cut 3v1-fan to 0.81 x.
+  What stays: the approach (every policy needs some 30 s to come within 100 m of an
+  evader that flees at 16 m/s from pursuers at 20 m/s) and 10 s of end game until a
+  second pursuer is within the capture radius. Tried and not better on 3v1-fan: γ 0.99
+  with one-step returns and the first stage's reward (probe 100 % → 77 %, 52 s within
+  1600 updates); a second pass of the second stage from its own result (no probe
+  beat its start); scripted lead pursuit with a fixed or distance-scaled lead, intercept
+  horizons of 2 and 4 s and a two-flank pincer (47.5-54.7 s, 500 episodes).
 """
 
 
