@@ -228,6 +228,9 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
     dep = sitl.deployment_enu_m.double()
     assert float((first - dep).norm(dim=-1).max()) < 10.0, (first, dep)
     assert sitl.vehicle(1).counters.position_setpoints > 0
+    # No head start: the world's clock ran for the engagement only, not the take-off
+    # (~30 s of climbing); a second or two of slack for the switch into OFFBOARD.
+    assert float(sitl.world.t_s[0]) <= result.duration_s + 3.0, (sitl.world.t_s, result.duration_s)
     assert sorted(result.held) == [1, 2, 3]
     assert all(v.mode.name == hold and v.armed for v in sitl.pursuers)
 
