@@ -235,13 +235,17 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
     assert all(v.mode.name == hold and v.armed for v in sitl.pursuers)
 
 
-async def test_without_takeoff_grounded_pursuers_time_out_by_name() -> None:
+@pytest.mark.parametrize(("autopilot", "mode"), [("px4", "AUTO.LOITER"), ("ardupilot", "LOITER")])
+async def test_without_takeoff_grounded_pursuers_time_out_by_name(
+    autopilot: str, mode: str
+) -> None:
     sc = _scenario()
     seen: dict[str, Any] = {}
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
         speedup=SPEEDUP,
+        autopilot=autopilot,  # type: ignore[arg-type]
         config=_config(airborne_timeout_s=2.0),
         grounded=True,
         on_start=lambda bridge, sitl: seen.update(sitl=sitl),
@@ -253,7 +257,7 @@ async def test_without_takeoff_grounded_pursuers_time_out_by_name() -> None:
     assert waiting and "[1, 2, 3]" in waiting[0].text
     sitl = seen["sitl"]  # never armed, never commanded
     assert not any(v.armed for v in sitl.pursuers) and result.held == []
-    assert all(v.mode.name == "AUTO.LOITER" for v in sitl.pursuers)
+    assert all(v.mode.name == mode for v in sitl.pursuers)
     assert all(v.counters.takeoffs == 0 for v in sitl.pursuers)
 
 
