@@ -84,13 +84,19 @@ METHOD = """## How the learned policies were trained
   on 3v1-fan or 5v2. With the first stage's reward (γ 0.95 at a 0.1 s step: a 2 s
   horizon) DDPG learns what pays over 2 s, closing speed and proximity, which pure
   pursuit already maximises; the second stage's horizon of 10 s cut 3v1-fan to 0.81 x.
-  What stays: the approach (every policy needs some 30 s to come within 100 m of an
-  evader that flees at 16 m/s from pursuers at 20 m/s) and 10 s of end game until a
-  second pursuer is within the capture radius. Tried and not better on 3v1-fan: γ 0.99
-  with one-step returns and the first stage's reward (probe 100 % → 77 %, 52 s within
-  1600 updates); a second pass of the second stage from its own result (no probe
-  beat its start); scripted lead pursuit with a fixed or distance-scaled lead, intercept
-  horizons of 2 and 4 s and a two-flank pincer (47.5-54.7 s, 500 episodes).
+  What stays: the approach (every policy here needs 30-35 s to come within 100 m of
+  an evader that flees at 16 m/s from pursuers at 20 m/s) and 10-15 s of end game
+  until a second pursuer is within the capture radius. Tried and not better on
+  3v1-fan: γ 0.99 with one-step returns and the first stage's reward (probe 100 % →
+  77 %, 52 s within 1600 updates); a second pass of the second stage from its own
+  result (no probe beat its start); a third stage from the shipped actor with γ 0.995,
+  20-step returns and a time cost of 0.2 per second (98.6 %, 40.0 s = 0.80 x on the
+  1000 evaluation episodes: 0.6 s for 1000 more episodes per algorithm, not shipped);
+  scripted lead pursuit with a fixed or distance-scaled lead, intercept horizons of 2
+  and 4 s and a two-flank pincer (47.5-54.7 s, 500 episodes). The
+  second stage on 5v2 (BRNN, from its shipped clone, 500-episode budget) fell from 93 %
+  to 0-11 % probe success within 1600 updates and had not recovered after 380 episodes,
+  so 5v2 keeps its first-stage checkpoints.
 """
 
 
