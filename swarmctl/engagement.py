@@ -384,6 +384,7 @@ class _Engagement:
                     f"pursuer {sysid}: cannot enter {ap.offboard_mode().name} to fly to its "
                     f"deployment: {exc}"
                 ) from None
+            deploying.add(sysid)
             self.event("deploying", sysid, f"to {e:.0f}, {n:.0f}, {u:.0f} m ENU")
 
         def lagging() -> list[int]:
@@ -397,6 +398,16 @@ class _Engagement:
                 )
             ]
 
+        def left_offboard() -> list[int]:
+            return [
+                s
+                for s in sorted(deploying)
+                if not self.reg.vehicles[s].autopilot.is_offboard(  # type: ignore[union-attr]
+                    self.reg.vehicles[s].custom_mode
+                )
+            ]
+
+        deploying: set[int] = set()  # in OFFBOARD / GUIDED, flying to their point
         self.taking_off.update(grounded)
         tasks = [asyncio.create_task(one(s)) for s in grounded]
         try:
@@ -405,7 +416,7 @@ class _Engagement:
             for t in tasks:
                 if t.done() and t.exception() is not None:
                     raise t.exception()  # type: ignore[misc]
-            if not await until(lambda: not lagging()):
+            if not await until(lambda: not lagging() or bool(left_offboard())):
                 late = lagging()
                 far = ", ".join(
                     f"{s}: {self._distance_m(s, targets[self.p_index[s]]):.0f} m" for s in late
@@ -413,6 +424,15 @@ class _Engagement:
                 raise EngagementError(
                     f"pursuer(s) {late} not within {tol:.0f} m of their deployment after "
                     f"{self.cfg.takeoff_timeout_s:.0f} s ({far})"
+                )
+            gone = left_offboard()
+            if gone:
+                # A pilot or the vehicle's own failsafe (PX4: setpoints lost) took it: the
+                # bridge never switches it back by itself.
+                modes = ", ".join(f"{s}: {self.reg.vehicles[s].mode_name}" for s in gone)
+                raise EngagementError(
+                    f"pursuer(s) {gone} left OFFBOARD/GUIDED while flying to their "
+                    f"deployment ({modes}): pilot or failsafe"
                 )
             for sysid in grounded:
                 v = self.reg.vehicles[sysid]

@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import json
 import math
+import socket
 import subprocess
 import sys
 from collections.abc import AsyncIterator
@@ -20,6 +21,7 @@ from typing import Any
 
 import pytest
 import torch
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from sitl_helpers import Gcs
 
 from policy.registry import resolve_policy
@@ -32,6 +34,9 @@ from swarmctl.engagement import EngagementConfig
 
 torch.set_num_threads(1)
 SPEEDUP = 5.0
+# Whole engagements: slower, so a stalled process (a loaded machine) does not starve
+# the telemetry past the bridge's stale limits, which are in simulated seconds.
+E2E_SPEEDUP = 3.0
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
 TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
@@ -195,12 +200,14 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
         seen["armed"] = [v.armed for v in sitl.pursuers]
         # Pursuer 1 was parked 30 m east of its spot: it must fly there, not only climb.
         sitl.world.p_pos[0, 0, 0] += 30.0
+        for v in sitl.pursuers:  # climbing at 5 m/s (as a user may set it): a short test
+            v.params.set(v.profile.climb_speed_param, 5.0 / v.profile.climb_speed_scale)
 
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
         seed=3,
-        speedup=SPEEDUP,
+        speedup=E2E_SPEEDUP,
         autopilot=autopilot,  # type: ignore[arg-type]
         config=_config(takeoff=True, deployment_seed=3),
         grounded=True,
@@ -229,7 +236,7 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
     assert float((first - dep).norm(dim=-1).max()) < 10.0, (first, dep)
     assert sitl.vehicle(1).counters.position_setpoints > 0
     # No head start: the world's clock ran for the engagement only, not the take-off
-    # (~30 s of climbing); a second or two of slack for the switch into OFFBOARD.
+    # (several seconds of climbing); a little slack for the switch into OFFBOARD.
     assert float(sitl.world.t_s[0]) <= result.duration_s + 3.0, (sitl.world.t_s, result.duration_s)
     assert sorted(result.held) == [1, 2, 3]
     assert all(v.mode.name == hold and v.armed for v in sitl.pursuers)
@@ -329,11 +336,14 @@ def _swarmctl(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProce
 
 
 def test_engage_takeoff_flies_the_embedded_mock_from_the_ground(tmp_path: Path) -> None:
-    text = _scenario().to_toml().replace('name = "3v1-fan"', 'name = "low-fan"')
+    sc = _scenario()
+    low = sc.deployment.model_copy(update={"pursuer_alt_m": 30.0})  # a 10 m climb
+    text = sc.model_copy(update={"deployment": low}).to_toml()
+    text = text.replace('name = "3v1-fan"', 'name = "low-fan"')
     path = tmp_path / "low-fan.toml"
     path.write_text(text, encoding="utf-8")
     proc = _swarmctl(
-        "engage", "--scenario", str(path), "--takeoff", "--speedup", "5", "--seed", "3",
+        "engage", "--scenario", str(path), "--takeoff", "--speedup", "3", "--seed", "3",
         "--policy", "heuristic", "--json",
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
@@ -370,3 +380,40 @@ async def test_takeoff_timeout_names_the_laggards_and_holds_what_flies() -> None
     assert sorted(result.held) == [1, 2, 3]  # off the ground: held where they are
     assert all(v.armed and v.mode.name == "AUTO.LOITER" for v in sitl.pursuers)
     assert sitl.world.step_count.item() == 0
+
+
+async def test_a_pilot_taking_a_pursuer_on_its_way_up_ends_the_takeoff() -> None:
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+    pilot = mavlink2.MAVLink(None, srcSystem=250, srcComponent=190)  # a second GCS
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def on_event(ev: Any) -> None:
+        if ev.kind == "deploying" and ev.sysid == 2:  # the pilot switches it to LOITER
+            msg = pilot.command_long_encode(
+                2, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, CUSTOM, 4, 3, 0, 0, 0, 0
+            )
+            sock.sendto(bytes(msg.pack(pilot)), ("127.0.0.1", seen["sitl"].gcs_local_port))
+
+    def start(bridge: Any, sitl: MockSitl) -> None:
+        seen["sitl"] = sitl
+        sitl.world.p_pos[0, 1, 1] += 60.0  # parked 60 m north: seconds of flight to its spot
+        for v in sitl.pursuers:
+            v.params.set("MPC_TKO_SPEED", 5.0)
+
+    try:
+        result = await fly_embedded(
+            sc,
+            resolve_policy("heuristic", sc),
+            speedup=SPEEDUP,
+            config=_config(takeoff=True),
+            grounded=True,
+            on_start=start,
+            on_event=on_event,
+        )
+    finally:
+        sock.close()
+    assert result.outcome == "aborted"
+    assert "pursuer(s) [2] left OFFBOARD/GUIDED" in result.reason, result.reason
+    assert "AUTO.LOITER" in result.reason
+    assert seen["sitl"].world.step_count.item() == 0
