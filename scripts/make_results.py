@@ -66,7 +66,10 @@ METHOD = """## How the learned policies were trained
   fastest probe with at least 97 % success (`probe_min_success`). It took BRNN from
   46.1 s (0.92 x) to 40.5 s (0.81 x) at 99.1 % success, and MADDPG from 82.5 % and
   53.4 s to 92.5 % and 43.5 s. Both dip early (probe success 64 % for BRNN, 0 % for
-  MADDPG, after some 700-1000 updates) and recover.
+  MADDPG, after some 700-1000 updates) and recover. A rerun of the same BRNN command
+  gave 99.9 % and 40.6 s: the updates are the same for a seed (the last probes of both
+  runs agree to the digit), but probes come on wall-clock time, so which actors are
+  probed, and shipped, depends on the machine's load.
 - What DDPG added: on 3v1-fan's first stage it took BRNN from the clone of pure
   pursuit (74.5-79 % probe) to 93.5 % (seed 0) and 100 % (seed 1: 99.9 % on the 1000
   evaluation episodes, 46.1 s) within 1100 episodes; MADDPG's runs fell below their
