@@ -232,11 +232,12 @@ def links_launcher(
         request: StartEngagement | None = None,
     ) -> Coroutine[Any, Any, EngagementResult]:
         safe, _ = _settings(scenario, request, safety, None, embedded=False)
-        return fly(scenario, policy, on_event, on_start, safe)
+        return fly(scenario, policy, seed, on_event, on_start, safe)
 
     async def fly(
         scenario: Scenario,
         policy: Policy,
+        seed: int,
         on_event: Callable[[Event], None],
         on_start: Callable[..., None],
         safe: SafetyConfig,
@@ -262,7 +263,8 @@ def links_launcher(
             )
             async with bridge:
                 on_start(bridge)
-                cfg = EngagementConfig(allow_arm=live, takeoff=takeoff)
+                # --takeoff flies to the deployment of the request's seed, as engage does.
+                cfg = EngagementConfig(allow_arm=live, takeoff=takeoff, deployment_seed=seed)
                 result = await run_engagement(bridge, cfg, on_event=on_event)
             out.append(result)
             return result
