@@ -190,25 +190,8 @@ class EmbeddedLauncher:
                 self.last_mock_counters = mock[0].counters()
 
 
-def embedded_launcher(
-    *,
-    speedup: float = 1.0,
-    rate_hz: float | None = None,
-    config: EngagementConfig | None = None,
-    record_dir: Path | None = None,
-    signing_key: bytes | None = None,
-    safety: SafetyConfig | None = None,
-    faults: FaultConfig | None = None,
-) -> EmbeddedLauncher:
-    return EmbeddedLauncher(
-        speedup=speedup,
-        rate_hz=rate_hz,
-        config=config,
-        record_dir=record_dir,
-        signing_key=signing_key,
-        safety=safety,
-        faults=faults,
-    )
+#: The embedded-mock launcher (the name callers and configs use).
+embedded_launcher = EmbeddedLauncher
 
 
 def links_launcher(
