@@ -8,7 +8,10 @@ Reads top to bottom (CleanRL style):
    behaviour cloning for ``bc_updates`` steps. A decision: DDPG from scratch needs far
    more than the minutes this 2-core machine gives a run; starting from the baseline's
    behaviour and improving on it with the DDPG objective is what the budget allows.
-   Both algorithms get the same phase, so the comparison stays fair;
+   Both algorithms get the same phase, so the comparison stays fair. With
+   ``dagger_rounds`` the clone then flies ``dagger_env_steps`` steps per round, the
+   demonstrator labels the states it visits and the actor is cloned again on every label
+   so far (DAgger), with a probe after each round;
 2. critic warm-up: ``critic_warmup_updates`` critic-only updates on that data, so the
    first actor gradients come from a critic that has seen something;
 3. DDPG: every env step adds ``n_envs`` transitions (``n_step``-step returns when
@@ -86,6 +89,15 @@ class TrainConfig(BaseModel):
     demo_noise: float = Field(0.1, ge=0)
     bc_env_steps: int = Field(600, ge=0)
     bc_updates: int = Field(1500, ge=0)
+    dagger_rounds: int = Field(
+        0,
+        ge=0,
+        description="DAgger rounds after cloning: the cloned actor flies, the demonstrator "
+        "labels the states it visits, the actor is cloned on all labels so far",
+    )
+    dagger_env_steps: int = Field(600, ge=1, description="env steps flown per DAgger round")
+    dagger_updates: int = Field(1500, ge=0, description="cloning updates per DAgger round")
+    dagger_noise: float = Field(0.05, ge=0, description="exploration noise of the flying actor")
     critic_warmup_updates: int = Field(500, ge=0)
     anchor_weight: float = Field(0.2, ge=0, description="weight of the anchor at the start")
     anchor_weight_end: float = Field(0.2, ge=0, description="... after anchor_decay_steps")
@@ -473,20 +485,49 @@ def train(
                     run.env_steps += 1
                     harvest()
                     log()
-                d_obs, d_act = torch.cat(obs_l), torch.cat(act_l)
-                d_mask = torch.cat(mask_l)
                 run.phase = "bc"
-                for _ in range(cfg.bc_updates):
-                    idx = torch.randint(
-                        0,
-                        d_obs.shape[0],
-                        (cfg.batch_size,),
-                        generator=run.noise_gen,
-                        device=run.device,
-                    )
-                    losses["anchor_loss"] = lr.bc_step(d_obs[idx], d_act[idx], d_mask[idx])
-                    log()
-                del obs_l, act_l, mask_l, d_obs, d_act, d_mask
+
+                def clone(n_updates: int) -> None:
+                    d_obs, d_act = torch.cat(obs_l), torch.cat(act_l)
+                    d_mask = torch.cat(mask_l)
+                    for _ in range(n_updates):
+                        idx = torch.randint(
+                            0,
+                            d_obs.shape[0],
+                            (cfg.batch_size,),
+                            generator=run.noise_gen,
+                            device=run.device,
+                        )
+                        losses["anchor_loss"] = lr.bc_step(d_obs[idx], d_act[idx], d_mask[idx])
+                        log()
+
+                clone(cfg.bc_updates)
+                # DAgger (Ross et al., 2011): a clone drifts into states the demonstrator
+                # never visits (on 5v2 the demonstrations above end before most captures);
+                # the demonstrator labels where the clone flies, so it learns to recover.
+                for _ in range(cfg.dagger_rounds):
+                    run.phase = "dagger"
+                    for _ in range(cfg.dagger_env_steps):
+                        with torch.inference_mode():
+                            target = action_to_unit(
+                                demo.act(env.world.team_state()), limits, cfg.head
+                            )
+                            unit = lr.actor(env.obs)
+                        noise = cfg.dagger_noise * torch.randn(
+                            unit.shape, generator=run.noise_gen, device=run.device
+                        )
+                        tr = env.step((unit + noise).clamp(-1.0, 1.0))
+                        store(tr)
+                        obs_l.append(tr.obs)
+                        act_l.append(target)
+                        mask_l.append(tr.mask.float())
+                        run.env_steps += 1
+                        harvest()
+                        log()
+                    clone(cfg.dagger_updates)
+                    do_probe()
+                    log(force=True)
+                del obs_l, act_l, mask_l
                 lr.set_anchor()
             run.phase = "warmup"
         if run.phase == "warmup":

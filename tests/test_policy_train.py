@@ -249,3 +249,21 @@ def test_time_cost_is_per_second_and_per_active_pursuer() -> None:
     assert torch.allclose(cost - base, expected)
     with pytest.raises(ValidationError, match="time_cost_per_s"):
         RewardConfig(time_cost_per_s=-1.0)
+
+
+def test_dagger_rounds_fly_the_clone_and_probe_each_round(tmp_path: Path) -> None:
+    knobs = "dagger_rounds = 2\ndagger_env_steps = 7\ndagger_updates = 4\n"
+    (tmp_path / "dagger.toml").write_text(SMALL + knobs)
+    out = tmp_path / "run"
+    _train(out, "brnn", "--config", str(tmp_path / "dagger.toml"))
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    dagger = [r for r in rows if r["phase"] == "dagger"]
+    assert dagger, "no DAgger rows in metrics.csv"
+    # The demonstrations' 20 steps, then 7 flown by the clone in each of the two rounds.
+    assert max(int(r["env_steps"]) for r in dagger) == 20 + 2 * 7
+    # A row after each round, with that round's probe.
+    assert len(dagger) >= 2 and all(r["probe_success"] != "nan" for r in dagger[-2:])
+    cfg = read_checkpoint(out / "final.safetensors").meta["training"]["config"]
+    assert cfg["dagger_rounds"] == 2 and cfg["dagger_env_steps"] == 7
+    with pytest.raises(ValidationError, match="dagger_env_steps"):
+        TrainConfig(scenario="3v1-fan", algo="brnn", episodes=1, dagger_env_steps=0)
