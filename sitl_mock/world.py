@@ -110,9 +110,18 @@ class BatchedWorld:
         seed: int = 0,
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
+        copies: int = 1,
     ) -> None:
+        """``copies > 1``: the batch is that many copies of ``batch // copies`` episodes,
+        with the same deployments and the same noise stream in every copy (common random
+        numbers, to compare several policies episode by episode); episode
+        ``c * (batch // copies) + k`` of a copy ``c`` is episode ``k`` of a world of
+        ``batch // copies`` with the same seed."""
         if batch < 1:
             raise ValueError(f"batch must be at least 1, got {batch}")
+        if copies < 1 or batch % copies:
+            raise ValueError(f"copies ({copies}) must be at least 1 and divide batch ({batch})")
+        self.copies = copies
         self.scenario = scenario
         self.batch = batch
         self.device = torch.device(device)
@@ -145,11 +154,20 @@ class BatchedWorld:
         self.reset()
 
     # ------------------------------------------------------------------ sampling
-    def _randn(self, *shape: int) -> torch.Tensor:
-        return torch.randn(*shape, generator=self.generator, device=self.device, dtype=self.dtype)
+    # Every draw is batch first; with copies, one copy's draw is repeated for the others.
+    def _randn(self, b: int, *shape: int) -> torch.Tensor:
+        c = self.copies
+        x = torch.randn(
+            b // c, *shape, generator=self.generator, device=self.device, dtype=self.dtype
+        )
+        return x if c == 1 else x.repeat(c, *([1] * len(shape)))
 
-    def _rand(self, *shape: int) -> torch.Tensor:
-        return torch.rand(*shape, generator=self.generator, device=self.device, dtype=self.dtype)
+    def _rand(self, b: int, *shape: int) -> torch.Tensor:
+        c = self.copies
+        x = torch.rand(
+            b // c, *shape, generator=self.generator, device=self.device, dtype=self.dtype
+        )
+        return x if c == 1 else x.repeat(c, *([1] * len(shape)))
 
     @property
     def t_s(self) -> torch.Tensor:

@@ -30,6 +30,7 @@ _COMMANDS = (
     "scenarios",
     "eval",
     "train",
+    "finetune",
     "engage",
     "sitl",
     "serve",

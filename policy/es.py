@@ -1,0 +1,361 @@
+"""Evolution strategies on the episode objective: a fine-tuning stage for capture time.
+
+Why a second learner: DDPG's critic looks ``1 / (1 - γ)`` steps ahead (2 s at γ 0.95 and
+0.1 s steps, 10 s with the second stage's γ 0.99), while the capture time of a 3v1 or
+5v2 engagement is decided over 40-70 s. The ES gradient (Salimans et al., 2017) needs no
+critic and no discount: it scores a perturbed actor by whole episodes. Here the score of
+an episode is its capture time, or ``fail_cost_s`` when it is not captured, so success
+and speed are one objective in seconds (lower is better).
+
+One generation, every step batched:
+
+1. ``population / 2`` antithetic pairs ``θ ± σ ε`` and the unperturbed ``θ`` are flown
+   on the *same* episodes (common random numbers: ``BatchedWorld`` with ``copies``, the
+   same deployments and process noise for every candidate), so a candidate's score
+   differs from its twin's by what the perturbation did, not by which episodes it drew;
+2. scores are centred ranks (fitness shaping: one lucky or unlucky episode does not set
+   the step), the gradient estimate is ``Σ (rank⁺ - rank⁻) ε / (P σ)``, and Adam takes
+   the step;
+3. a greedy probe on seeds disjoint from training and evaluation every
+   ``probe_every`` generations; the best probe's actor is ``best.safetensors`` (the
+   fastest probe at or above ``min_success``, as in ``policy.train``).
+
+All candidates are flown through one world of ``(population + 1) × episodes`` episodes
+and one vectorised actor call per step (``torch.func.vmap`` over the candidates'
+parameters); the BRNN's GRU runs as plain tensor operations here because ``nn.GRU`` has
+no batching rule.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch import nn
+from torch.func import functional_call, vmap
+
+from policy.action_head import unit_to_action
+from policy.checkpoint import git_commit, write_checkpoint
+from policy.errors import TrainingError
+from policy.learned import LearnedPolicy, load_policy
+from policy.networks import BRNNActor
+from policy.obs import build_observations
+from policy.train import _probe_key, probe
+from sitl_mock.scenario import Scenario
+from sitl_mock.world import BatchedWorld, Outcome
+
+__all__ = ["ESConfig", "ESProgress", "brnn_actor_forward", "es_finetune", "es_gradient"]
+
+
+class ESConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    init: str = Field(description="checkpoint to start from (its architecture is kept)")
+    seed: int = 0
+    threads: int = Field(1, ge=1, description="torch CPU threads")
+    population: int = Field(32, ge=2, description="perturbed actors per generation (even)")
+    episodes: int = Field(64, ge=1, description="deployments each candidate flies")
+    sigma: float = Field(0.01, gt=0, description="perturbation scale in parameter units")
+    lr: float = Field(0.002, gt=0, description="Adam step size")
+    fail_cost_s: float | None = Field(
+        None, gt=0, description="score of an episode not captured; None: 1.5 x max_time_s"
+    )
+    generations: int | None = Field(None, ge=1)
+    budget_minutes: float | None = Field(None, gt=0)
+    probe_every: int = Field(5, ge=1, description="generations between greedy probes")
+    probe_episodes: int = Field(200, ge=1)
+    min_success: float | None = Field(
+        0.97, ge=0, le=1, description="best actor: the fastest probe at or above this success"
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> ESConfig:
+        if self.generations is None and self.budget_minutes is None:
+            raise ValueError("give a budget: generations or budget_minutes")
+        if self.population % 2:
+            raise ValueError(f"population must be even (antithetic pairs), got {self.population}")
+        return self
+
+
+@dataclass(frozen=True)
+class ESProgress:
+    wall_s: float
+    generation: int
+    score_s: float
+    success: float
+    probe_success: float
+    probe_capture_time_s: float
+    fraction: float
+
+
+_CSV_FIELDS = [
+    "wall_s",
+    "generation",
+    "episodes",
+    "score_s",
+    "success",
+    "capture_time_s",
+    "step_norm",
+    "probe_success",
+    "probe_capture_time_s",
+]
+
+
+def _linear(x: torch.Tensor, p: dict[str, torch.Tensor], name: str) -> torch.Tensor:
+    return x @ p[f"{name}.weight"].T + p[f"{name}.bias"]
+
+
+def _gru_dir(x: torch.Tensor, p: dict[str, torch.Tensor], sfx: str, reverse: bool) -> torch.Tensor:
+    """One direction of ``nn.GRU`` (gates r, z, n as PyTorch orders them) over dim -2."""
+    w_ih, w_hh = p[f"net.gru.weight_ih_l0{sfx}"], p[f"net.gru.weight_hh_l0{sfx}"]
+    b_ih, b_hh = p[f"net.gru.bias_ih_l0{sfx}"], p[f"net.gru.bias_hh_l0{sfx}"]
+    gi = x @ w_ih.T + b_ih  # (..., N, 3H)
+    n_agents, hidden = x.shape[-2], w_hh.shape[1]
+    h = x.new_zeros(*x.shape[:-2], hidden)
+    out: list[torch.Tensor] = [h] * n_agents
+    order = range(n_agents - 1, -1, -1) if reverse else range(n_agents)
+    for k in order:
+        gh = h @ w_hh.T + b_hh
+        i_r, i_z, i_n = gi[..., k, :].chunk(3, dim=-1)
+        h_r, h_z, h_n = gh.chunk(3, dim=-1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        h = (1 - z) * n + z * h
+        out[k] = h
+    return torch.stack(out, dim=-2)
+
+
+def brnn_actor_forward(p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+    """``BRNNActor.forward`` as plain tensor operations (so ``vmap`` can batch it)."""
+    h = torch.relu(_linear(obs, p, "net.encoder.0"))
+    h = torch.relu(_linear(h, p, "net.encoder.2"))
+    comm = torch.cat((_gru_dir(h, p, "", False), _gru_dir(h, p, "_reverse", True)), dim=-1)
+    y = torch.relu(_linear(torch.cat((h, comm), dim=-1), p, "net.head.0"))
+    return torch.tanh(_linear(y, p, "net.head.2"))
+
+
+class _Flat:
+    """An actor's parameters as one vector, and the batched forward of many such vectors."""
+
+    def __init__(self, actor: nn.Module) -> None:
+        self.actor = actor
+        self.names = [n for n, _ in actor.named_parameters()]
+        self.shapes = [p.shape for _, p in actor.named_parameters()]
+        self.sizes = [p.numel() for _, p in actor.named_parameters()]
+        if isinstance(actor, BRNNActor):
+            self._fwd: Callable[[dict[str, torch.Tensor], torch.Tensor], torch.Tensor] = (
+                brnn_actor_forward
+            )
+        else:
+
+            def fwd(p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+                return functional_call(actor, p, (obs,))
+
+            self._fwd = fwd
+
+    def vector(self) -> torch.Tensor:
+        return torch.cat([p.detach().reshape(-1) for p in self.actor.parameters()]).clone()
+
+    def unflatten(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``(..., D)`` -> name -> ``(..., *shape)``."""
+        parts = flat.split(self.sizes, dim=-1)
+        lead = flat.shape[:-1]
+        return {
+            n: t.reshape(*lead, *s) for n, t, s in zip(self.names, parts, self.shapes, strict=True)
+        }
+
+    def load(self, flat: torch.Tensor) -> None:
+        with torch.no_grad():
+            for p, t in zip(self.actor.parameters(), flat.split(self.sizes), strict=True):
+                p.copy_(t.view_as(p))
+
+    def forward_many(self, flats: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """``(C, D)`` parameter vectors and ``(C, B, N, F)`` observations -> ``(C, B, N, 3)``."""
+        return vmap(self._fwd)(self.unflatten(flats), obs)
+
+
+def fly_candidates(
+    flat: _Flat,
+    lp: LearnedPolicy,
+    scenario: Scenario,
+    flats: torch.Tensor,
+    episodes: int,
+    seed: int,
+    fail_cost_s: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Fly each of ``flats`` ``(C, D)`` on the same ``episodes`` deployments.
+
+    Returns per candidate: mean score in seconds ``(C,)``, success rate ``(C,)`` and
+    mean capture time of the captured episodes ``(C,)`` (NaN if none).
+    """
+    c = flats.shape[0]
+    world = BatchedWorld(scenario, c * episodes, seed=seed, copies=c)
+    with torch.inference_mode():
+        for _ in range(world.max_steps):
+            if not bool(world.running.any()):
+                break
+            obs = build_observations(world.team_state(), lp.spec)
+            unit = flat.forward_many(flats, obs.view(c, episodes, *obs.shape[1:]))
+            world.step(unit_to_action(unit.reshape(obs.shape[0], -1, 3), lp.limits, lp.head))
+    ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
+    t = world.capture_time_s().view(c, episodes)
+    score = torch.where(ok, t, torch.full_like(t, fail_cost_s)).mean(dim=1)
+    captured_t = torch.where(ok, t, torch.zeros_like(t)).sum(1) / ok.sum(1).clamp_min(1)
+    captured_t = torch.where(ok.any(1), captured_t, torch.full_like(captured_t, math.nan))
+    return score, ok.float().mean(dim=1), captured_t
+
+
+def _centred_ranks(x: torch.Tensor) -> torch.Tensor:
+    """Ranks of ``x`` scaled to ``[-0.5, 0.5]`` (0 for the middle)."""
+    ranks = torch.empty_like(x)
+    ranks[x.argsort()] = torch.arange(x.numel(), dtype=x.dtype)
+    return ranks / max(x.numel() - 1, 1) - 0.5
+
+
+def es_gradient(
+    score_plus: torch.Tensor, score_minus: torch.Tensor, eps: torch.Tensor, sigma: float
+) -> torch.Tensor:
+    """The ES estimate of the gradient of the score (to be *lowered*) from antithetic pairs:
+    ``score_plus[i]`` at ``θ + σ eps[i]``, ``score_minus[i]`` at ``θ - σ eps[i]``, with the
+    scores replaced by their centred ranks over the whole population."""
+    half = eps.shape[0]
+    ranks = _centred_ranks(torch.cat((score_plus, score_minus)))
+    return ((ranks[:half] - ranks[half:]).unsqueeze(1) * eps).sum(0) / (2 * half * sigma)
+
+
+def es_finetune(
+    cfg: ESConfig,
+    scenario: Scenario,
+    out: str | Path,
+    *,
+    on_progress: Callable[[ESProgress], None] | None = None,
+) -> Path:
+    """Fine-tune ``cfg.init``'s actor by ES on ``scenario``; returns the best checkpoint."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    if (out / "metrics.csv").exists():
+        raise TrainingError(f"{out} holds an ES run already: choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    lp = load_policy(cfg.init, scenario)
+    actor = lp.actor
+    flat = _Flat(actor)
+    theta = flat.vector()
+    theta0 = theta.clone()
+    opt_param = nn.Parameter(theta.clone())
+    opt = torch.optim.Adam([opt_param], lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    fail_cost = cfg.fail_cost_s or 1.5 * scenario.timing.max_time_s
+    half = cfg.population // 2
+    best_key: tuple[float, ...] = (-math.inf,)
+    t0 = time.monotonic()
+    probe_last = (math.nan, math.nan)
+    init_meta = lp.meta
+
+    def fraction(g: int) -> float:
+        fr = 0.0
+        if cfg.generations is not None:
+            fr = max(fr, g / cfg.generations)
+        if cfg.budget_minutes is not None:
+            fr = max(fr, (time.monotonic() - t0) / (60 * cfg.budget_minutes))
+        return min(fr, 1.0)
+
+    def save(name: str, vec: torch.Tensor, evaluation: dict[str, Any], g: int) -> None:
+        flat.load(vec)
+        meta = dict(init_meta)
+        meta["training"] = {
+            "stage": "es",
+            "init": str(cfg.init),
+            "init_training": init_meta.get("training", {}),
+            "config": cfg.model_dump(),
+            "generations": g,
+            "episodes": g * (cfg.population + 1) * cfg.episodes,
+            "wall_s": round(time.monotonic() - t0, 1),
+        }
+        meta["git_commit"] = git_commit()
+        meta["evaluation"] = evaluation
+        tensors = {f"actor.{k}": v.detach().clone() for k, v in actor.state_dict().items()}
+        write_checkpoint(out / name, tensors, meta)
+
+    def do_probe(g: int) -> None:
+        nonlocal best_key, probe_last
+        flat.load(opt_param.detach())
+        sr, ct = probe(
+            actor,
+            scenario,
+            lp.spec,
+            lp.head,  # type: ignore[arg-type]
+            cfg.probe_episodes,
+            seed=10_000_000 + cfg.seed,
+            device=torch.device("cpu"),
+        )
+        probe_last = (sr, ct)
+        key = _probe_key(sr, ct, cfg.min_success)
+        if key > best_key:
+            best_key = key
+            ev = {"probe_success": sr, "probe_capture_time_s": ct}
+            ev["probe_episodes"] = cfg.probe_episodes
+            save("best.safetensors", opt_param.detach(), ev, g)
+
+    with (out / "metrics.csv").open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.DictWriter(fh, fieldnames=_CSV_FIELDS)
+        writer.writeheader()
+        do_probe(0)
+        g = 0
+        while fraction(g) < 1.0:
+            g += 1
+            centre = opt_param.detach()
+            eps = torch.randn(half, centre.numel(), generator=gen)
+            flats = torch.cat(
+                (centre.unsqueeze(0), centre + cfg.sigma * eps, centre - cfg.sigma * eps)
+            )
+            score, success, ct = fly_candidates(
+                flat, lp, scenario, flats, cfg.episodes, cfg.seed * 1_000_003 + g, fail_cost
+            )
+            opt.zero_grad(set_to_none=True)
+            opt_param.grad = es_gradient(score[1 : 1 + half], score[1 + half :], eps, cfg.sigma)
+            opt.step()
+            if g % cfg.probe_every == 0:
+                do_probe(g)
+            row = {
+                "wall_s": round(time.monotonic() - t0, 2),
+                "generation": g,
+                "episodes": g * (cfg.population + 1) * cfg.episodes,
+                "score_s": float(score[0]),
+                "success": float(success[0]),
+                "capture_time_s": float(ct[0]),
+                "step_norm": float((opt_param.detach() - theta0).norm()),
+                "probe_success": probe_last[0],
+                "probe_capture_time_s": probe_last[1],
+            }
+            writer.writerow(row)
+            fh.flush()
+            if on_progress is not None:
+                on_progress(
+                    ESProgress(
+                        wall_s=row["wall_s"],
+                        generation=g,
+                        score_s=row["score_s"],
+                        success=row["success"],
+                        probe_success=probe_last[0],
+                        probe_capture_time_s=probe_last[1],
+                        fraction=fraction(g),
+                    )
+                )
+        if g % cfg.probe_every:
+            do_probe(g)
+        save(
+            "final.safetensors",
+            opt_param.detach(),
+            {"probe_success": probe_last[0], "probe_capture_time_s": probe_last[1]},
+            g,
+        )
+    best = out / "best.safetensors"
+    return best if best.exists() else out / "final.safetensors"
