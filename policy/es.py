@@ -214,10 +214,11 @@ def fly_candidates(
 
 
 def _centred_ranks(x: torch.Tensor) -> torch.Tensor:
-    """Ranks of ``x`` scaled to ``[-0.5, 0.5]`` (0 for the middle)."""
-    ranks = torch.empty_like(x)
-    ranks[x.argsort()] = torch.arange(x.numel(), dtype=x.dtype)
-    return ranks / max(x.numel() - 1, 1) - 0.5
+    """Ranks of ``x`` scaled to ``[-0.5, 0.5]``; tied values share their mean rank (so a
+    population whose scores all tie, none captured for instance, takes no step)."""
+    less = (x.unsqueeze(0) < x.unsqueeze(1)).sum(1).to(x.dtype)
+    ties = (x.unsqueeze(0) == x.unsqueeze(1)).sum(1).to(x.dtype)
+    return (less + 0.5 * (ties - 1)) / max(x.numel() - 1, 1) - 0.5
 
 
 def es_gradient(

@@ -4,8 +4,9 @@ One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
 
 - Tables 2-4: every policy (rule-based, intercept, MADDPG, BRNN) on the same 1000
   seeded episodes per scenario through ``policy.evaluate``, the paper's figures beside.
-- Training curves (paper Figs. 7, 9, 11): from ``docs/training/<algo>-<scenario>.csv``,
-  the metrics of the runs that produced the shipped checkpoints.
+- Training curves (paper Figs. 7, 9, 11): from ``docs/training/<algo>-<scenario>.csv``
+  (and ``<algo>-<scenario>-es.csv`` for an evolution-strategies stage), the metrics of
+  the runs that produced the shipped checkpoints.
 - 3D trajectories (paper Figs. 8, 10, 12): episode 0 of the evaluation seeds flown by
   the shipped BRNN checkpoint, in 3D and the XY, XZ and YZ projections.
 """
@@ -147,14 +148,18 @@ def _targets(name: str, by: dict[str, EvalResult]) -> list[str]:
 
 
 def curves(name: str) -> Path | None:
+    """Training curves of the shipped checkpoints: DAgger and DDPG (reward, success), and
+    the evolution-strategies stage where one was run (``<algo>-<name>-es.csv``)."""
     runs = {a: TRAIN / f"{a}-{name}.csv" for a in ("brnn", "maddpg")}
+    es_runs = {a: TRAIN / f"{a}-{name}-es.csv" for a in ("brnn", "maddpg")}
     if not any(p.exists() for p in runs.values()):
         return None
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    has_es = any(p.exists() for p in es_runs.values())
+    fig, axes = plt.subplots(1, 3 if has_es else 2, figsize=(16 if has_es else 11, 4))
     for algo, path in runs.items():
         if not path.exists():
             continue
-        rows = [r for r in csv.DictReader(path.open()) if r["phase"] == "ddpg"]
+        rows = [r for r in csv.DictReader(path.open()) if r["phase"] in ("dagger", "ddpg")]
         ep = [int(r["episodes"]) for r in rows]
         for ax, key, label in (
             (axes[0], "return_ma", "return"),
@@ -171,6 +176,22 @@ def curves(name: str) -> Path | None:
             axes[1].plot(*zip(*pr, strict=True), "--", label=f"{algo} (greedy probe)")
     axes[0].set(xlabel="training episodes", ylabel="mean episode reward per agent")
     axes[1].set(xlabel="training episodes", ylabel="success rate", ylim=(0, 1))
+    if has_es:
+        for algo, path in es_runs.items():
+            if not path.exists():
+                continue
+            rows = list(csv.DictReader(path.open()))
+            ep = [int(r["episodes"]) for r in rows]
+            axes[2].plot(ep, [float(r["score_s"]) for r in rows], label=f"{algo} (score)")
+            pr = [
+                (int(r["episodes"]), float(r["probe_capture_time_s"]))
+                for r in rows
+                if not math.isnan(float(r["probe_capture_time_s"]))
+            ]
+            if pr:
+                axes[2].plot(*zip(*pr, strict=True), "--", label=f"{algo} (probe capture time)")
+        axes[2].set(xlabel="ES episodes (all candidates)", ylabel="seconds")
+        axes[2].set_title("evolution strategies", fontsize=9)
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -84,39 +84,70 @@ def test_config_is_validated() -> None:
         ESConfig(init="x", generations=1, population=5)
 
 
-def _short_fan(tmp: Path) -> Path:
+def _close_fan(tmp: Path) -> Path:
+    """3v1-fan with 4 s episodes from 60 m and a 50 m capture radius: even an untrained
+    actor captures now and then, so candidates' scores differ."""
     sc = load_scenario("3v1-fan")
-    short = sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": 3.0})})
-    path = tmp / "short.toml"
-    path.write_text(short.to_toml())
+    dep = sc.deployment.model_copy(
+        update={"range_m": 60.0, "position_jitter_m": 20.0, "spread_deg": 60.0}
+    )
+    close = sc.model_copy(
+        update={
+            "deployment": dep,
+            "timing": sc.timing.model_copy(update={"max_time_s": 4.0}),
+            "capture": sc.capture.model_copy(update={"radius_m": 50.0}),
+        }
+    )
+    path = tmp / "close.toml"
+    path.write_text(close.to_toml())
     return path
+
+
+def _finetune(tmp: Path, out: Path, *extra: str) -> list[dict[str, str]]:
+    sc = load_scenario("3v1-fan")
+    init = tmp / "init.safetensors"
+    init.write_bytes(checkpoint_bytes(sc, hidden=8))
+    (tmp / "es.toml").write_text("probe_episodes = 8\nprobe_every = 2\nsigma = 0.05\n")
+    args = ["finetune", "--scenario", str(_close_fan(tmp)), "--init", str(init)]
+    args += ["--out", str(out), "--generations", "3", "--population", "6", "--episodes", "6"]
+    result = runner.invoke(app, [*args, "--config", str(tmp / "es.toml"), "--quiet", *extra])
+    assert result.exit_code == 0, result.output
+    return list(csv.DictReader((out / "metrics.csv").open()))
 
 
 def test_finetune_run_writes_loadable_checkpoints(tmp_path: Path) -> None:
     sc = load_scenario("3v1-fan")
-    init = tmp_path / "init.safetensors"
-    init.write_bytes(checkpoint_bytes(sc, hidden=8))
     out = tmp_path / "es"
-    args = ["finetune", "--scenario", str(_short_fan(tmp_path)), "--init", str(init)]
-    args += ["--out", str(out), "--generations", "3", "--population", "4", "--episodes", "3"]
-    (tmp_path / "es.toml").write_text("probe_episodes = 3\nprobe_every = 2\nsigma = 0.05\n")
-    result = runner.invoke(app, [*args, "--config", str(tmp_path / "es.toml"), "--quiet"])
-    assert result.exit_code == 0, result.output
-    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    rows = _finetune(tmp_path, out)
     assert [int(r["generation"]) for r in rows] == [1, 2, 3]
-    # 3 s episodes: none is captured, so every score is the failure cost, 1.5 x 3 s.
-    assert all(float(r["score_s"]) == pytest.approx(4.5) for r in rows)
+    # A score is a capture time (at most 4 s) or the failure cost, 1.5 x 4 s.
+    assert all(0 < float(r["score_s"]) <= 6.0 for r in rows)
+    assert all(r["probe_success"] != "nan" for r in rows[1:])
     final = read_checkpoint(out / "final.safetensors")
     assert final.meta["training"]["stage"] == "es"
-    assert final.meta["training"]["config"]["population"] == 4
+    assert final.meta["training"]["config"]["population"] == 6
     assert final.meta["scenario"]["name"] == "3v1-fan"
     load_policy(out / "best.safetensors", sc)
-    moved = load_policy(out / "final.safetensors", sc)
-    start = load_policy(init, sc)
-    assert _Flat(moved.actor).vector().ne(_Flat(start.actor).vector()).any()
-    # The run directory is protected.
-    again = runner.invoke(app, [*args, "--quiet"])
-    assert again.exit_code != 0 and "ES run already" in again.output
+    moved = _Flat(load_policy(out / "final.safetensors", sc).actor).vector()
+    start = _Flat(load_policy(tmp_path / "init.safetensors", sc).actor).vector()
+    assert moved.ne(start).any()
+    # The same seed gives the same run, step for step; the run directory is protected.
+    again = _Flat(load_policy(_finetune_again(tmp_path), sc).actor).vector()
+    assert torch.equal(again, moved)
+    args = ["finetune", "--scenario", "3v1-fan", "--init", str(tmp_path / "init.safetensors")]
+    r = runner.invoke(app, [*args, "--out", str(out), "--generations", "1", "--quiet"])
+    assert r.exit_code != 0 and "ES run already" in r.output
+
+
+def _finetune_again(tmp: Path) -> Path:
+    _finetune(tmp, tmp / "es2")
+    return tmp / "es2" / "final.safetensors"
+
+
+def test_tied_scores_take_no_step() -> None:
+    eps = torch.randn(4, 10)
+    same = torch.full((4,), 6.0)
+    assert torch.equal(es_gradient(same, same, eps, 0.1), torch.zeros(10))
 
 
 def test_finetune_refuses_bad_inputs(tmp_path: Path) -> None:
