@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from policy_bytes import checkpoint_bytes
 from pydantic import ValidationError
 from typer.testing import CliRunner
 
@@ -19,7 +20,6 @@ from policy.learned import load_policy
 from sitl_mock import load_scenario
 from sitl_mock.world import BatchedWorld
 from swarmctl.cli import app
-from tests.policy_bytes import checkpoint_bytes
 
 torch.set_num_threads(1)
 runner = CliRunner()
