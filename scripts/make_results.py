@@ -44,63 +44,62 @@ METHOD = """## How the learned policies were trained
 - Observation (`policy/obs.py`), reward (`policy/reward.py`), batched env
   (`policy/env.py`), BRNN actor-critic (`policy/networks.py`), MADDPG
   (`policy/maddpg.py`), one DDPG learner for both (`policy/ddpg.py`), loop and config
-  (`policy/train.py`). Each checkpoint records its training config and git commit.
-- Recipe (both algorithms, same recipe and budget in episodes per scenario):
-  demonstrations by a scripted pursuer (pure pursuit on 3v1-fan, lead pursuit
-  `intercept` on 3v1-triangle and 5v2: the better of the two in
-  `docs/calibration-table.md`), behaviour cloning of the actor, critic warm-up, then
-  DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes, actor
-  every 2nd update, Gaussian noise 0.2 → 0.03) with the actor loss
-  `-2.5 Q / mean|Q| + 0.2 |μ(s) - μ_bc(s)|²` (TD3+BC-style anchor to the cloned actor).
-  The shipped actor is the best of the greedy probes (200 episodes on seeds disjoint
-  from the evaluation seeds, one a minute). Budgets: 1100 episodes on 3v1-fan (best of
-  seeds 0 and 1 by probe, for each algorithm) and a second stage of 1000 (below),
-  1400 on 3v1-triangle (longer cloning phase), on 5v2 the better by probe of 700
-  episodes and 450 with the longer cloning phase; `scripts/train_policies.sh` runs it
-  all (about an hour and a half here).
-- Second stage on 3v1-fan, for capture time (both algorithms, 1000 episodes each): the
-  first stage's actor is cloned (3000 updates) and trained on with 10-step returns
-  (`n_step`), γ 0.99 (a 10 s horizon instead of 2 s), a time cost of 0.1 per second per
-  pursuer (`time_cost_per_s`), the dense terms at a tenth of the first stage's (so that
-  loitering near the evader over the longer horizon does not pay more than the
-  capture), 2000 critic warm-up updates and noise 0.1 → 0.03; the shipped actor is the
-  fastest probe with at least 97 % success (`probe_min_success`). It took BRNN from
-  46.1 s (0.92 x) to 40.5 s (0.81 x) at 99.1 % success, and MADDPG from 82.5 % and
-  53.4 s to 92.5 % and 43.5 s. Both dip early (probe success 64 % for BRNN, 0 % for
-  MADDPG, after some 700-1000 updates) and recover. A rerun of the same BRNN command
-  gave 99.9 % and 40.6 s: the updates are the same for a seed (the last probes of both
-  runs agree to the digit), but probes come on wall-clock time, so which actors are
-  probed, and shipped, depends on the machine's load.
-- What DDPG added: on 3v1-fan's first stage it took BRNN from the clone of pure
-  pursuit (74.5-79 % probe) to 93.5 % (seed 0) and 100 % (seed 1: 99.9 % on the 1000
-  evaluation episodes, 46.1 s) within 1100 episodes; MADDPG's runs fell below their
-  clone and recovered to 86 % probe at best (82.5 % on evaluation, 53.4 s). The
-  training curves of 3v1-fan show the second stage. On 3v1-triangle and 5v2 the
-  best probe of both algorithms was the cloned actor before DDPG: within these budgets
-  DDPG fine-tuning lowered success there, so those checkpoints are behaviour clones of
-  the intercept reference and do not exceed it. On 5v2 the MADDPG clone with the longer
-  cloning phase (5000 updates) is the better clone and beats BRNN: with parameters
-  shared across five agents the BRNN clone stays further from the demonstrator.
-- Why the anchor: plain DDPG from the cloned actor fell from 75 % to 6 % probe success on
-  3v1-fan within 3000 updates; a fixed anchor weight of 1.0 kept the actor at the clone
-  (mean squared deviation 1e-3) and learned nothing; 0.2 moves it and keeps it flying.
-- Capture time: no learned policy reaches 0.75 x the rule-based pursuer's capture time
-  on 3v1-fan or 5v2. With the first stage's reward (γ 0.95 at a 0.1 s step: a 2 s
-  horizon) DDPG learns what pays over 2 s, closing speed and proximity, which pure
-  pursuit already maximises; the second stage's horizon of 10 s cut 3v1-fan to 0.81 x.
-  What stays: the approach (every policy here needs 30-35 s to come within 100 m of
-  an evader that flees at 16 m/s from pursuers at 20 m/s) and 10-15 s of end game
-  until a second pursuer is within the capture radius. Tried and not better on
-  3v1-fan: γ 0.99 with one-step returns and the first stage's reward (probe 100 % →
-  77 %, 52 s within 1600 updates); a second pass of the second stage from its own
-  result (no probe beat its start); a third stage from the shipped actor with γ 0.995,
-  20-step returns and a time cost of 0.2 per second (98.6 %, 40.0 s = 0.80 x on the
-  1000 evaluation episodes: 0.6 s for 1000 more episodes per algorithm, not shipped);
-  scripted lead pursuit with a fixed or distance-scaled lead, intercept horizons of 2
-  and 4 s and a two-flank pincer (47.5-54.7 s, 500 episodes). The
-  second stage on 5v2 (BRNN, from its shipped clone, 500-episode budget) fell from 93 %
-  to 0-11 % probe success within 1600 updates and had not recovered after 380 episodes,
-  so 5v2 keeps its first-stage checkpoints.
+  (`policy/train.py`), evolution strategies (`policy/es.py`, `swarmctl finetune`).
+  Each checkpoint records its training config and git commit (an ES checkpoint also
+  the training record of the actor it started from).
+- Recipe: the same for both algorithms in a scenario, with the same budget
+  (`scripts/train_policies.sh` runs it all, about three hours here):
+  - 3v1-fan: (1) demonstrations by pure pursuit, behaviour cloning, critic warm-up and
+    DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes,
+    actor every 2nd update, noise 0.2 → 0.03, actor loss
+    `-2.5 Q / mean|Q| + 0.2 |μ(s) - μ_bc(s)|²`, a TD3+BC-style anchor to the clone),
+    1100 episodes, the better of seeds 0 and 1 by probe; (2) a second DDPG stage of
+    1000 episodes from that actor with 10-step returns, γ 0.99, a time cost of 0.1 per
+    second per pursuer and the dense terms at a tenth; (3) 108 generations of
+    evolution strategies from the second stage's actor (below).
+  - 3v1-triangle: demonstrations by lead pursuit (`intercept`), cloning with a longer
+    phase (1200 demonstration steps, 5000 updates) and DDPG, 1400 episodes; the best
+    probe of both algorithms was the clone before DDPG, so these checkpoints are
+    behaviour clones of `intercept`.
+  - 5v2: demonstrations by `intercept` (1800 steps of 128 episodes: whole episodes),
+    cloning (5000 updates), then 4 DAgger rounds (the clone flies 900 steps with noise
+    0.05, `intercept` labels every state it visits, 3000 cloning updates on all labels
+    so far; about 900 episodes in all, no DDPG), then 60 generations of evolution
+    strategies from the best DAgger round.
+  - The shipped actor of every stage is chosen by greedy probes on 200 episodes of seeds
+    disjoint from the evaluation seeds: the most successful, or, in the second DDPG
+    stage and the ES stage, the fastest with at least 97 % success.
+- Evolution strategies (Salimans et al. 2017), why and how: DDPG's critic sees
+  `1 / (1 - γ)` steps ahead (2 s at γ 0.95, 10 s at 0.99) and an engagement is decided
+  over 35-75 s, so DDPG learned closing speed and proximity, not the capture time. ES
+  scores a perturbed actor by whole episodes: its capture time, or 1.5 x the time limit
+  when not every evader is captured, so success and speed are one objective in seconds.
+  A generation flies 16 antithetic pairs `θ ± σε` and `θ` itself on the same episodes
+  (common random numbers: `BatchedWorld(copies=...)` repeats deployments and process
+  noise), ranks the 32 scores (ties share a rank), estimates the gradient from the rank
+  differences and takes an Adam step: 3v1-fan 64 episodes per candidate, σ 0.01, step
+  0.002; 5v2 32 episodes, σ 0.02, step 0.005; a probe every 5 generations. ES runs are
+  deterministic for a seed (a test checks it).
+- What each stage added, on the 1000 evaluation episodes. 3v1-fan: the second DDPG
+  stage took BRNN from 99.9 % and 46.1 s (0.92 x) to 99.1 % and 40.5 s (0.81 x), and
+  MADDPG from 82.5 % and 53.4 s to 92.5 % and 43.5 s; ES took BRNN to 100 % and
+  35.3 s (0.70 x) and MADDPG to 99.9 % and 34.2 s (0.68 x). 5v2: the clone without
+  DAgger, with demonstrations of the first 60 or 120 s only, reached 94.5 % (BRNN) and
+  96.2 % (MADDPG); DAgger took the BRNN clone to 98.1 % and 68.3 s (the demonstrator:
+  97.7 %, 68.2 s) and MADDPG's to 96.4 %, 69.0 s; ES took BRNN to 100 % and 51.6 s
+  (0.68 x) and MADDPG to 98.8 % and 61.3 s (0.81 x).
+- BRNN against MADDPG, same recipe and budget: on 5v2 BRNN leads on both counts
+  (100 % against 98.8 %, the intervals apart; 51.6 s against 61.3 s); on 3v1-fan
+  MADDPG reaches BRNN's success (99.9 % against 100 %: one episode) and flies a second
+  faster; on 3v1-triangle, where both are clones of `intercept`, BRNN leads by 1.6
+  points within overlapping intervals. The paper's wide gap on 3v1-fan (80.2 % against
+  94.8 %) appears here only before the ES stage.
+- Tried and not shipped (earlier sessions): plain DDPG from the clone (75 % → 6 % probe
+  within 3000 updates; the anchor weight 0.2 keeps it flying, 1.0 keeps it at the clone);
+  γ 0.99 with one-step returns (100 % → 77 % probe); a third DDPG stage with γ 0.995 and
+  20-step returns (0.80 x); scripted lead pursuit with fixed or distance-scaled leads,
+  intercept horizons of 2 and 4 s and a two-flank pincer (47.5-54.7 s on 3v1-fan); a
+  second DDPG stage on 5v2 (probe success 93 % → 0-11 % within 1600 updates).
 """
 
 
@@ -143,7 +142,20 @@ def _targets(name: str, by: dict[str, EvalResult]) -> list[str]:
             f"{mark(ratio <= TARGET_TIME_RATIO)}"
         )
     if mad is not None:
-        out[-1] += f"; beats MADDPG on success: {mark(brnn.success_rate > mad.success_rate)}"
+        if brnn.success_rate == mad.success_rate:
+            out[-1] += (
+                f"; beats MADDPG on success: **not met, tied** at {100 * brnn.success_rate:.1f} %"
+            )
+        else:
+            out[-1] += f"; beats MADDPG on success: {mark(brnn.success_rate > mad.success_rate)}"
+            if (
+                brnn.success_ci95[0] <= mad.success_ci95[1]
+                and mad.success_ci95[0] <= brnn.success_ci95[1]
+            ):
+                out[-1] += (
+                    f" (by {abs(brnn.successes - mad.successes)} of {brnn.episodes} episodes: "
+                    "the 95 % intervals overlap)"
+                )
     return out
 
 

@@ -14,12 +14,17 @@
 #   second per pursuer, dense terms a tenth of stage 1's, 2000 critic warm-up updates,
 #   noise 0.1 -> 0.03, a probe every 40 s; the shipped actor is the fastest probe with at
 #   least 97 % success (the most successful one where none reaches it);
+# - 3v1-fan, stage 3: evolution strategies (`swarmctl finetune`) from stage 2's actor,
+#   FAN_ES_GENERATIONS generations of 32 candidates x 64 episodes (sigma 0.01, Adam 0.002);
+#   the shipped actor is the fastest probe with at least 97 % success;
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
 #   longer cloning phase (1200 demonstration steps, 5000 cloning updates);
-# - 5v2: demonstrator intercept, seed 0, two recipes: 700 episodes, and 450 episodes with
-#   the longer cloning phase; the run with the higher best probe is shipped.
+# - 5v2: demonstrator intercept, seed 0: cloning on 1800 demonstration steps (5000
+#   updates), then 4 DAgger rounds (the clone flies 900 steps, intercept labels them,
+#   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
+#   32 candidates x 32 episodes (sigma 0.02, Adam 0.005).
 # The demonstrator is the better of the two scripted references in
-# docs/calibration-table.md. About an hour and a half on this machine.
+# docs/calibration-table.md. About three hours on this machine.
 #
 # Usage: scripts/train_policies.sh [RUNS_DIR]   (default runs/)
 set -euo pipefail
@@ -44,6 +49,15 @@ r_near = 0.01
 time_cost_per_s = 0.1
 EOF
 FAN_STAGE2_EPISODES=1000
+cat > "$RUNS/dagger.toml" <<'EOF'
+bc_env_steps = 1800
+bc_updates = 5000
+dagger_rounds = 4
+dagger_env_steps = 900
+dagger_updates = 3000
+EOF
+FAN_ES_GENERATIONS=108
+V52_ES_GENERATIONS=60
 
 run() {  # scenario algo demo episodes seed out [extra...]
   local sc=$1 algo=$2 demo=$3 eps=$4 seed=$5 out=$6
@@ -83,17 +97,35 @@ for algo in brnn maddpg; do
     "$RUNS/$algo-3v1-fan-stage2" --gamma 0.99 --config "$RUNS/fan_stage2.toml" &
 done
 wait
-for algo in brnn maddpg; do ship 3v1-fan $algo "$RUNS/$algo-3v1-fan-stage2"; done
+for algo in brnn maddpg; do
+  "$SWARMCTL" finetune --scenario 3v1-fan --init "$RUNS/$algo-3v1-fan-stage2/best.safetensors" \
+    --out "$RUNS/$algo-3v1-fan-es" --generations "$FAN_ES_GENERATIONS" --population 32 \
+    --episodes 64 --sigma 0.01 --lr 0.002 --quiet > "$RUNS/$algo-3v1-fan-es.log" 2>&1 &
+done
+wait
+for algo in brnn maddpg; do
+  ship 3v1-fan $algo "$RUNS/$algo-3v1-fan-stage2"
+  cp "$RUNS/$algo-3v1-fan-es/best.safetensors" "policy/checkpoints/$algo-3v1-fan.safetensors"
+  cp "$RUNS/$algo-3v1-fan-es/metrics.csv" "docs/training/$algo-3v1-fan-es.csv"
+done
 for algo in brnn maddpg; do
   run 3v1-triangle $algo intercept 1400 0 "$RUNS/$algo-3v1-triangle" \
     --config "$RUNS/strong_bc.toml" &
 done
 wait
 for algo in brnn maddpg; do ship 3v1-triangle $algo "$RUNS/$algo-3v1-triangle"; done
-for algo in brnn maddpg; do run 5v2 $algo intercept 700 0 "$RUNS/$algo-5v2" & done
-wait
 for algo in brnn maddpg; do
-  run 5v2 $algo intercept 450 0 "$RUNS/$algo-5v2-bc5k" --config "$RUNS/strong_bc.toml" &
+  run 5v2 $algo intercept 1 0 "$RUNS/$algo-5v2-dagger" --config "$RUNS/dagger.toml" &
 done
 wait
-for algo in brnn maddpg; do ship 5v2 $algo "$RUNS/$algo-5v2" "$RUNS/$algo-5v2-bc5k"; done
+for algo in brnn maddpg; do
+  "$SWARMCTL" finetune --scenario 5v2 --init "$RUNS/$algo-5v2-dagger/best.safetensors" \
+    --out "$RUNS/$algo-5v2-es" --generations "$V52_ES_GENERATIONS" --population 32 \
+    --episodes 32 --sigma 0.02 --lr 0.005 --quiet > "$RUNS/$algo-5v2-es.log" 2>&1 &
+done
+wait
+for algo in brnn maddpg; do
+  ship 5v2 $algo "$RUNS/$algo-5v2-dagger"
+  cp "$RUNS/$algo-5v2-es/best.safetensors" "policy/checkpoints/$algo-5v2.safetensors"
+  cp "$RUNS/$algo-5v2-es/metrics.csv" "docs/training/$algo-5v2-es.csv"
+done
