@@ -79,7 +79,10 @@ METHOD = """## How the learned policies were trained
   noise), ranks the 32 scores (ties share a rank), estimates the gradient from the rank
   differences and takes an Adam step: 3v1-fan 64 episodes per candidate, σ 0.01, step
   0.002; 5v2 32 episodes, σ 0.02, step 0.005; a probe every 5 generations. ES runs are
-  deterministic for a seed (a test checks it).
+  deterministic for a seed (a test checks it). The price is samples: the ES stage flies
+  228,000 episodes on 3v1-fan and 63,000 on 5v2 against some 2,100 and 900 for the
+  cloning and DDPG stages before it; an ES episode costs no gradient step, so in wall
+  time the stage took 18-45 minutes per run here.
 - What each stage added, on the 1000 evaluation episodes. 3v1-fan: the second DDPG
   stage took BRNN from 99.9 % and 46.1 s (0.92 x) to 99.1 % and 40.5 s (0.81 x), and
   MADDPG from 82.5 % and 53.4 s to 92.5 % and 43.5 s; ES took BRNN to 100 % and
