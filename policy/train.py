@@ -471,20 +471,29 @@ def train(
 
                 demo = resolve_policy(cfg.demo_policy, scenario)
                 obs_l, act_l, mask_l = [], [], []
-                for _ in range(cfg.bc_env_steps):
-                    with torch.inference_mode():
-                        target = action_to_unit(demo.act(env.world.team_state()), limits, cfg.head)
-                    noise = cfg.demo_noise * torch.randn(
-                        target.shape, generator=run.noise_gen, device=run.device
-                    )
-                    tr = env.step((target + noise).clamp(-1.0, 1.0))
-                    store(tr)
-                    obs_l.append(tr.obs)
-                    act_l.append(target)
-                    mask_l.append(tr.mask.float())
-                    run.env_steps += 1
-                    harvest()
-                    log()
+
+                def fly_labelled(steps: int, by_actor: bool, sigma: float) -> None:
+                    """``steps`` env steps flown by the demonstrator (or, ``by_actor``, by
+                    the actor being cloned) with noise; the demonstrator labels each one."""
+                    for _ in range(steps):
+                        with torch.inference_mode():
+                            target = action_to_unit(
+                                demo.act(env.world.team_state()), limits, cfg.head
+                            )
+                            unit = lr.actor(env.obs) if by_actor else target
+                        noise = sigma * torch.randn(
+                            unit.shape, generator=run.noise_gen, device=run.device
+                        )
+                        tr = env.step((unit + noise).clamp(-1.0, 1.0))
+                        store(tr)
+                        obs_l.append(tr.obs)
+                        act_l.append(target)
+                        mask_l.append(tr.mask.float())
+                        run.env_steps += 1
+                        harvest()
+                        log()
+
+                fly_labelled(cfg.bc_env_steps, by_actor=False, sigma=cfg.demo_noise)
                 run.phase = "bc"
 
                 def clone(n_updates: int) -> None:
@@ -507,23 +516,7 @@ def train(
                 # the demonstrator labels where the clone flies, so it learns to recover.
                 for _ in range(cfg.dagger_rounds):
                     run.phase = "dagger"
-                    for _ in range(cfg.dagger_env_steps):
-                        with torch.inference_mode():
-                            target = action_to_unit(
-                                demo.act(env.world.team_state()), limits, cfg.head
-                            )
-                            unit = lr.actor(env.obs)
-                        noise = cfg.dagger_noise * torch.randn(
-                            unit.shape, generator=run.noise_gen, device=run.device
-                        )
-                        tr = env.step((unit + noise).clamp(-1.0, 1.0))
-                        store(tr)
-                        obs_l.append(tr.obs)
-                        act_l.append(target)
-                        mask_l.append(tr.mask.float())
-                        run.env_steps += 1
-                        harvest()
-                        log()
+                    fly_labelled(cfg.dagger_env_steps, by_actor=True, sigma=cfg.dagger_noise)
                     clone(cfg.dagger_updates)
                     do_probe()
                     log(force=True)

@@ -162,6 +162,11 @@ def _targets(name: str, by: dict[str, EvalResult]) -> list[str]:
     return out
 
 
+def _probe_points(rows: list[dict[str, str]], key: str) -> list[tuple[int, float]]:
+    """(episodes, value) of the metrics rows that carry a probe's ``key``."""
+    return [(int(r["episodes"]), float(r[key])) for r in rows if not math.isnan(float(r[key]))]
+
+
 def curves(name: str) -> Path | None:
     """Training curves of the shipped checkpoints: DAgger and DDPG (reward, success), and
     the evolution-strategies stage where one was run (``<algo>-<name>-es.csv``)."""
@@ -182,11 +187,7 @@ def curves(name: str) -> Path | None:
         ):
             ys = [float(r[key]) for r in rows]
             ax.plot(ep, ys, label=f"{algo} ({label}, moving 200 episodes)")
-        pr = [
-            (int(r["episodes"]), float(r["probe_success"]))
-            for r in rows
-            if not math.isnan(float(r["probe_success"]))
-        ]
+        pr = _probe_points(rows, "probe_success")
         if pr:
             axes[1].plot(*zip(*pr, strict=True), "--", label=f"{algo} (greedy probe)")
     axes[0].set(xlabel="training episodes", ylabel="mean episode reward per agent")
@@ -198,11 +199,7 @@ def curves(name: str) -> Path | None:
             rows = list(csv.DictReader(path.open()))
             ep = [int(r["episodes"]) for r in rows]
             axes[2].plot(ep, [float(r["score_s"]) for r in rows], label=f"{algo} (score)")
-            pr = [
-                (int(r["episodes"]), float(r["probe_capture_time_s"]))
-                for r in rows
-                if not math.isnan(float(r["probe_capture_time_s"]))
-            ]
+            pr = _probe_points(rows, "probe_capture_time_s")
             if pr:
                 axes[2].plot(*zip(*pr, strict=True), "--", label=f"{algo} (probe capture time)")
         axes[2].set(xlabel="ES episodes (all candidates)", ylabel="seconds")

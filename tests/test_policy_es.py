@@ -160,3 +160,9 @@ def test_finetune_refuses_bad_inputs(tmp_path: Path) -> None:
     assert r.exit_code != 0 and "cannot fly 5" in r.output
     r = runner.invoke(app, [*base, "--init", str(three), "--population", "3"])
     assert r.exit_code != 0 and "even" in r.output
+    (tmp_path / "bad.toml").write_text("sigmaa = 0.1\n")
+    r = runner.invoke(app, [*base, "--init", str(three), "--config", str(tmp_path / "bad.toml")])
+    assert r.exit_code != 0 and "invalid fine-tuning options" in r.output and "sigmaa" in r.output
+    (tmp_path / "broken.toml").write_text("sigma = \n")
+    r = runner.invoke(app, [*base, "--init", str(three), "--config", str(tmp_path / "broken.toml")])
+    assert r.exit_code != 0 and "broken.toml" in r.output

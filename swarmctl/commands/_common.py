@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import NoReturn
+from pathlib import Path
+from typing import Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -35,3 +36,26 @@ def scenarios_or_exit(spec: str) -> list[Scenario]:
     if not names:
         fail("no scenario given")
     return [scenario_or_exit(n) for n in names]
+
+
+def toml_options_or_exit(path: Path | None) -> dict[str, Any]:
+    """The fields of a ``--config`` TOML file (``{}`` without one)."""
+    if path is None:
+        return {}
+    import tomllib
+
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        fail(f"--config {path}: {exc}")
+
+
+def invalid_options(what: str, exc: Any) -> NoReturn:
+    """Fail with one line per field of a pydantic ``ValidationError``."""
+    fail(
+        f"invalid {what} options:\n"
+        + "\n".join(
+            f"  - {'.'.join(str(p) for p in e['loc']) or 'options'}: {e['msg']}"
+            for e in exc.errors()
+        )
+    )

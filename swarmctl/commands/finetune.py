@@ -7,7 +7,13 @@ from pathlib import Path
 
 import typer
 
-from swarmctl.commands._common import SCENARIO_HELP, fail, scenario_or_exit
+from swarmctl.commands._common import (
+    SCENARIO_HELP,
+    fail,
+    invalid_options,
+    scenario_or_exit,
+    toml_options_or_exit,
+)
 
 
 def finetune_cmd(
@@ -51,14 +57,7 @@ def finetune_cmd(
     sc = scenario_or_exit(scenario)
     if not init.is_file():
         fail(f"--init {init}: no such checkpoint file")
-    overrides: dict[str, object] = {}
-    if config is not None:
-        import tomllib
-
-        try:
-            overrides.update(tomllib.loads(config.read_text(encoding="utf-8")))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            fail(f"--config {config}: {exc}")
+    overrides: dict[str, object] = toml_options_or_exit(config)
     for key, value in (
         ("seed", seed),
         ("budget_minutes", budget),
@@ -74,13 +73,7 @@ def finetune_cmd(
     try:
         cfg = ESConfig(init=str(init), **overrides)  # type: ignore[arg-type]
     except ValidationError as exc:
-        fail(
-            "invalid fine-tuning options:\n"
-            + "\n".join(
-                f"  - {'.'.join(str(p) for p in e['loc']) or 'options'}: {e['msg']}"
-                for e in exc.errors()
-            )
-        )
+        invalid_options("fine-tuning", exc)
 
     console = Console(stderr=True)
     bar = Progress(

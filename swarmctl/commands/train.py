@@ -7,7 +7,13 @@ from pathlib import Path
 
 import typer
 
-from swarmctl.commands._common import SCENARIO_HELP, fail, scenario_or_exit
+from swarmctl.commands._common import (
+    SCENARIO_HELP,
+    fail,
+    invalid_options,
+    scenario_or_exit,
+    toml_options_or_exit,
+)
 
 
 def train_cmd(
@@ -51,14 +57,7 @@ def train_cmd(
     if device.startswith("cuda") and not torch.cuda.is_available():
         fail("--device cuda: no CUDA device is available on this machine")
     sc = scenario_or_exit(scenario)
-    overrides: dict[str, object] = {}
-    if config is not None:
-        import tomllib
-
-        try:
-            overrides.update(tomllib.loads(config.read_text(encoding="utf-8")))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            fail(f"--config {config}: {exc}")
+    overrides: dict[str, object] = toml_options_or_exit(config)
     if lr is not None:
         overrides.update(lr_actor=lr, lr_critic=lr)
     for key, value in (
@@ -82,13 +81,7 @@ def train_cmd(
             **overrides,  # type: ignore[arg-type]
         )
     except ValidationError as exc:
-        fail(
-            "invalid training options:\n"
-            + "\n".join(
-                f"  - {'.'.join(str(p) for p in e['loc']) or 'budget'}: {e['msg']}"
-                for e in exc.errors()
-            )
-        )
+        invalid_options("training", exc)
 
     console = Console(stderr=True)
     bar = Progress(
