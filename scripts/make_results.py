@@ -58,9 +58,9 @@ METHOD = """## How the learned policies were trained
     second per pursuer and the dense terms at a tenth; (3) 108 generations of
     evolution strategies from the second stage's actor (below).
   - 3v1-triangle: demonstrations by lead pursuit (`intercept`), cloning with a longer
-    phase (1200 demonstration steps, 5000 updates) and DDPG, 1400 episodes; the best
-    probe of both algorithms was the clone before DDPG, so these checkpoints are
-    behaviour clones of `intercept`.
+    phase (1200 demonstration steps, 5000 updates) and DDPG, 1400 episodes (the best
+    probe of both algorithms was the clone before DDPG); then 60 generations of
+    evolution strategies from that clone, as on 3v1-fan.
   - 5v2: demonstrations by `intercept` (1800 steps of 128 episodes: whole episodes),
     cloning (5000 updates), then 4 DAgger rounds (the clone flies 900 steps with noise
     0.05, `intercept` labels every state it visits, 3000 cloning updates on all labels
@@ -78,11 +78,12 @@ METHOD = """## How the learned policies were trained
   (common random numbers: `BatchedWorld(copies=...)` repeats deployments and process
   noise), ranks the 32 scores (ties share a rank), estimates the gradient from the rank
   differences and takes an Adam step: 3v1-fan 64 episodes per candidate, σ 0.01, step
-  0.002; 5v2 32 episodes, σ 0.02, step 0.005; a probe every 5 generations. ES runs are
+  0.002 (3v1-triangle the same); 5v2 32 episodes, σ 0.02, step 0.005; a probe every 5
+  generations. ES runs are
   deterministic for a seed (a test checks it). The price is samples: the ES stage flies
-  228,000 episodes on 3v1-fan and 63,000 on 5v2 against some 2,100 and 900 for the
-  cloning and DDPG stages before it; an ES episode costs no gradient step, so in wall
-  time the stage took 18-45 minutes per run here.
+  228,000 episodes on 3v1-fan, 127,000 on 3v1-triangle and 63,000 on 5v2 against some
+  2,100, 1,400 and 900 for the cloning and DDPG stages before it; an ES episode costs no
+  gradient step, so in wall time the stage took 8-45 minutes per run here.
 - What each stage added, on the 1000 evaluation episodes. 3v1-fan: the second DDPG
   stage took BRNN from 99.9 % and 46.1 s (0.92 x) to 99.1 % and 40.5 s (0.81 x), and
   MADDPG from 82.5 % and 53.4 s to 92.5 % and 43.5 s; ES took BRNN to 100 % and
@@ -90,12 +91,14 @@ METHOD = """## How the learned policies were trained
   DAgger, with demonstrations of the first 60 or 120 s only, reached 94.5 % (BRNN) and
   96.2 % (MADDPG); DAgger took the BRNN clone to 98.1 % and 68.3 s (the demonstrator:
   97.7 %, 68.2 s) and MADDPG's to 96.4 %, 69.0 s; ES took BRNN to 100 % and 51.6 s
-  (0.68 x) and MADDPG to 98.8 % and 61.3 s (0.81 x).
+  (0.68 x) and MADDPG to 98.8 % and 61.3 s (0.81 x). 3v1-triangle: ES took the BRNN
+  clone from 95.7 % and 32.5 s (0.69 x) to 100 % and 30.4 s (0.64 x), MADDPG's from
+  94.1 % and 33.6 s to 99.3 % and 31.8 s (0.67 x).
 - BRNN against MADDPG, same recipe and budget: on 5v2 BRNN leads on both counts
   (100 % against 98.8 %, the intervals apart; 51.6 s against 61.3 s); on 3v1-fan
   MADDPG reaches BRNN's success (99.9 % against 100 %: one episode) and flies a second
-  faster; on 3v1-triangle, where both are clones of `intercept`, BRNN leads by 1.6
-  points within overlapping intervals. The paper's wide gap on 3v1-fan (80.2 % against
+  faster; on 3v1-triangle BRNN leads on both counts, by 0.7 points within (barely)
+  overlapping intervals and by 1.4 s. The paper's wide gap on 3v1-fan (80.2 % against
   94.8 %) appears here only before the ES stage.
 - Tried and not shipped (earlier sessions): plain DDPG from the clone (75 % → 6 % probe
   within 3000 updates; the anchor weight 0.2 keeps it flying, 1.0 keeps it at the clone);

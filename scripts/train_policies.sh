@@ -18,7 +18,8 @@
 #   FAN_ES_GENERATIONS generations of 32 candidates x 64 episodes (sigma 0.01, Adam 0.002);
 #   the shipped actor is the fastest probe with at least 97 % success;
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
-#   longer cloning phase (1200 demonstration steps, 5000 cloning updates);
+#   longer cloning phase (1200 demonstration steps, 5000 cloning updates); then
+#   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations;
 # - 5v2: demonstrator intercept, seed 0: cloning on 1800 demonstration steps (5000
 #   updates), then 4 DAgger rounds (the clone flies 900 steps, intercept labels them,
 #   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
@@ -58,6 +59,7 @@ dagger_updates = 3000
 EOF
 FAN_ES_GENERATIONS=108
 V52_ES_GENERATIONS=60
+TRI_ES_GENERATIONS=60
 
 run() {  # scenario algo demo episodes seed out [extra...]
   local sc=$1 algo=$2 demo=$3 eps=$4 seed=$5 out=$6
@@ -113,7 +115,19 @@ for algo in brnn maddpg; do
     --config "$RUNS/strong_bc.toml" &
 done
 wait
-for algo in brnn maddpg; do ship 3v1-triangle $algo "$RUNS/$algo-3v1-triangle"; done
+for algo in brnn maddpg; do
+  "$SWARMCTL" finetune --scenario 3v1-triangle \
+    --init "$RUNS/$algo-3v1-triangle/best.safetensors" --out "$RUNS/$algo-3v1-triangle-es" \
+    --generations "$TRI_ES_GENERATIONS" --population 32 --episodes 64 --sigma 0.01 \
+    --lr 0.002 --quiet > "$RUNS/$algo-3v1-triangle-es.log" 2>&1 &
+done
+wait
+for algo in brnn maddpg; do
+  ship 3v1-triangle $algo "$RUNS/$algo-3v1-triangle"
+  cp "$RUNS/$algo-3v1-triangle-es/best.safetensors" \
+    "policy/checkpoints/$algo-3v1-triangle.safetensors"
+  cp "$RUNS/$algo-3v1-triangle-es/metrics.csv" "docs/training/$algo-3v1-triangle-es.csv"
+done
 for algo in brnn maddpg; do
   run 5v2 $algo intercept 1 0 "$RUNS/$algo-5v2-dagger" --config "$RUNS/dagger.toml" &
 done
