@@ -18,6 +18,7 @@ Run: ``.venv/bin/python bench/bench_policy.py [--threads 1]``.
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 from collections.abc import Callable
@@ -118,7 +119,7 @@ def es_population_step(pol: object, sc: object, cands: int = 33, eps: int = 64) 
     obs_c = obs.view(cands, eps, *obs.shape[1:])
     actors = []
     for k in range(cands):
-        a = __import__("copy").deepcopy(pol.actor)  # type: ignore[attr-defined]
+        a = copy.deepcopy(pol.actor)  # type: ignore[attr-defined]
         _Flat(a).load(flats[k])
         actors.append(a)
     with torch.inference_mode():

@@ -208,9 +208,8 @@ def fly_candidates(
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
     t = world.capture_time_s().view(c, episodes)
     score = torch.where(ok, t, torch.full_like(t, fail_cost_s)).mean(dim=1)
-    captured_t = torch.where(ok, t, torch.zeros_like(t)).sum(1) / ok.sum(1).clamp_min(1)
-    captured_t = torch.where(ok.any(1), captured_t, torch.full_like(captured_t, math.nan))
-    return score, ok.float().mean(dim=1), captured_t
+    # capture_time_s() is NaN for every episode not captured.
+    return score, ok.float().mean(dim=1), t.nanmean(dim=1)
 
 
 def _centred_ranks(x: torch.Tensor) -> torch.Tensor:
@@ -248,9 +247,8 @@ def es_finetune(
     lp = load_policy(cfg.init, scenario)
     actor = lp.actor
     flat = _Flat(actor)
-    theta = flat.vector()
-    theta0 = theta.clone()
-    opt_param = nn.Parameter(theta.clone())
+    theta0 = flat.vector()
+    opt_param = nn.Parameter(theta0.clone())
     opt = torch.optim.Adam([opt_param], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     fail_cost = cfg.fail_cost_s or 1.5 * scenario.timing.max_time_s

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -155,19 +156,16 @@ class BatchedWorld:
 
     # ------------------------------------------------------------------ sampling
     # Every draw is batch first; with copies, one copy's draw is repeated for the others.
-    def _randn(self, b: int, *shape: int) -> torch.Tensor:
+    def _draw(self, fn: Callable[..., torch.Tensor], b: int, *shape: int) -> torch.Tensor:
         c = self.copies
-        x = torch.randn(
-            b // c, *shape, generator=self.generator, device=self.device, dtype=self.dtype
-        )
+        x = fn(b // c, *shape, generator=self.generator, device=self.device, dtype=self.dtype)
         return x if c == 1 else x.repeat(c, *([1] * len(shape)))
 
+    def _randn(self, b: int, *shape: int) -> torch.Tensor:
+        return self._draw(torch.randn, b, *shape)
+
     def _rand(self, b: int, *shape: int) -> torch.Tensor:
-        c = self.copies
-        x = torch.rand(
-            b // c, *shape, generator=self.generator, device=self.device, dtype=self.dtype
-        )
-        return x if c == 1 else x.repeat(c, *([1] * len(shape)))
+        return self._draw(torch.rand, b, *shape)
 
     @property
     def t_s(self) -> torch.Tensor:
