@@ -21,9 +21,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl_mock.clock import ScaledClock
-from sitl_mock.frames import enu_to_geodetic
-from sitl_mock.scenario import load_scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.frames import enu_to_geodetic
+from swarmcore.scenario import load_scenario
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry
 from swarmctl.telemetry import TelemetryStore

@@ -34,8 +34,8 @@ import torch
 
 from policy.evaluate import mean_ci95, wilson_interval
 from policy.registry import resolve_policy
-from sitl_mock.scenario import load_scenario
-from sitl_mock.world import BatchedWorld, Outcome
+from swarmcore.scenario import load_scenario
+from swarmcore.world import BatchedWorld, Outcome
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 

@@ -29,8 +29,8 @@ from typing import Any
 import torch
 
 from policy.registry import resolve_policy
-from sitl_mock.clock import ScaledClock
-from sitl_mock.scenario import Scenario, load_scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import Scenario, load_scenario
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, run_engagement
 from swarmctl.registry import Vehicle

@@ -47,7 +47,7 @@ def _one(job: tuple[str, str, str, int, float]) -> dict[str, Any]:
     torch.set_num_threads(1)
     from policy.registry import resolve_policy
     from sitl_mock.mavlink.faults import FaultConfig, KillWindow
-    from sitl_mock.scenario import load_scenario
+    from swarmcore.scenario import load_scenario
     from swarmctl.embedded import fly_embedded
 
     scenario_name, policy_spec, cell, seed, speedup = job

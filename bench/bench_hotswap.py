@@ -27,7 +27,7 @@ from policy.checkpoint import CHECKPOINT_FORMAT
 from policy.ddpg import make_networks
 from policy.learned import action_meta
 from policy.obs import ObsSpec
-from sitl_mock.scenario import Scenario, load_scenario
+from swarmcore.scenario import Scenario, load_scenario
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.launchers import embedded_launcher
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

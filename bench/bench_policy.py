@@ -34,8 +34,8 @@ from policy.learned import load_policy, shipped_checkpoint
 from policy.obs import build_observations
 from policy.replay import ReplayBuffer
 from policy.train import TrainConfig, _Run
-from sitl_mock import load_scenario
-from sitl_mock.world import BatchedWorld
+from swarmcore import load_scenario
+from swarmcore.world import BatchedWorld
 
 
 def _time(fn: Callable[[], object], n: int, warm: int = 5) -> list[float]:

@@ -29,8 +29,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from policy.registry import resolve_policy
-    from sitl_mock.scenario import load_scenario
-    from sitl_mock.world import BatchedWorld, Outcome, limits_of
+    from swarmcore.scenario import load_scenario
+    from swarmcore.world import BatchedWorld, Outcome, limits_of
     from swarmctl.safety import SafetyConfig, SafetyLayer
 
     sc = load_scenario(args.scenario)

@@ -1,4 +1,4 @@
-"""What MAVLink 2 signing costs per frame (``sitl_mock.signing``), beside its baselines.
+"""What MAVLink 2 signing costs per frame (``swarmcore.signing``), beside its baselines.
 
 Measured in one run on this CPU, for a GLOBAL_POSITION_INT and a SET_ATTITUDE_TARGET:
 
@@ -37,7 +37,7 @@ def _rate(fn: Callable[[int], object], n: int) -> float:
 
 def _measure(name: str, msg: Any, cfg: Any, n: int) -> dict[str, float]:
     from sitl_mock.mavlink.dialect import mavlink
-    from sitl_mock.signing import Signer, Verifier
+    from swarmcore.signing import Signer, Verifier
 
     mav = mavlink.MAVLink(None, 1, 1)
     signer = Signer(cfg)
@@ -82,8 +82,8 @@ def main() -> None:
 
     from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, DEFAULT_PURSUER_RATES_HZ
     from sitl_mock.mavlink.dialect import mavlink
-    from sitl_mock.scenario import load_scenario
-    from sitl_mock.signing import SigningConfig
+    from swarmcore.scenario import load_scenario
+    from swarmcore.signing import SigningConfig
 
     cfg = SigningConfig(bytes(range(32)), 1)
     samples = {

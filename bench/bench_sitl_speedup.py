@@ -38,8 +38,8 @@ def _worker(conn: Any, scenario_name: str, port: int) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from sitl_mock import load_scenario
     from sitl_mock.mavlink import MockSitl
+    from swarmcore import load_scenario
 
     sc = load_scenario(scenario_name)
 
@@ -124,9 +124,9 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from sitl_mock import load_scenario
     from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, DEFAULT_PURSUER_RATES_HZ, MockSitl
-    from sitl_mock.world import BatchedWorld
+    from swarmcore import load_scenario
+    from swarmcore.world import BatchedWorld
 
     sc = load_scenario(args.scenario)
     # The bound set by the world alone: dt / (one batch-1 world step), same machine, same run.

@@ -44,7 +44,7 @@ async def soak(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from sitl_mock import load_scenario
+    from swarmcore import load_scenario
     from swarmctl.api.host import EngagementHost
     from swarmctl.api.launchers import embedded_launcher
     from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from policy.evaluate import wilson_interval
 from policy.registry import resolve_policy
-from sitl_mock.scenario import load_scenario
-from sitl_mock.world import BatchedWorld, Outcome
+from swarmcore.scenario import load_scenario
+from swarmcore.world import BatchedWorld, Outcome
 
 
 def fly(scenario_name: str, spec: str, n: int, seed: int, lost: int | None, at_s: float) -> dict:

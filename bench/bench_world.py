@@ -15,7 +15,7 @@ import time
 import torch
 
 from policy.heuristic import HeuristicPursuer
-from sitl_mock import BatchedWorld, load_scenario
+from swarmcore import BatchedWorld, load_scenario
 
 
 def measure(name: str, batch: int, seconds: float) -> float:

@@ -1,6 +1,6 @@
 """The decision model: observation, reward, training env, networks, baselines, evaluation.
 
-Imports flow one way, ``swarmctl -> policy -> sitl_mock``: this package builds on the
+Imports flow one way, ``swarmctl -> policy -> swarmcore``: this package builds on the
 world and never on the ground station.
 """
 

@@ -3,7 +3,7 @@
 Two heads, named in every checkpoint:
 
 - ``angles``: the paper's action space mapped linearly by
-  :meth:`~sitl_mock.kinematics.ActionBounds.from_unit` (elevation, ENU azimuth, load
+  :meth:`~swarmcore.kinematics.ActionBounds.from_unit` (elevation, ENU azimuth, load
   factor). Its azimuth wraps at ±π: heading west is the two ends of the output range,
   a discontinuity a tanh network learns badly.
 - ``thrust`` (the default, a decision): the output is the commanded thrust vector in
@@ -19,7 +19,7 @@ from typing import Literal
 
 import torch
 
-from sitl_mock.kinematics import VehicleLimits, thrust_direction
+from swarmcore.kinematics import VehicleLimits, thrust_direction
 
 __all__ = ["ActionHead", "action_to_unit", "unit_to_action"]
 

@@ -6,7 +6,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from sitl_mock.world import TeamState
+from swarmcore.world import TeamState
 
 __all__ = ["Policy"]
 
@@ -15,7 +15,7 @@ __all__ = ["Policy"]
 class Policy(Protocol):
     """Maps a batched team state to physical pursuer actions.
 
-    ``act`` takes a :class:`~sitl_mock.world.TeamState` with a leading batch dimension
+    ``act`` takes a :class:`~swarmcore.world.TeamState` with a leading batch dimension
     and returns ``(B, Np, 3)`` actions ``(a_theta_rad, a_psi_rad, a_n)``. Rows of
     inactive pursuers are ignored by the caller. ``act`` must not keep autograd state
     (callers run it under ``torch.inference_mode``) and must not draw from the global RNG.

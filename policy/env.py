@@ -1,6 +1,6 @@
 """The batched training env: hundreds of episodes of one scenario stepped together.
 
-It wraps :class:`~sitl_mock.world.BatchedWorld` with the observation builder, the
+It wraps :class:`~swarmcore.world.BatchedWorld` with the observation builder, the
 action head and the reward. Finished episodes are reset in place after every step; the
 transition of a finished episode keeps its *terminal* observation (``next_obs``) while
 ``obs`` (what the policy sees next) is already the new episode's first one.
@@ -19,8 +19,8 @@ import torch
 from policy.action_head import ActionHead, unit_to_action
 from policy.obs import ObsSpec, build_observations
 from policy.reward import RewardConfig, compute_reward
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import BatchedWorld, Outcome, limits_of
+from swarmcore.scenario import Scenario
+from swarmcore.world import BatchedWorld, Outcome, limits_of
 
 __all__ = ["EpisodeStats", "PursuitEnv", "Transition"]
 

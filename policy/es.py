@@ -48,8 +48,8 @@ from policy.learned import LearnedPolicy, load_policy
 from policy.networks import BRNNActor
 from policy.obs import build_observations
 from policy.train import _probe_key, probe
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import BatchedWorld, Outcome
+from swarmcore.scenario import Scenario
+from swarmcore.world import BatchedWorld, Outcome
 
 __all__ = ["ESConfig", "ESProgress", "brnn_actor_forward", "es_finetune", "es_gradient"]
 

@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from policy.base import Policy
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import BatchedWorld, Outcome
+from swarmcore.scenario import Scenario
+from swarmcore.world import BatchedWorld, Outcome
 
 __all__ = ["EvalResult", "evaluate", "mean_ci95", "wilson_interval"]
 

@@ -2,7 +2,7 @@
 at full speed.
 
 "At full speed" is a velocity command of ``v_max`` along the line of sight, flown by the
-same velocity loop the evaders use (``sitl_mock.kinematics.velocity_to_action``): no
+same velocity loop the evaders use (``swarmcore.kinematics.velocity_to_action``): no
 lead, no coordination, no role assignment. That naivety is what the learned policies are
 measured against.
 """
@@ -13,9 +13,9 @@ import math
 
 import torch
 
-from sitl_mock.kinematics import velocity_to_action
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import TeamState, limits_of
+from swarmcore.kinematics import velocity_to_action
+from swarmcore.scenario import Scenario
+from swarmcore.world import TeamState, limits_of
 
 __all__ = ["HeuristicPursuer", "InterceptPursuer", "nearest_evader"]
 

@@ -21,8 +21,8 @@ from policy.checkpoint import Checkpoint, read_checkpoint
 from policy.ddpg import make_networks
 from policy.errors import CheckpointIncompatible
 from policy.obs import ObsSpec, build_observations
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import TeamState, limits_of
+from swarmcore.scenario import Scenario
+from swarmcore.world import TeamState, limits_of
 
 __all__ = ["LearnedPolicy", "action_meta", "load_policy", "shipped_checkpoint"]
 

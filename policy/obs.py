@@ -1,6 +1,6 @@
 """The pursuers' observation (paper §2.3.1, Fig. 3): one builder for training and flight.
 
-``build_observations(state, spec)`` turns a batched :class:`~sitl_mock.world.TeamState`
+``build_observations(state, spec)`` turns a batched :class:`~swarmcore.world.TeamState`
 into ``(B, Np, F)`` features; the training env and the live bridge call this one
 function, and every checkpoint stores the layout (``ObsSpec.feature_names``) and the
 normalising constants, so a policy meets in flight the features it was trained on.
@@ -39,8 +39,8 @@ from typing import Any
 
 import torch
 
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import TeamState
+from swarmcore.scenario import Scenario
+from swarmcore.world import TeamState
 
 __all__ = ["ALLY_FEATURES", "EVADER_FEATURES", "SELF_FEATURES", "ObsSpec", "build_observations"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from policy.base import Policy
 from policy.heuristic import HeuristicPursuer, InterceptPursuer
-from sitl_mock.scenario import Scenario
+from swarmcore.scenario import Scenario
 
 __all__ = ["PolicySpecError", "resolve_policy"]
 

@@ -28,8 +28,8 @@ import math
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import StepResult, TeamState
+from swarmcore.scenario import Scenario
+from swarmcore.world import StepResult, TeamState
 
 __all__ = ["RewardConfig", "compute_reward", "distance_reward"]
 

@@ -54,8 +54,8 @@ from policy.learned import action_meta
 from policy.obs import ObsSpec, build_observations
 from policy.replay import NStep, ReplayBuffer
 from policy.reward import RewardConfig
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import BatchedWorld, Outcome, limits_of
+from swarmcore.scenario import Scenario
+from swarmcore.world import BatchedWorld, Outcome, limits_of
 
 __all__ = ["Progress", "TrainConfig", "train"]
 

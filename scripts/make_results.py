@@ -27,8 +27,8 @@ import torch
 from policy.evaluate import EvalResult, evaluate
 from policy.learned import shipped_checkpoint
 from policy.registry import PolicySpecError, resolve_policy
-from sitl_mock import builtin_scenarios, load_scenario
-from sitl_mock.world import BatchedWorld
+from swarmcore import builtin_scenarios, load_scenario
+from swarmcore.world import BatchedWorld
 
 ROOT = Path(__file__).resolve().parent.parent
 FIG = ROOT / "docs" / "figures"

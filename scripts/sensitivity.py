@@ -20,7 +20,7 @@ import torch
 
 from policy.evaluate import evaluate
 from policy.learned import load_policy
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 POINTS = [(3e-4, 0.95), (1e-3, 0.95), (3e-3, 0.95), (1e-3, 0.90), (1e-3, 0.99)]

@@ -32,9 +32,9 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from sitl_mock.frames import geodetic_to_enu
-from sitl_mock.mavlink.adsb import ADSB_ICAO_BASE as ADSB_MOCK_ICAO_BASE
-from sitl_mock.scenario import OriginConfig
+from swarmcore.frames import geodetic_to_enu
+from swarmcore.ids import ADSB_ICAO_BASE as ADSB_MOCK_ICAO_BASE
+from swarmcore.scenario import OriginConfig
 from swarmctl.link import mavlink2
 from swarmctl.telemetry import TelemetryStore
 

@@ -15,9 +15,9 @@ from collections.abc import Sequence
 from typing import Any
 
 from policy.base import Policy
-from sitl_mock.clock import ScaledClock
-from sitl_mock.scenario import Scenario
-from sitl_mock.signing import SigningConfig
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import Scenario
+from swarmcore.signing import SigningConfig
 from swarmctl.adsb import AdsbTracker
 from swarmctl.controller import Controller
 from swarmctl.link import FrameRecorder, MavLink, mavlink2

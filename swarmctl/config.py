@@ -26,7 +26,7 @@ from pydantic import (
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 from policy.checkpoint import MAX_CHECKPOINT_BYTES
-from sitl_mock.mavlink.faults import FaultConfig
+from swarmcore.faults import FaultConfig
 from swarmctl.errors import SwarmctlError
 from swarmctl.safety import SafetyConfig, SafetySettingError
 

@@ -6,7 +6,7 @@ one period late counts the deadlines it missed and rejoins the schedule instead 
 bursting. The rate defaults to the scenario's ``timing.dt_s``: the rate the policy was
 trained at.
 
-Each tick builds the policy's :class:`~sitl_mock.world.TeamState` from telemetry, runs
+Each tick builds the policy's :class:`~swarmcore.world.TeamState` from telemetry, runs
 ``policy.act`` under ``torch.inference_mode``, clamps to the pursuer's action bounds and
 encodes one SET_ATTITUDE_TARGET per streaming pursuer: quaternion NED <- FRD with body z
 along the commanded thrust direction and yaw = ``a_psi``, collective thrust =
@@ -32,11 +32,11 @@ import torch
 
 from policy.base import Policy
 from policy.heuristic import HeuristicPursuer
-from sitl_mock.clock import ScaledClock
-from sitl_mock.frames import q_ned_from_thrust_dir
-from sitl_mock.kinematics import thrust_direction
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import TeamState, limits_of
+from swarmcore.clock import ScaledClock
+from swarmcore.frames import q_ned_from_thrust_dir
+from swarmcore.kinematics import thrust_direction
+from swarmcore.scenario import Scenario
+from swarmcore.world import TeamState, limits_of
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyConfig, SafetyLayer
 from swarmctl.team import act_on_active

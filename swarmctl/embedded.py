@@ -2,7 +2,7 @@
 
 The bridge opens its ``udpin`` link on an ephemeral 127.0.0.1 port first, then starts
 :class:`~sitl_mock.mavlink.MockSitl` sending to it; both share one
-:class:`~sitl_mock.clock.ScaledClock`, so ``--speedup`` scales vehicles and bridge alike.
+:class:`~swarmcore.clock.ScaledClock`, so ``--speedup`` scales vehicles and bridge alike.
 """
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 from policy.base import Policy
-from sitl_mock.clock import ScaledClock
 from sitl_mock.mavlink import MockSitl
-from sitl_mock.mavlink.faults import FaultConfig
-from sitl_mock.scenario import Scenario
-from sitl_mock.signing import SigningConfig
+from swarmcore.clock import ScaledClock
+from swarmcore.faults import FaultConfig
+from swarmcore.scenario import Scenario
+from swarmcore.signing import SigningConfig
 from swarmctl.adsb import mock_icao
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement

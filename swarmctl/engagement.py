@@ -27,8 +27,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from sitl_mock.frames import enu_to_geodetic
-from sitl_mock.world import BatchedWorld, TeamState, judge
+from swarmcore.frames import enu_to_geodetic
+from swarmcore.world import BatchedWorld, TeamState, judge
 from swarmctl.autopilots import ArduPilotCopter
 from swarmctl.autopilots.ardupilot import GUID_OPTIONS_THRUST_AS_THRUST
 from swarmctl.bridge import Bridge
@@ -578,7 +578,7 @@ class _Engagement:
         e = state.e_pos[0].numpy()
         self.result.trajectory.append((t, p.copy(), e.copy()))
         cap = self.sc.capture
-        # The world's own rules (sitl_mock.world.judge), applied to telemetry.
+        # The world's own rules (swarmcore.world.judge), applied to telemetry.
         playing = torch.from_numpy(self.ctl.e_active.copy()).unsqueeze(0)
         captured, escaped = judge(self.sc, state.p_pos, state.p_active, state.e_pos, playing)
         for j, sysid in enumerate(self.b.target_ids):

@@ -75,7 +75,7 @@ def read_signing_key(path: Path | str | None) -> bytes | None:
     """The 32-byte secret of a key file, or None without one."""
     if path is None:
         return None
-    from sitl_mock.signing import SigningKeyError, load_key
+    from swarmcore.signing import SigningKeyError, load_key
 
     try:
         return load_key(path)
@@ -84,10 +84,10 @@ def read_signing_key(path: Path | str | None) -> bytes | None:
 
 
 def signing_config(key: bytes | None) -> Any:
-    """The bridge's :class:`~sitl_mock.signing.SigningConfig` (None: signing off)."""
+    """The bridge's :class:`~swarmcore.signing.SigningConfig` (None: signing off)."""
     if key is None:
         return None
-    from sitl_mock.signing import SigningConfig
+    from swarmcore.signing import SigningConfig
 
     return SigningConfig(key)
 
@@ -111,7 +111,7 @@ def build_faults(
     """
     import pydantic
 
-    from sitl_mock.mavlink.faults import FaultConfig
+    from swarmcore.faults import FaultConfig
 
     name = _namer(names)
     merged = {**(base.model_dump() if base is not None else {}), **dict(values)}

@@ -47,8 +47,8 @@ from policy.errors import CheckpointError, CheckpointIncompatible, CheckpointNon
 from policy.learned import LearnedPolicy
 from policy.obs import ObsSpec
 from policy.registry import resolve_policy
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import BatchedWorld, TeamState, limits_of
+from swarmcore.scenario import Scenario
+from swarmcore.world import BatchedWorld, TeamState, limits_of
 from swarmctl.errors import SwarmctlError
 
 __all__ = [

@@ -38,7 +38,7 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl_mock.signing import Signer, SigningConfig, Verdict, Verifier
+from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError, LinkUrlError
 
 __all__ = [
@@ -179,7 +179,7 @@ class LinkStats:
     disconnects: int = 0
     connect_failures: int = 0
     reconnects: int = 0
-    # Signing on: frames refused by the verify-first verifier (sitl_mock.signing).
+    # Signing on: frames refused by the verify-first verifier (swarmcore.signing).
     unsigned: int = 0
     mavlink1: int = 0
     bad_signature: int = 0

@@ -25,8 +25,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from sitl_mock.clock import ScaledClock
-from sitl_mock.scenario import Scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import Scenario
 from swarmctl.adsb import AdsbTracker
 from swarmctl.autopilots import Autopilot, autopilot_for
 from swarmctl.link import Address, MavLink

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from sitl_mock.kinematics import GRAVITY_M_S2, ActionBounds
-from sitl_mock.scenario import Scenario
+from swarmcore.kinematics import GRAVITY_M_S2, ActionBounds
+from swarmcore.scenario import Scenario
 
 __all__ = ["SAFETY_KEYS", "SafetyConfig", "SafetyLayer", "SafetySettingError", "SafetyStats"]
 

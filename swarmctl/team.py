@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from sitl_mock.world import TeamState
+from swarmcore.world import TeamState
 
 __all__ = ["act_on_active", "takes_any_team_size"]
 

@@ -2,12 +2,12 @@
 
 GLOBAL_POSITION_INT (geodetic, NED velocities in cm/s) and ATTITUDE (NED/FRD Euler
 angles) are converted once, on receipt, into the world frame the policy was trained in:
-ENU positions relative to the scenario's geodetic origin (``sitl_mock.frames``, pymap3d),
+ENU positions relative to the scenario's geodetic origin (``swarmcore.frames``, pymap3d),
 ENU velocities and ENU/FLU roll-pitch-yaw. Values that are not finite or not physically
 plausible are rejected and counted, never stored. A vehicle whose position is older
 than ``stale_after_s`` (simulated seconds) is stale and leaves the team.
 
-``team_state`` builds the very :class:`~sitl_mock.world.TeamState` the policy consumes
+``team_state`` builds the very :class:`~swarmcore.world.TeamState` the policy consumes
 in training, with a batch dimension of 1.
 """
 
@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from sitl_mock.frames import geodetic_to_enu
-from sitl_mock.scenario import OriginConfig
-from sitl_mock.world import TeamState
+from swarmcore.frames import geodetic_to_enu
+from swarmcore.scenario import OriginConfig
+from swarmcore.world import TeamState
 
 __all__ = ["TelemetryStats", "TelemetryStore", "rpy_enu_from_ned"]
 

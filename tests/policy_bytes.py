@@ -17,7 +17,7 @@ from policy.checkpoint import CHECKPOINT_FORMAT
 from policy.ddpg import make_networks
 from policy.learned import action_meta
 from policy.obs import ObsSpec
-from sitl_mock.scenario import Scenario
+from swarmcore.scenario import Scenario
 
 __all__ = ["checkpoint_bytes", "checkpoint_meta", "raw_safetensors"]
 

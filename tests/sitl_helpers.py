@@ -93,7 +93,7 @@ class Gcs:
 
 def q_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
     """ZYX Euler angles (NED/FRD) to a (w, x, y, z) quaternion: written here, not
-    taken from ``sitl_mock.frames``, so the frame test checks the mock independently."""
+    taken from ``swarmcore.frames``, so the frame test checks the mock independently."""
     cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
     cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
     cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)

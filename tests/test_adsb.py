@@ -15,11 +15,11 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from typer.testing import CliRunner
 
-from sitl_mock.clock import ScaledClock
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.adsb import ADSB_ICAO_BASE, adsb_vehicle
 from sitl_mock.mavlink.errors import SitlConfigError
-from sitl_mock.scenario import load_scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import load_scenario
 from swarmctl.adsb import (
     AdsbTracker,
     decode_adsb_vehicle,

@@ -20,7 +20,7 @@ from mosquitto import Mosquitto, free_tcp_port, running_broker
 from policy_bytes import checkpoint_bytes
 from test_hotswap_validation import _nan
 
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))

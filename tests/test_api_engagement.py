@@ -16,7 +16,7 @@ from policy_bytes import checkpoint_bytes
 from test_hotswap_validation import _nan
 from test_mqtt_publisher import FLEET, recording
 
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.launchers import embedded_launcher
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

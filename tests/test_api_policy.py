@@ -14,7 +14,7 @@ import torch
 from policy_bytes import checkpoint_bytes
 from test_hotswap_validation import BAD
 
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 from swarmctl.api.auth import BindRefused
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

@@ -12,10 +12,10 @@ import pytest
 import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl_mock.clock import ScaledClock
-from sitl_mock.frames import enu_to_geodetic, thrust_dir_yaw_from_q_ned
-from sitl_mock.scenario import load_scenario
-from sitl_mock.world import TeamState
+from swarmcore.clock import ScaledClock
+from swarmcore.frames import enu_to_geodetic, thrust_dir_yaw_from_q_ned
+from swarmcore.scenario import load_scenario
+from swarmcore.world import TeamState
 from swarmctl.controller import ATTITUDE_TYPE_MASK, Controller
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry

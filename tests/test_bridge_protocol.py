@@ -11,10 +11,10 @@ import pytest
 import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl_mock.clock import ScaledClock
-from sitl_mock.frames import enu_to_geodetic, euler_ned_from_q, q_ned_from_thrust_dir
-from sitl_mock.kinematics import attitude_rpy, thrust_direction
-from sitl_mock.scenario import load_scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.frames import enu_to_geodetic, euler_ned_from_q, q_ned_from_thrust_dir
+from swarmcore.kinematics import attitude_rpy, thrust_direction
+from swarmcore.scenario import load_scenario
 from swarmctl.autopilots import ArduPilotCopter, Px4
 from swarmctl.errors import CommandRejected, CommandTimeout, ParamError
 from swarmctl.link import MavLink

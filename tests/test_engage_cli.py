@@ -12,9 +12,9 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
-from sitl_mock.clock import ScaledClock
 from sitl_mock.mavlink import MockSitl
-from sitl_mock.scenario import load_scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 

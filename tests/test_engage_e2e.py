@@ -17,7 +17,7 @@ import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from policy.registry import resolve_policy
-from sitl_mock.scenario import Scenario, load_scenario
+from swarmcore.scenario import Scenario, load_scenario
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 
@@ -300,8 +300,8 @@ def _consecutive_free_ports(n: int) -> int:
 
 
 async def test_one_link_per_vehicle_px4_layout() -> None:
-    from sitl_mock.clock import ScaledClock
     from sitl_mock.mavlink import MockSitl
+    from swarmcore.clock import ScaledClock
     from swarmctl.bridge import Bridge
     from swarmctl.engagement import run_engagement
 

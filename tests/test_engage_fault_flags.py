@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from sitl_mock.scenario import load_scenario
+from swarmcore.scenario import load_scenario
 from swarmctl.cli import app
 
 KEY_HEX = bytes(range(1, 33)).hex()

@@ -10,7 +10,7 @@ import pytest
 
 from policy.evaluate import evaluate, wilson_interval
 from policy.heuristic import HeuristicPursuer
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 
 
 def test_wilson_interval_known_values() -> None:

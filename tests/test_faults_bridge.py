@@ -19,10 +19,10 @@ import numpy as np
 import torch
 
 from policy.registry import resolve_policy
-from sitl_mock.clock import ScaledClock
-from sitl_mock.mavlink.faults import FaultConfig
-from sitl_mock.scenario import Scenario, load_scenario
-from sitl_mock.world import TeamState
+from swarmcore.clock import ScaledClock
+from swarmcore.faults import FaultConfig
+from swarmcore.scenario import Scenario, load_scenario
+from swarmcore.world import TeamState
 from swarmctl.controller import Controller
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig

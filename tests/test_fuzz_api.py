@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from policy_bytes import checkpoint_bytes
 
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 from swarmctl.api.app import create_app
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

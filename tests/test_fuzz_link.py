@@ -22,9 +22,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl_mock.clock import ScaledClock
-from sitl_mock.scenario import load_scenario
-from sitl_mock.signing import Signer, SigningConfig
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import load_scenario
+from swarmcore.signing import Signer, SigningConfig
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry
 from swarmctl.telemetry import TelemetryStore

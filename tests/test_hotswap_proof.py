@@ -20,8 +20,8 @@ import pytest
 import torch
 from policy_bytes import checkpoint_bytes
 
-from sitl_mock import load_scenario
-from sitl_mock.world import TeamState
+from swarmcore import load_scenario
+from swarmcore.world import TeamState
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.launchers import embedded_launcher
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

@@ -13,7 +13,7 @@ from policy_bytes import checkpoint_bytes, raw_safetensors
 from safetensors.torch import save as st_save
 
 from policy.base import Policy
-from sitl_mock import load_scenario
+from swarmcore import load_scenario
 from swarmctl.hotswap import (
     BadMetadata,
     HotSwapError,

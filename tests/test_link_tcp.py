@@ -266,9 +266,9 @@ class _TcpToMock:
 
 async def test_engagement_over_tcp_survives_a_dropped_connection() -> None:
     from policy.registry import resolve_policy
-    from sitl_mock.clock import ScaledClock
     from sitl_mock.mavlink import MockSitl
-    from sitl_mock.scenario import load_scenario
+    from swarmcore.clock import ScaledClock
+    from swarmcore.scenario import load_scenario
     from swarmctl.bridge import Bridge
     from swarmctl.engagement import EngagementConfig, run_engagement
 

@@ -20,8 +20,8 @@ from policy.errors import (
 from policy.learned import LearnedPolicy, load_policy, shipped_checkpoint
 from policy.registry import PolicySpecError, resolve_policy
 from policy.train import TrainConfig, _Run
-from sitl_mock import builtin_scenarios, load_scenario
-from sitl_mock.world import BatchedWorld
+from swarmcore import builtin_scenarios, load_scenario
+from swarmcore.world import BatchedWorld
 
 torch.set_num_threads(1)
 

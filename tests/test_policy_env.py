@@ -6,8 +6,8 @@ import torch
 
 from policy.env import PursuitEnv
 from policy.replay import ReplayBuffer
-from sitl_mock import load_scenario
-from sitl_mock.world import Outcome
+from swarmcore import load_scenario
+from swarmcore.world import Outcome
 
 torch.set_num_threads(1)
 

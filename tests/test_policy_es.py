@@ -17,8 +17,8 @@ from policy.checkpoint import read_checkpoint
 from policy.ddpg import make_networks
 from policy.es import ESConfig, _Flat, es_gradient
 from policy.learned import load_policy
-from sitl_mock import load_scenario
-from sitl_mock.world import BatchedWorld
+from swarmcore import load_scenario
+from swarmcore.world import BatchedWorld
 from swarmctl.cli import app
 
 torch.set_num_threads(1)

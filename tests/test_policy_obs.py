@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from policy.obs import ALLY_FEATURES, EVADER_FEATURES, SELF_FEATURES, ObsSpec, build_observations
-from sitl_mock import builtin_scenarios, load_scenario
-from sitl_mock.world import BatchedWorld, TeamState
+from swarmcore import builtin_scenarios, load_scenario
+from swarmcore.world import BatchedWorld, TeamState
 
 torch.set_num_threads(1)
 

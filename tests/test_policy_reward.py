@@ -9,8 +9,8 @@ import torch
 from pydantic import ValidationError
 
 from policy.reward import RewardConfig, compute_reward, distance_reward
-from sitl_mock import load_scenario
-from sitl_mock.world import StepResult, TeamState
+from swarmcore import load_scenario
+from swarmcore.world import StepResult, TeamState
 
 torch.set_num_threads(1)
 CFG = RewardConfig()

@@ -20,8 +20,8 @@ from policy.learned import load_policy
 from policy.replay import NStep, ReplayBuffer
 from policy.reward import RewardConfig, compute_reward
 from policy.train import TrainConfig, _probe_key
-from sitl_mock import load_scenario
-from sitl_mock.world import BatchedWorld
+from swarmcore import load_scenario
+from swarmcore.world import BatchedWorld
 from swarmctl.cli import app
 
 torch.set_num_threads(1)

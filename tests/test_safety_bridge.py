@@ -8,8 +8,8 @@ import math
 import numpy as np
 import torch
 
-from sitl_mock.scenario import load_scenario
-from sitl_mock.world import TeamState
+from swarmcore.scenario import load_scenario
+from swarmcore.world import TeamState
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from sitl_mock.scenario import load_scenario
+from swarmcore.scenario import load_scenario
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig
 from swarmctl.cli import app
@@ -129,7 +129,7 @@ def test_serve_refuses_a_fence_wider_than_its_scenario_allows(tmp_path: Path) ->
 
 
 def test_the_example_config_documents_every_safety_and_fault_key() -> None:
-    from sitl_mock.mavlink.faults import FaultConfig
+    from swarmcore.faults import FaultConfig
     from swarmctl.config import SafetySettings
 
     text = (Path(__file__).resolve().parents[1] / "deploy" / "swarmctl.toml").read_text()

@@ -14,9 +14,9 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from sitl_mock.kinematics import step_point_mass
-from sitl_mock.scenario import load_scenario
-from sitl_mock.world import limits_of
+from swarmcore.kinematics import step_point_mass
+from swarmcore.scenario import load_scenario
+from swarmcore.world import limits_of
 from swarmctl.safety import SafetyConfig, SafetyLayer
 
 torch.set_num_threads(1)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from sitl_mock import ScenarioError, builtin_scenarios, load_scenario
-from sitl_mock.scenario import Scenario
+from swarmcore import ScenarioError, builtin_scenarios, load_scenario
+from swarmcore.scenario import Scenario
 
 BUILTINS = ["3v1-fan", "3v1-triangle", "5v2"]
 

@@ -15,7 +15,7 @@ from rich.console import Console
 from test_safety_config import _flat, _short_fan, finished
 from typer.testing import CliRunner
 
-from sitl_mock.scenario import load_scenario
+from swarmcore.scenario import load_scenario
 from swarmctl.api.host import EngagementHost
 from swarmctl.api.launchers import EmbeddedLauncher, links_launcher
 from swarmctl.api.plane import ControlPlane, ControlPlaneConfig

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing (``sitl_mock.signing``): the wire format, the verifier's order of
+"""MAVLink 2 signing (``swarmcore.signing``): the wire format, the verifier's order of
 checks (signature before timestamp), replay, downgrade refusal and key files."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.signing import (
+from swarmcore.signing import (
     EPOCH_2015_UNIX_S,
     IFLAG_SIGNED,
     SIGNATURE_LEN,

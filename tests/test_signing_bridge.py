@@ -2,7 +2,7 @@
 
 Fake telemetry (a heartbeat that binds pursuer 1 and a position for it) injected by
 someone without the key is believed when signing is off (so these tests can fail) and
-dropped, counted by kind, when it is on. The verifier is ``sitl_mock.signing``'s
+dropped, counted by kind, when it is on. The verifier is ``swarmcore.signing``'s
 signature-first one: a forged frame with a future timestamp does not lock the genuine
 stream out. Then a whole signed engagement against the signed mock.
 """
@@ -19,9 +19,9 @@ import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from policy.registry import resolve_policy
-from sitl_mock.frames import enu_to_geodetic
-from sitl_mock.scenario import load_scenario
-from sitl_mock.signing import Signer, SigningConfig, timestamp_10us
+from swarmcore.frames import enu_to_geodetic
+from swarmcore.scenario import load_scenario
+from swarmcore.signing import Signer, SigningConfig, timestamp_10us
 from swarmctl.bridge import Bridge
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
@@ -161,7 +161,7 @@ async def test_outgoing_frames_are_signed(spoofer: socket.socket) -> None:
             data = spoofer.recv(4096)
             if data[0] == 0xFD and data[7] == 76:  # COMMAND_LONG, not the GCS heartbeat
                 break
-        from sitl_mock.signing import Verdict, Verifier
+        from swarmcore.signing import Verdict, Verifier
 
         assert data[2] & 0x01  # the signed flag
         assert Verifier(SigningConfig(KEY)).check(data) is Verdict.ACCEPTED
@@ -192,8 +192,8 @@ async def test_signed_engagement_against_the_signed_mock_captures() -> None:
 
 
 async def test_mismatched_keys_never_discover_a_vehicle() -> None:
-    from sitl_mock.clock import ScaledClock
     from sitl_mock.mavlink import MockSitl
+    from swarmcore.clock import ScaledClock
     from swarmctl.engagement import run_engagement
 
     clock = ScaledClock(10.0)

@@ -10,9 +10,9 @@ from collections.abc import AsyncIterator
 import pytest
 from sitl_helpers import Gcs
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl, SitlConfigError
 from sitl_mock.mavlink.dialect import mavlink
+from swarmcore import load_scenario
 
 SPEEDUP = 5.0
 

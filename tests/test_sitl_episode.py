@@ -8,10 +8,10 @@ import math
 
 from sitl_helpers import Gcs, q_from_euler_ned, stream_attitude
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.world import Outcome
+from swarmcore import load_scenario
+from swarmcore.world import Outcome
 
 SPEEDUP = 10.0
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -17,11 +17,11 @@ import pytest
 from sitl_helpers import Gcs, stream_attitude
 from typer.testing import CliRunner
 
-from sitl_mock import load_scenario
-from sitl_mock.clock import ScaledClock
 from sitl_mock.mavlink import FaultConfig, GpsGlitch, KillWindow, MockSitl, SitlConfigError
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.faults import FaultInjector
+from swarmcore import load_scenario
+from swarmcore.clock import ScaledClock
 from swarmctl.cli import app
 
 SPEEDUP = 5.0

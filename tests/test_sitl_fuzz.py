@@ -30,10 +30,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.signing import Signer, SigningConfig
+from swarmcore import load_scenario
+from swarmcore.signing import Signer, SigningConfig
 
 KEY = bytes(range(200, 232))
 WRONG_KEY = bytes(range(10, 42))

@@ -12,9 +12,9 @@ from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from sitl_helpers import free_udp_port
 
-from sitl_mock import load_scenario
-from sitl_mock.frames import geodetic_to_enu
 from sitl_mock.mavlink import MockSitl
+from swarmcore import load_scenario
+from swarmcore.frames import geodetic_to_enu
 
 # MAVSDK streams setpoints at 20 Hz of wall time; at this speedup that is 5 Hz of
 # simulated time, well inside PX4's 0.5 s / COM_OF_LOSS_T windows.

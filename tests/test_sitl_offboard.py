@@ -1,7 +1,7 @@
 """OFFBOARD attitude control of a mock PX4 pursuer over raw pymavlink, frames end to end.
 
 The setpoint quaternions are built in this file from NED Euler angles (not with
-``sitl_mock.frames``), so a wrong frame convention in the mock makes the vehicle fly
+``swarmcore.frames``), so a wrong frame convention in the mock makes the vehicle fly
 the wrong way and these tests fail.
 """
 
@@ -15,9 +15,9 @@ from collections.abc import AsyncIterator
 import pytest
 from sitl_helpers import PX4_LOITER, PX4_OFFBOARD, Gcs, q_from_euler_ned, stream_attitude
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
+from swarmcore import load_scenario
 
 SPEEDUP = 5.0
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

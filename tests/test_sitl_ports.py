@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from sitl_helpers import Gcs, free_udp_port
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
+from swarmcore import load_scenario
 
 
 async def test_each_pursuer_has_its_own_link_that_serves_only_it() -> None:

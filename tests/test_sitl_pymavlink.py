@@ -12,10 +12,10 @@ from collections.abc import AsyncIterator
 import pytest
 from sitl_helpers import PX4_LOITER, Gcs
 
-from sitl_mock import load_scenario
-from sitl_mock.frames import geodetic_to_enu
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
+from swarmcore import load_scenario
+from swarmcore.frames import geodetic_to_enu
 
 SPEEDUP = 5.0
 

@@ -15,10 +15,10 @@ from collections.abc import AsyncIterator
 import pytest
 from sitl_helpers import PX4_OFFBOARD, Gcs, stream_attitude
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl, SitlConfigError
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.signing import Signer, SigningConfig, Verdict, Verifier
+from swarmcore import load_scenario
+from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 
 KEY = bytes(range(7, 39))
 WRONG_KEY = bytes(range(50, 82))

@@ -8,9 +8,9 @@ import math
 
 from sitl_helpers import Gcs, q_from_euler_ned, stream_attitude
 
-from sitl_mock import load_scenario
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
+from swarmcore import load_scenario
 
 SPEEDUP = 5.0
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -27,8 +27,8 @@ from sitl_helpers import Gcs
 from policy.registry import resolve_policy
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.mavlink.faults import FaultConfig
-from sitl_mock.scenario import Scenario, load_scenario
+from swarmcore.faults import FaultConfig
+from swarmcore.scenario import Scenario, load_scenario
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 

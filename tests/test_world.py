@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from policy.heuristic import HeuristicPursuer
-from sitl_mock import BatchedWorld, Outcome, load_scenario
-from sitl_mock.kinematics import GRAVITY_M_S2, VehicleLimits, step_point_mass, velocity_to_action
+from swarmcore import BatchedWorld, Outcome, load_scenario
+from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, step_point_mass, velocity_to_action
 
 BUILTINS = ["3v1-fan", "3v1-triangle", "5v2"]
 

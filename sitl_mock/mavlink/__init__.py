@@ -9,7 +9,7 @@
 - ``params``: the parameter store and its wire encoding;
 - ``faults``: :class:`FaultConfig`, the faults the mock injects (loss, latency, dead
   links, refused modes, GPS glitches, telemetry rate drops).
-Signing lives in ``sitl_mock.signing`` (shared with the bridge).
+Signing lives in ``swarmcore.signing`` (shared with the bridge).
 """
 
 from sitl_mock.mavlink.autopilots import ARDUPILOT, PX4, AutopilotProfile, FlightMode, ModeKind

@@ -21,10 +21,10 @@ from collections.abc import Mapping
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.telemetry import Snapshot
 from sitl_mock.mavlink.vehicle import EvaderVehicle
+from swarmcore.ids import ADSB_ICAO_BASE
 
 __all__ = ["ADSB_ICAO_BASE", "DEFAULT_ADSB_RATE_HZ", "AdsbEvader", "adsb_vehicle"]
 
-ADSB_ICAO_BASE = 0xF00000
 #: 1090ES airborne position and velocity squitters each go out at 2 Hz.
 DEFAULT_ADSB_RATE_HZ = 2.0
 FLAGS = (

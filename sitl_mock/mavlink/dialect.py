@@ -14,7 +14,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl_mock.signing import Signer
+from swarmcore.signing import Signer
 
 __all__ = ["Encoder", "mavlink", "new_parser"]
 

@@ -5,7 +5,7 @@ CRCs, unknown message ids and truncated packets are counted and dropped without
 disturbing the next datagram. The callback runs inside ``datagram_received``; an
 exception it raises is counted and logged, never propagated into the event loop.
 
-With a :class:`~sitl_mock.signing.Verifier`, every well-formed frame must also carry a
+With a :class:`~swarmcore.signing.Verifier`, every well-formed frame must also carry a
 valid signature (checked after the CRC, before dispatch). With a
 :class:`~sitl_mock.mavlink.faults.FaultInjector`, datagrams in and out are lost or
 delayed on the simulated clock.
@@ -28,7 +28,7 @@ from dataclasses import dataclass, fields
 
 from sitl_mock.mavlink.dialect import mavlink, new_parser, reset_parser
 from sitl_mock.mavlink.faults import FaultInjector
-from sitl_mock.signing import Verdict, Verifier
+from swarmcore.signing import Verdict, Verifier
 
 __all__ = ["LinkCounters", "UdpLink"]
 

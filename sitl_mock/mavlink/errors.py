@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from sitl_mock.errors import SitlMockError
+from swarmcore.errors import CoreError
 
 __all__ = ["SitlConfigError", "SitlError"]
 
 
-class SitlError(SitlMockError):
+class SitlError(CoreError):
     """Base class of the mock SITL's errors."""
 
 

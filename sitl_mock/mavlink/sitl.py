@@ -35,13 +35,6 @@ import pydantic
 import pymap3d
 import torch
 
-from sitl_mock.clock import ScaledClock
-from sitl_mock.frames import (
-    euler_ned_from_q,
-    q_ned_from_thrust_dir,
-    thrust_dir_yaw_from_q_ned,
-)
-from sitl_mock.kinematics import GRAVITY_M_S2, step_point_mass, velocity_to_action
 from sitl_mock.mavlink.adsb import DEFAULT_ADSB_RATE_HZ, AdsbEvader
 from sitl_mock.mavlink.autopilots import profile_named
 from sitl_mock.mavlink.dialect import mavlink
@@ -50,9 +43,16 @@ from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.faults import FaultConfig, FaultInjector
 from sitl_mock.mavlink.telemetry import Snapshot
 from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
-from sitl_mock.scenario import Scenario
-from sitl_mock.signing import Signer, SigningConfig, SigningError, Verifier
-from sitl_mock.world import BatchedWorld, Outcome, TeamState
+from swarmcore.clock import ScaledClock
+from swarmcore.frames import (
+    euler_ned_from_q,
+    q_ned_from_thrust_dir,
+    thrust_dir_yaw_from_q_ned,
+)
+from swarmcore.kinematics import GRAVITY_M_S2, step_point_mass, velocity_to_action
+from swarmcore.scenario import Scenario
+from swarmcore.signing import Signer, SigningConfig, SigningError, Verifier
+from swarmcore.world import BatchedWorld, Outcome, TeamState
 
 __all__ = ["DEFAULT_EVADER_RATES_HZ", "DEFAULT_PURSUER_RATES_HZ", "EVADER_SYSID_BASE", "MockSitl"]
 
@@ -132,7 +132,7 @@ class MockSitl:
         freezes; with this, pursuers keep flying their autopilot's demands.
         ``signing_key``: 32 bytes; every outgoing frame signed (link id
         ``signing_link_id``), every incoming one verified: unsigned, MAVLink 1, wrongly
-        signed and replayed frames are dropped and counted (``sitl_mock.signing``).
+        signed and replayed frames are dropped and counted (``swarmcore.signing``).
         ``faults``: a :class:`~sitl_mock.mavlink.faults.FaultConfig` (or its fields as
         a mapping): loss, latency, telemetry rate drop, dead links, refused mode
         changes, GPS glitches, in simulated time with their own seeded generator.

@@ -24,12 +24,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
-from sitl_mock.frames import geodetic_to_enu
 from sitl_mock.mavlink.autopilots import AutopilotProfile, FlightMode, ModeKind
 from sitl_mock.mavlink.dialect import Encoder, mavlink
 from sitl_mock.mavlink.params import ParamStore
 from sitl_mock.mavlink.telemetry import STREAMABLE, Snapshot, build_stream_message
-from sitl_mock.scenario import OriginConfig
+from swarmcore.frames import geodetic_to_enu
+from swarmcore.scenario import OriginConfig
 
 __all__ = ["Demand", "EvaderVehicle", "PursuerVehicle", "Reply", "SimVehicle", "Stream"]
 

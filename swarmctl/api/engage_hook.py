@@ -21,7 +21,7 @@ from swarmctl.engagement import EngagementResult, Event
 
 if TYPE_CHECKING:  # the control plane's modules load only when --api/--mqtt ask for it
     from policy.base import Policy
-    from sitl_mock.scenario import Scenario
+    from swarmcore.scenario import Scenario
     from swarmctl.api.host import EngagementHost
     from swarmctl.api.plane import ControlPlane
 

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from policy.base import Policy
-from sitl_mock.scenario import Scenario
-from sitl_mock.world import TeamState
+from swarmcore.scenario import Scenario
+from swarmcore.world import TeamState
 from swarmctl.api.models import EngagementInfo, EventInfo, StartEngagement, VehicleInfo
 from swarmctl.bridge import Bridge
 from swarmctl.controller import Controller
@@ -257,7 +257,7 @@ class EngagementHost:
 
     # ------------------------------------------------------------ what the API asks
     async def start(self, req: StartEngagement, policies: PolicyManager) -> EngagementInfo:
-        from sitl_mock import ScenarioError, load_scenario
+        from swarmcore import ScenarioError, load_scenario
 
         if self.launcher is None:
             raise StartRefused(

@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from policy.base import Policy
-from sitl_mock.clock import ScaledClock
-from sitl_mock.mavlink.faults import FaultConfig
-from sitl_mock.scenario import Scenario
+from swarmcore.clock import ScaledClock
+from swarmcore.faults import FaultConfig
+from swarmcore.scenario import Scenario
 from swarmctl.api.host import HostError, Launcher
 from swarmctl.api.models import StartEngagement
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement

@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from sitl_mock.mavlink.faults import FaultConfig
+from swarmcore.faults import FaultConfig
 from swarmctl.config import SafetySettings
 
 __all__ = [

@@ -21,7 +21,7 @@ from typing import Any
 import uvicorn
 
 from policy.checkpoint import MAX_CHECKPOINT_BYTES
-from sitl_mock.world import TeamState
+from swarmcore.world import TeamState
 from swarmctl.api.auth import check_bind
 from swarmctl.api.host import EngagementHost
 from swarmctl.bridge import Bridge

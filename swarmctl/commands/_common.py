@@ -8,7 +8,7 @@ from typing import Any, NoReturn
 import typer
 from rich.console import Console
 
-from sitl_mock import Scenario, ScenarioError, builtin_scenarios, load_scenario
+from swarmcore import Scenario, ScenarioError, builtin_scenarios, load_scenario
 
 err_console = Console(stderr=True)
 

@@ -97,7 +97,7 @@ class _View:
 async def _fly(
     args: dict[str, Any], scenario: Any, policy: Any, view: _View | None, recorder: Any
 ) -> Any:
-    from sitl_mock.clock import ScaledClock
+    from swarmcore.clock import ScaledClock
     from swarmctl.bridge import Bridge
     from swarmctl.embedded import fly_embedded
     from swarmctl.engagement import EngagementConfig, run_engagement

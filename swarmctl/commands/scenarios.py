@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from sitl_mock import builtin_scenarios, load_scenario
+from swarmcore import builtin_scenarios, load_scenario
 
 
 def scenarios(
@@ -17,7 +17,7 @@ def scenarios(
     """List the built-in scenarios with their key figures.
 
     Any `--scenario` option also takes the path of your own TOML file; start from
-    `sitl_mock/scenarios/*.toml`.
+    `swarmcore/scenarios/*.toml`.
     """
     rows = [load_scenario(n) for n in builtin_scenarios()]
     if as_json:

@@ -156,8 +156,8 @@ def sitl(
     import torch
 
     from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, MockSitl, SitlConfigError
-    from sitl_mock.mavlink.faults import FaultConfig
-    from sitl_mock.signing import SigningKeyError, load_key
+    from swarmcore.faults import FaultConfig
+    from swarmcore.signing import SigningKeyError, load_key
 
     # Batch-1 world steps are tiny: worker threads would only add wake-up latency.
     torch.set_num_threads(1)

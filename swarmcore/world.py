@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import torch
 
-from sitl_mock.evader import evader_actions
-from sitl_mock.kinematics import VehicleLimits, attitude_rpy, step_point_mass
-from sitl_mock.scenario import Scenario
+from swarmcore.evader import evader_actions
+from swarmcore.kinematics import VehicleLimits, attitude_rpy, step_point_mass
+from swarmcore.scenario import Scenario
 
 __all__ = ["BatchedWorld", "Outcome", "StepResult", "TeamState", "judge", "limits_of"]
 

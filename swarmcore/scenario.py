@@ -20,7 +20,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from sitl_mock.errors import ScenarioError
+from swarmcore.errors import ScenarioError
 
 __all__ = [
     "ArenaConfig",
@@ -240,7 +240,7 @@ def _toml_value(value: object) -> str:
     return f'"{text}"'
 
 
-_BUILTIN_PACKAGE = "sitl_mock.scenarios"
+_BUILTIN_PACKAGE = "swarmcore.scenarios"
 
 
 def builtin_scenarios() -> list[str]:

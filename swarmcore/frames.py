@@ -16,7 +16,7 @@ import math
 import pymap3d
 import torch
 
-from sitl_mock.scenario import OriginConfig
+from swarmcore.scenario import OriginConfig
 
 __all__ = [
     "body_axes_from_q_ned",
@@ -138,7 +138,7 @@ def body_axes_from_q_ned(q_ned_frd: torch.Tensor) -> torch.Tensor:
 
 def q_ned_from_thrust_dir(thrust_dir_enu: torch.Tensor, yaw_enu_rad: torch.Tensor) -> torch.Tensor:
     """The SET_ATTITUDE_TARGET quaternion that puts body z along ``thrust_dir_enu``."""
-    from sitl_mock.kinematics import body_axes
+    from swarmcore.kinematics import body_axes
 
     return q_ned_from_body_axes(body_axes(thrust_dir_enu, yaw_enu_rad))
 

@@ -17,8 +17,8 @@ import math
 
 import torch
 
-from sitl_mock.kinematics import VehicleLimits, velocity_to_action
-from sitl_mock.scenario import EvaderConfig
+from swarmcore.kinematics import VehicleLimits, velocity_to_action
+from swarmcore.scenario import EvaderConfig
 
 __all__ = ["THREAT_HIGH", "THREAT_LOW", "THREAT_MEDIUM", "evader_actions"]
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 
-class SitlMockError(Exception):
-    """Base class of every error raised by ``sitl_mock``."""
+class CoreError(Exception):
+    """Base class of every error raised by ``swarmcore``."""
 
 
-class ScenarioError(SitlMockError):
+class ScenarioError(CoreError):
     """A scenario could not be found, parsed or validated.
 
     ``source`` is the file (or built-in name) and ``problems`` one line per problem,

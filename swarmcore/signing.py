@@ -44,7 +44,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
-from sitl_mock.errors import SitlMockError
+from swarmcore.errors import CoreError
 
 __all__ = [
     "EPOCH_2015_UNIX_S",
@@ -76,7 +76,7 @@ TIMESTAMP_MAX = (1 << 48) - 1
 MAX_KEY_FILE_BYTES = 4096
 
 
-class SigningError(SitlMockError):
+class SigningError(CoreError):
     """Base class of the signing errors."""
 
 
