@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from policy.base import Policy
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import Clock, ScaledClock
 from swarmcore.scenario import Scenario
 from swarmcore.signing import SigningConfig
 from swarmctl.adsb import AdsbTracker
@@ -42,7 +42,7 @@ class Bridge:
         urls: Sequence[str],
         policy: Policy,
         *,
-        clock: ScaledClock | None = None,
+        clock: Clock | None = None,
         pursuer_ids: Sequence[int] | None = None,
         target_ids: Sequence[int] | None = None,
         rate_hz: float | None = None,
@@ -110,6 +110,13 @@ class Bridge:
             await stack.aclose()
             raise
         self._stack = stack
+        tally = getattr(self.clock, "tally", None)
+        if tally is not None:
+            # The lockstep clock waits for every datagram between its endpoints.
+            for link in self.links:
+                if link.url.kind != "tcp" and link.local_address is not None:
+                    link.tally = tally
+                    tally.add_endpoint(link.local_address)
         self.controller.warm_up()
         self._tasks = [
             asyncio.create_task(self._heartbeats(), name="bridge-gcs-heartbeat"),

@@ -32,7 +32,7 @@ import torch
 
 from policy.base import Policy
 from policy.heuristic import HeuristicPursuer
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import Clock
 from swarmcore.frames import q_ned_from_thrust_dir
 from swarmcore.kinematics import thrust_direction
 from swarmcore.scenario import Scenario
@@ -106,7 +106,7 @@ class Controller:
         *,
         registry: Registry,
         telemetry: TelemetryStore,
-        clock: ScaledClock,
+        clock: Clock,
         rate_hz: float | None = None,
         safety: SafetyConfig | None = None,
     ) -> None:

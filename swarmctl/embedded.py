@@ -1,8 +1,11 @@
 """The embedded default: fly an engagement against the mock SITL on free loopback ports.
 
 The bridge opens its ``udpin`` link on an ephemeral 127.0.0.1 port first, then starts
-:class:`~sitl_mock.mavlink.MockSitl` sending to it; both share one
-:class:`~swarmcore.clock.ScaledClock`, so ``--speedup`` scales vehicles and bridge alike.
+:class:`~sitl_mock.mavlink.MockSitl` sending to it; both share one clock: a
+:class:`~swarmcore.clock.ScaledClock` (``speedup=X`` scales vehicles and bridge alike), or
+with ``speedup="max"`` the lockstep :class:`~swarmcore.clock.VirtualClock`: the world steps
+only once the control tick's setpoints and the step's telemetry have arrived, as fast as
+the CPU allows, and the same seed flies the same engagement.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from typing import Any, Literal
 
 from policy.base import Policy
 from sitl_mock.mavlink import MockSitl
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import Clock, ScaledClock, VirtualClock
 from swarmcore.faults import FaultConfig
 from swarmcore.scenario import Scenario
 from swarmcore.signing import SigningConfig
@@ -30,7 +33,7 @@ async def fly_embedded(
     policy: Policy,
     *,
     seed: int = 0,
-    speedup: float = 1.0,
+    speedup: float | Literal["max"] = 1.0,
     rate_hz: float | None = None,
     autopilot: Literal["px4", "ardupilot"] = "px4",
     config: EngagementConfig | None = None,
@@ -49,6 +52,9 @@ async def fly_embedded(
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
+    ``speedup``: simulated seconds per wall second, or ``"max"``: lockstep on a virtual
+    clock (the clock starts once bridge and mock are up and ``on_start`` has run).
+
     ``on_start(bridge, sitl)`` runs once both are up (tests use it to inject faults).
     ``signing_key``: 32 bytes; the bridge and the mock both sign and verify.
     ``faults``: what the mock injects (loss, latency, dead links, ...).
@@ -63,7 +69,7 @@ async def fly_embedded(
     ``safety``: the bridge's safety layer settings (None: the defaults).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
-    clock = ScaledClock(speedup)
+    clock: Clock = VirtualClock() if speedup == "max" else ScaledClock(float(speedup))
     bridge = Bridge(
         scenario,
         ["udpin:127.0.0.1:0"],
@@ -96,4 +102,10 @@ async def fly_embedded(
                 res = on_start(bridge, sitl)
                 if hasattr(res, "__await__"):
                     await res
-            return await run_engagement(bridge, config, on_event=on_event)
+            if isinstance(clock, VirtualClock):
+                clock.start()
+            try:
+                return await run_engagement(bridge, config, on_event=on_event)
+            finally:
+                if isinstance(clock, VirtualClock):
+                    await clock.stop()

@@ -199,7 +199,7 @@ class _Engagement:
                 return
             if clock.now() >= deadline:
                 raise DiscoveryTimeout(lacking, timeout_s, what)
-            await asyncio.sleep(max(clock.wall_delay(0.1), 0.01))
+            await clock.sleep(0.1, min_wall_s=0.01)
 
     async def discover(self) -> None:
         await self.wait_for(self.reg.missing, self.cfg.discover_timeout_s, "heartbeat")
@@ -339,7 +339,7 @@ class _Engagement:
             while not pred():
                 if clock.now() >= deadline:
                     return False
-                await asyncio.sleep(max(clock.wall_delay(0.1), 0.01))
+                await clock.sleep(0.1, min_wall_s=0.01)
             return True
 
         async def one(sysid: int) -> None:

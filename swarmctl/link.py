@@ -38,6 +38,7 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from swarmcore.clock import DatagramTally
 from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError, LinkUrlError
 
@@ -247,6 +248,8 @@ class MavLink:
         self.verifier = Verifier(signing) if signing is not None else None
         self.handler = handler
         self.recorder = recorder
+        #: the lockstep clock's count of datagrams in flight (None: real time)
+        self.tally: DatagramTally | None = None
         self.stats = LinkStats()
         self._encoder = mavlink2.MAVLink(
             None, srcSystem=source_system, srcComponent=source_component
@@ -534,11 +537,14 @@ class MavLink:
         targets = [addr] if addr is not None else self.peers
         try:
             if self.url.kind != "tcp":
+                tally = self.tally
                 for t in targets:
                     if self._default_peer is not None:
                         transport.sendto(buf)
                     else:
                         transport.sendto(buf, t)
+                    if tally is not None:
+                        tally.sent(t)
             else:
                 transport.write(buf)
         except OSError:
@@ -559,7 +565,11 @@ class _DatagramProtocol(asyncio.DatagramProtocol):
         self.link = link
 
     def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self.link.feed(data, (str(addr[0]), int(addr[1])), datagram=True)
+        source = (str(addr[0]), int(addr[1]))
+        tally = self.link.tally
+        if tally is not None:
+            tally.received(source)
+        self.link.feed(data, source, datagram=True)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable from a vehicle that went away: count, keep listening.

@@ -51,10 +51,6 @@ class CommandPolicy:
         self.attempts = attempts
 
 
-def _wall(registry: Registry, sim_s: float) -> float:
-    return max(registry.clock.wall_delay(sim_s), MIN_WALL_TIMEOUT_S)
-
-
 def _result_name(result: int) -> str:
     entry = mavlink2.enums["MAV_RESULT"].get(result)
     return entry.name if entry is not None else f"RESULT_{result}"
@@ -83,7 +79,7 @@ async def send_command(
                 )
             )
             try:
-                async with asyncio.timeout(_wall(registry, pol.timeout_s)):
+                async with registry.clock.timeout(pol.timeout_s, min_wall_s=MIN_WALL_TIMEOUT_S):
                     ack = await fut
                     while ack.result == MAV_RESULT_IN_PROGRESS:
                         fut = loop.create_future()
@@ -103,15 +99,13 @@ async def confirm_mode(
     registry: Registry, vehicle: Vehicle, mode: ModeCommand, *, timeout_s: float = 3.0
 ) -> bool:
     """Wait until the heartbeat reports ``mode`` (simulated seconds)."""
-    deadline = registry.clock.now() + timeout_s
-    wall_floor = asyncio.get_running_loop().time() + MIN_WALL_TIMEOUT_S
-    while True:
-        if vehicle.custom_mode == mode.custom_mode:
-            return True
-        left = deadline - registry.clock.now()
-        if left <= 0 and asyncio.get_running_loop().time() >= wall_floor:
-            return False
-        await registry.wait_change(max(registry.clock.wall_delay(left), 0.05))
+    try:
+        async with registry.clock.timeout(timeout_s, min_wall_s=MIN_WALL_TIMEOUT_S):
+            while vehicle.custom_mode != mode.custom_mode:
+                await registry.wait_change(None)
+    except TimeoutError:
+        pass
+    return vehicle.custom_mode == mode.custom_mode
 
 
 async def set_mode(
@@ -137,7 +131,7 @@ async def arm(registry: Registry, vehicle: Vehicle, *, policy: CommandPolicy | N
     while not vehicle.armed:
         if registry.clock.now() > deadline:
             raise CommandTimeout(vehicle.sysid, cmd, 1, what="heartbeat confirming ARMED")
-        await registry.wait_change(max(registry.clock.wall_delay(0.5), 0.05))
+        await registry.wait_change(0.5)
 
 
 async def disarm(
@@ -150,7 +144,7 @@ async def disarm(
     while vehicle.armed:
         if registry.clock.now() > deadline:
             raise CommandTimeout(vehicle.sysid, cmd, 1, what="heartbeat confirming DISARMED")
-        await registry.wait_change(max(registry.clock.wall_delay(0.5), 0.05))
+        await registry.wait_change(0.5)
 
 
 def send_position_target(
@@ -195,7 +189,7 @@ async def _param_exchange(
         registry.param_waiters.setdefault(key, []).append(fut)
         vehicle.send(request)
         try:
-            async with asyncio.timeout(_wall(registry, pol.timeout_s)):
+            async with registry.clock.timeout(pol.timeout_s, min_wall_s=MIN_WALL_TIMEOUT_S):
                 msg = await fut
         except TimeoutError:
             continue

@@ -25,7 +25,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import Clock
 from swarmcore.scenario import Scenario
 from swarmctl.adsb import AdsbTracker
 from swarmctl.autopilots import Autopilot, autopilot_for
@@ -127,7 +127,7 @@ class Registry:
         pursuer_ids: Iterable[int],
         target_ids: Iterable[int],
         *,
-        clock: ScaledClock,
+        clock: Clock,
         telemetry: TelemetryStore,
         adsb: AdsbTracker | None = None,
     ) -> None:
@@ -282,11 +282,12 @@ class Registry:
     def pursuers(self) -> list[Vehicle]:
         return [self.vehicles[s] for s in self.pursuer_ids if s in self.vehicles]
 
-    async def wait_change(self, timeout_wall_s: float) -> None:
-        """Return after the next heartbeat (or after ``timeout_wall_s``)."""
+    async def wait_change(self, timeout_s: float | None) -> None:
+        """Return after the next heartbeat (or after ``timeout_s`` simulated seconds, and
+        at least 50 ms of wall time on a scaled clock; None: no timeout)."""
         ev = self.changed
         try:
-            async with asyncio.timeout(timeout_wall_s):
+            async with self.clock.timeout(timeout_s, min_wall_s=0.05):
                 await ev.wait()
         except TimeoutError:
             pass

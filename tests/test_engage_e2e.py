@@ -1,4 +1,6 @@
-"""Whole engagements over loopback MAVLink against the mock SITL, with speedup.
+"""Whole engagements over loopback MAVLink against the mock SITL, on the lockstep clock
+(simulated time moves only when both sides are done: nothing here depends on the host's
+speed).
 
 Faults are injected the way they happen in the field: a second ground station (a
 pilot's) commands a vehicle, a telemetry stream is switched off with
@@ -13,7 +15,7 @@ import socket
 from typing import Any
 
 import pytest
-import torch
+from conftest import LOCKSTEP
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from policy.registry import resolve_policy
@@ -21,8 +23,6 @@ from swarmcore.scenario import Scenario, load_scenario
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 
-torch.set_num_threads(1)
-SPEEDUP = 5.0
 FAST = EngagementConfig(discover_timeout_s=3.0, position_timeout_s=3.0)
 
 
@@ -60,7 +60,7 @@ class PilotGcs:
 
 async def _when_engaged(bridge: Any) -> None:
     while not bridge.controller.engaged:
-        await asyncio.sleep(0.01)
+        await bridge.clock.sleep(0.1)
 
 
 async def test_lifecycle_capture_and_hold_at_the_end() -> None:
@@ -71,7 +71,7 @@ async def test_lifecycle_capture_and_hold_at_the_end() -> None:
         seen["sitl"] = sitl
 
     result = await fly_embedded(
-        sc, resolve_policy("heuristic", sc), seed=3, speedup=SPEEDUP, config=FAST, on_start=start
+        sc, resolve_policy("heuristic", sc), seed=3, speedup=LOCKSTEP, config=FAST, on_start=start
     )
     assert result.outcome == "captured", (result.reason, result.events)
     assert result.evaders[0]["id"] == 101 and result.evaders[0]["captured_at_s"] > 0
@@ -91,7 +91,7 @@ async def test_lifecycle_capture_and_hold_at_the_end() -> None:
 async def test_learned_policy_flies_through_the_bridge() -> None:
     sc = _scenario(radius_m=150.0)
     policy = resolve_policy("brnn", sc)  # the checkpoint shipped for 3v1-fan
-    result = await fly_embedded(sc, policy, seed=3, speedup=SPEEDUP, config=FAST)
+    result = await fly_embedded(sc, policy, seed=3, speedup=LOCKSTEP, config=FAST)
     assert result.policy == policy.name and result.loop["policy_errors"] == 0
     assert result.outcome in ("captured", "escaped", "timeout"), result.reason
     assert sorted(result.held) == [1, 2, 3]
@@ -100,7 +100,7 @@ async def test_learned_policy_flies_through_the_bridge() -> None:
 async def test_timeout_ends_with_hold() -> None:
     sc = _scenario(max_time_s=4.0)
     result = await fly_embedded(
-        sc, resolve_policy("heuristic", sc), seed=1, speedup=SPEEDUP, config=FAST
+        sc, resolve_policy("heuristic", sc), seed=1, speedup=LOCKSTEP, config=FAST
     )
     assert result.outcome == "timeout"
     assert result.duration_s == pytest.approx(4.0, abs=0.5)
@@ -112,7 +112,7 @@ async def test_vehicle_that_never_answers_is_named() -> None:
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         config=EngagementConfig(discover_timeout_s=1.0),
         pursuer_ids=[1, 2, 9],
     )
@@ -148,7 +148,7 @@ async def test_pilot_takeover_releases_the_pursuer_for_good() -> None:
             sc,
             resolve_policy("heuristic", sc),
             seed=2,
-            speedup=SPEEDUP,
+            speedup=LOCKSTEP,
             config=FAST,
             on_start=start,
         )
@@ -189,7 +189,7 @@ async def test_lost_vehicle_leaves_the_team_and_the_rest_fly_on() -> None:
             sc,
             resolve_policy("heuristic", sc),
             seed=4,
-            speedup=SPEEDUP,
+            speedup=LOCKSTEP,
             config=FAST,
             on_start=silence,
         )
@@ -235,7 +235,7 @@ async def test_garbage_and_spoofed_packets_are_counted_and_survived() -> None:
             sc,
             resolve_policy("heuristic", sc),
             seed=3,
-            speedup=SPEEDUP,
+            speedup=LOCKSTEP,
             config=FAST,
             on_start=blast,
         )
@@ -253,7 +253,7 @@ async def test_nacked_mode_change_stops_safely() -> None:
     # No setpoint stream before the switch: PX4 (and the mock) refuse OFFBOARD.
     sc = _scenario()
     cfg = EngagementConfig(discover_timeout_s=3.0, stream_before_s=0.0, mode_retries=0)
-    result = await fly_embedded(sc, resolve_policy("heuristic", sc), speedup=SPEEDUP, config=cfg)
+    result = await fly_embedded(sc, resolve_policy("heuristic", sc), speedup=LOCKSTEP, config=cfg)
     failed = [e for e in result.events if e.kind == "mode-failed"]
     assert failed and all("TEMPORARILY_REJECTED" in e.text for e in failed)
     if result.outcome == "aborted":
@@ -269,7 +269,7 @@ async def test_ardupilot_guided_with_guid_options() -> None:
         sc,
         resolve_policy("heuristic", sc),
         seed=3,
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         config=FAST,
         autopilot="ardupilot",
         on_start=lambda b, s: seen.setdefault("sitl", s),
@@ -301,20 +301,22 @@ def _consecutive_free_ports(n: int) -> int:
 
 async def test_one_link_per_vehicle_px4_layout() -> None:
     from sitl_mock.mavlink import MockSitl
-    from swarmcore.clock import ScaledClock
+    from swarmcore.clock import VirtualClock
     from swarmctl.bridge import Bridge
     from swarmctl.engagement import run_engagement
 
     sc = _scenario(radius_m=150.0)
     base = _consecutive_free_ports(sc.n_pursuers)
-    clock = ScaledClock(SPEEDUP)
+    clock = VirtualClock()
     api_urls = [f"udpin:127.0.0.1:{base + i}" for i in range(sc.n_pursuers)]
     async with MockSitl(sc, seed=3, clock=clock, gcs=None, api_base_port=base) as sitl:
         # The shared link (evaders) is reached by writing to it: udpout.
         urls = [f"udpout:127.0.0.1:{sitl.gcs_local_port}", *api_urls]
         bridge = Bridge(sc, urls, resolve_policy("heuristic", sc), clock=clock)
         async with bridge:
+            clock.start()
             result = await run_engagement(bridge, FAST)
+            await clock.stop()
             # Each pursuer speaks on two links (its own and the shared one); whichever
             # heartbeat came first bound it, and the copies on the other are dropped.
             for sysid in bridge.pursuer_ids:

@@ -21,7 +21,7 @@ from sitl_mock.mavlink import FaultConfig, GpsGlitch, KillWindow, MockSitl, Sitl
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.faults import FaultInjector
 from swarmcore import load_scenario
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import ScaledClock, VirtualClock
 from swarmctl.cli import app
 
 SPEEDUP = 5.0
@@ -100,20 +100,28 @@ def test_the_injector_is_seeded_and_draws_in_simulated_time() -> None:
     cfg = FaultConfig(loss_pct=30, latency_ms=100, jitter_ms=40)
     clock = ScaledClock(4.0)
     a, b, c = (FaultInjector(cfg, s, clock) for s in (1, 1, 2))
-    seq_a = [(a.lose(), a.delay_wall_s()) for _ in range(200)]
-    assert seq_a == [(b.lose(), b.delay_wall_s()) for _ in range(200)]
-    assert seq_a != [(c.lose(), c.delay_wall_s()) for _ in range(200)]
+    seq_a = [(a.lose(), a.delay_s()) for _ in range(200)]
+    assert seq_a == [(b.lose(), b.delay_s()) for _ in range(200)]
+    assert seq_a != [(c.lose(), c.delay_s()) for _ in range(200)]
     delays = [d for _, d in seq_a]
-    # 100 +- 40 simulated ms at speedup 4: 15..35 wall ms, and really jittered.
-    assert all(0.015 - 1e-9 <= d <= 0.035 + 1e-9 for d in delays)
-    assert max(delays) - min(delays) > 0.01
+    # 100 +- 40 simulated ms, whatever the speedup, and really jittered.
+    assert all(0.06 - 1e-9 <= d <= 0.14 + 1e-9 for d in delays)
+    assert max(delays) - min(delays) > 0.04
     assert 0.15 < sum(lost for lost, _ in seq_a) / 200 < 0.45
-    # Per channel, datagrams stay in order unless reordering is asked for.
-    fifo = FaultInjector(FaultConfig(latency_ms=100, jitter_ms=80), 1, clock)
-    dues = [i * 0.001 + fifo.delay_wall_s("link", i * 0.001) for i in range(100)]
+    # Per channel, datagrams stay in order unless reordering is asked for (one datagram
+    # per simulated millisecond on a clock that only moves when told to).
+    still = VirtualClock()
+    fifo = FaultInjector(FaultConfig(latency_ms=100, jitter_ms=80), 1, still)
+    dues = []
+    for i in range(100):
+        still._now_s = i * 0.001
+        dues.append(still.now() + fifo.delay_s("link"))
     assert all(b > a for a, b in itertools.pairwise(dues))
-    netem = FaultInjector(FaultConfig(latency_ms=100, jitter_ms=80, reorder=True), 1, clock)
-    dues = [i * 0.001 + netem.delay_wall_s("link", i * 0.001) for i in range(100)]
+    netem = FaultInjector(FaultConfig(latency_ms=100, jitter_ms=80, reorder=True), 1, still)
+    dues = []
+    for i in range(100):
+        still._now_s = i * 0.001
+        dues.append(still.now() + netem.delay_s("link"))
     assert any(b < a for a, b in itertools.pairwise(dues))
     # The config's own seed wins over the mock's.
     own = FaultConfig(loss_pct=30, seed=5)

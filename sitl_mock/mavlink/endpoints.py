@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields
 
 from sitl_mock.mavlink.dialect import mavlink, new_parser, reset_parser
 from sitl_mock.mavlink.faults import FaultInjector
+from swarmcore.clock import DatagramTally
 from swarmcore.signing import Verdict, Verifier
 
 __all__ = ["LinkCounters", "UdpLink"]
@@ -93,6 +94,8 @@ class UdpLink(asyncio.DatagramProtocol):
         self.verifier = verifier
         self.faults = faults
         self.counters = LinkCounters()
+        #: the lockstep clock's count of datagrams in flight (None: real time)
+        self.tally: DatagramTally | None = None
         self.peers: OrderedDict[Address, None] = OrderedDict()
         self.transport: asyncio.DatagramTransport | None = None
         self._parser = new_parser()
@@ -140,17 +143,18 @@ class UdpLink(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr: Address) -> None:
         c = self.counters
         c.datagrams_rx += 1
+        if self.tally is not None:
+            self.tally.received(addr)
         faults = self.faults
         if faults is not None:
             if faults.lose():
                 c.datagrams_lost += 1
                 faults.counters.lost_rx += 1
                 return
-            loop = asyncio.get_running_loop()
-            delay = faults.delay_wall_s((id(self), "rx"), loop.time())
+            delay = faults.delay_s((id(self), "rx"))
             if delay > 0.0:
                 faults.counters.delayed_rx += 1
-                loop.call_later(delay, self._process, data, addr)
+                faults.clock.call_later(delay, self._process, data, addr)
                 return
         self._process(data, addr)
 
@@ -227,11 +231,10 @@ class UdpLink(asyncio.DatagramProtocol):
                 self.counters.tx_lost += 1
                 faults.counters.lost_tx += 1
                 return
-            loop = asyncio.get_running_loop()
-            delay = faults.delay_wall_s((id(self), "tx", addr), loop.time())
+            delay = faults.delay_s((id(self), "tx", addr))
             if delay > 0.0:
                 faults.counters.delayed_tx += 1
-                loop.call_later(delay, self._send_now, buf, addr)
+                faults.clock.call_later(delay, self._send_now, buf, addr)
                 return
         self._send_now(buf, addr)
 
@@ -241,6 +244,8 @@ class UdpLink(asyncio.DatagramProtocol):
         try:
             self.transport.sendto(buf, addr)
             self.counters.datagrams_tx += 1
+            if self.tally is not None:
+                self.tally.sent(addr)
         except OSError:
             self.counters.tx_errors += 1
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import random
 
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import Clock
 from swarmcore.faults import FaultConfig, GpsGlitch, KillWindow
 
 __all__ = ["FaultConfig", "FaultCounters", "FaultInjector", "GpsGlitch", "KillWindow"]
@@ -34,7 +34,7 @@ class FaultCounters:
 class FaultInjector:
     """The running side of a :class:`FaultConfig`: a seeded generator and lookups."""
 
-    def __init__(self, config: FaultConfig, seed: int, clock: ScaledClock) -> None:
+    def __init__(self, config: FaultConfig, seed: int, clock: Clock) -> None:
         self.config = config
         self.clock = clock
         self.counters = FaultCounters()
@@ -57,23 +57,27 @@ class FaultInjector:
     def lose(self) -> bool:
         return self._loss > 0.0 and self._rng.random() < self._loss
 
-    def delay_wall_s(self, channel: object = None, now_wall_s: float = 0.0) -> float:
-        """The next datagram's delay in wall seconds (0: none), drawn in simulated time.
+    def delay_s(self, channel: object = None) -> float:
+        """The next datagram's delay in simulated seconds (0: none), from now on the clock.
 
-        ``channel`` (a link and direction) and ``now_wall_s`` (the loop's time): without
-        ``reorder``, a datagram is never due before the previous one of its channel.
+        ``channel`` (a link and direction): without ``reorder``, a datagram is never due
+        before the previous one of its channel.
         """
         c = self.config
         if c.latency_ms <= 0.0 and c.jitter_ms <= 0.0:
             return 0.0
         jitter = self._rng.uniform(-c.jitter_ms, c.jitter_ms) if c.jitter_ms > 0 else 0.0
-        delay = self.clock.wall_delay(max(0.0, c.latency_ms + jitter) / 1000.0)
+        delay = max(0.0, c.latency_ms + jitter) / 1000.0
         if c.reorder or channel is None:
             return delay
-        # Strictly after the previous one: the loop's timer heap does not keep ties in order.
-        due = max(now_wall_s + delay, self._last_due.get(channel, -1.0) + 1e-6)
+        now = self.clock.now()
+        # Strictly after the previous one: the loop's timer heap does not keep ties in
+        # order (a microsecond of wall time; the lockstep clock keeps them in order).
+        speedup = self.clock.speedup
+        eps = 1e-6 * speedup if math.isfinite(speedup) else 1e-9
+        due = max(now + delay, self._last_due.get(channel, -math.inf) + eps)
         self._last_due[channel] = due
-        return due - now_wall_s
+        return due - now
 
     # ------------------------------------------------------------ vehicles
     def add_kill(self, window: KillWindow) -> None:

@@ -16,8 +16,9 @@ multi-vehicle SITL layout: instance i's API link goes to 14540 + i). Evaders pub
 the shared link only.
 
 One task steps the world at ``scenario.timing.dt_s`` of simulated time on absolute
-deadlines of the ``ScaledClock`` and sends every telemetry stream on its own absolute
-schedule; incoming datagrams are handled as they arrive. Nothing blocks the loop.
+deadlines of the shared clock (``ScaledClock``, or the lockstep ``VirtualClock``) and
+sends every telemetry stream on its own absolute schedule; incoming datagrams are
+handled as they arrive. Nothing blocks the loop.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.faults import FaultConfig, FaultInjector
 from sitl_mock.mavlink.telemetry import Snapshot
 from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
-from swarmcore.clock import ScaledClock
+from swarmcore.clock import Clock, ScaledClock
 from swarmcore.frames import (
     euler_ned_from_q,
     q_ned_from_thrust_dir,
@@ -106,7 +107,7 @@ class MockSitl:
         speedup: float = 1.0,
         gcs: Address | None = ("127.0.0.1", 14550),
         api_base_port: int | None = None,
-        clock: ScaledClock | None = None,
+        clock: Clock | None = None,
         autopilot: Literal["px4", "ardupilot"] = "px4",
         bind_host: str = "127.0.0.1",
         gcs_bind_port: int = 0,
@@ -401,6 +402,12 @@ class MockSitl:
         except OSError as exc:
             self._close_links()
             raise SitlConfigError("bind", (self._bind_host, self._gcs_bind_port), str(exc)) from exc
+        tally = getattr(self.clock, "tally", None)
+        if tally is not None:
+            # The lockstep clock waits for every datagram between its endpoints.
+            for link in [self._shared, *self._api.values()]:
+                link.tally = tally
+                tally.add_endpoint(link.local_address)
         self._t0_s = self.clock.now()
         self._start_episode()
         self._task = asyncio.create_task(self._run(), name=f"mock-sitl-{self.scenario.name}")

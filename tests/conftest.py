@@ -1,0 +1,68 @@
+"""Shared fixtures: the mock fleet with a pymavlink GCS, and torch on one thread.
+
+``fleet`` starts a :class:`~sitl_mock.mavlink.MockSitl` sending to a real ``mavutil``
+GCS on a free loopback port and waits for pursuer 1's first heartbeat (a condition, not
+a sleep). A module or a test says which fleet with the ``fleet`` marker, whose keywords
+go to :func:`open_fleet` (``scenario``, ``seed``, ``speedup``, ``autopilot``,
+``wait_heartbeat``, and any other ``MockSitl`` keyword), e.g.
+``pytestmark = pytest.mark.fleet(scenario="5v2", seed=3)``.
+
+Whole engagements fly on the lockstep clock (``fly_embedded(..., speedup=LOCKSTEP)``):
+simulated time only moves when both sides have done their work, so they do not depend
+on the host's speed. The mock-only tests talk to the mock from a real-time pymavlink
+client, so they stay on a scaled clock and wait on conditions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import AsyncIterator
+from typing import Any
+
+import pytest
+import torch
+from sitl_helpers import Gcs
+
+from sitl_mock.mavlink import MockSitl
+from swarmcore import load_scenario
+
+torch.set_num_threads(1)
+
+#: ``fly_embedded``'s speedup for the lockstep virtual clock
+LOCKSTEP = "max"
+#: the mock-only tests' scaled clock (their GCS runs in real time)
+FLEET_SPEEDUP = 5.0
+
+
+@contextlib.asynccontextmanager
+async def open_fleet(
+    scenario: str = "3v1-fan",
+    *,
+    seed: int = 0,
+    speedup: float = FLEET_SPEEDUP,
+    wait_heartbeat: bool = True,
+    **sitl_kw: Any,
+) -> AsyncIterator[tuple[MockSitl, Gcs]]:
+    """A mock fleet of ``scenario`` sending to a fresh GCS: ``(sitl, gcs)``."""
+    gcs = Gcs()
+    try:
+        async with MockSitl(
+            load_scenario(scenario),
+            seed=seed,
+            speedup=speedup,
+            gcs=("127.0.0.1", gcs.port),
+            **sitl_kw,
+        ) as sitl:
+            if wait_heartbeat:
+                await gcs.wait_heartbeat(1)
+            yield sitl, gcs
+    finally:
+        gcs.close()
+
+
+@pytest.fixture
+async def fleet(request: pytest.FixtureRequest) -> AsyncIterator[tuple[MockSitl, Gcs]]:
+    marker = request.node.get_closest_marker("fleet")
+    kwargs = dict(marker.kwargs) if marker is not None else {}
+    async with open_fleet(**kwargs) as pair:
+        yield pair
