@@ -20,6 +20,7 @@ from swarmcore.scenario import Scenario
 from swarmcore.signing import SigningConfig
 from swarmctl.adsb import AdsbTracker
 from swarmctl.controller import Controller
+from swarmctl.forward import Forwarder, ForwardUrl
 from swarmctl.link import FrameRecorder, MavLink, mavlink2
 from swarmctl.registry import Registry, default_roster
 from swarmctl.safety import SafetyConfig
@@ -52,12 +53,15 @@ class Bridge:
         safety: SafetyConfig | None = None,
         adsb_icao: Sequence[int] | None = None,
         adsb_receivers: Sequence[int] = (),
+        forward: Sequence[str | ForwardUrl] = (),
     ) -> None:
         """``signing``: MAVLink 2 signing on every link (sign out, verify in);
         ``safety``: the safety layer's settings (None: the defaults);
         ``adsb_icao``: track the targets from ADSB_VEHICLE instead of their own telemetry,
         target i being ICAO address ``adsb_icao[i]``, as reported by any pursuer or by a
-        ground receiver in ``adsb_receivers`` (system ids)."""
+        ground receiver in ``adsb_receivers`` (system ids);
+        ``forward``: other ground stations (``udp:HOST:PORT``) that get every vehicle's
+        MAVLink and may send to the vehicles (:mod:`swarmctl.forward`)."""
         if not urls:
             raise ValueError("at least one connection URL is needed")
         self.scenario = scenario
@@ -96,6 +100,12 @@ class Bridge:
             rate_hz=rate_hz,
             safety=safety,
         )
+        # Another GCS watching: its mode requests go to the engagement's event log.
+        self.forwarder = (
+            Forwarder(forward, self.links, on_mode_request=self._on_mode_request)
+            if forward
+            else None
+        )
         self._stack: contextlib.AsyncExitStack | None = None
         self._tasks: list[asyncio.Task[Any]] = []
 
@@ -106,6 +116,8 @@ class Bridge:
         try:
             for link in self.links:
                 await stack.enter_async_context(link)
+            if self.forwarder is not None:
+                await stack.enter_async_context(self.forwarder)
         except BaseException:
             await stack.aclose()
             raise
@@ -145,3 +157,13 @@ class Bridge:
 
     def link_stats(self) -> dict[str, dict[str, int]]:
         return {str(link.url): link.stats.as_dict() for link in self.links}
+
+    def forward_stats(self) -> dict[str, dict[str, Any]]:
+        """Per forward target: frames relayed each way, filtered, unroutable, ..."""
+        return self.forwarder.stats() if self.forwarder is not None else {}
+
+    def _on_mode_request(self, sysid: int, text: str) -> None:
+        # The release itself follows the vehicle's heartbeat (swarmctl.engagement), as
+        # for a pilot on the radio: a refused request releases nothing.
+        if self.controller.on_event is not None:
+            self.controller.on_event("forward-mode-request", text)

@@ -49,6 +49,7 @@ async def fly_embedded(
     adsb_icao: Sequence[int] | None = None,
     grounded: bool = False,
     safety: SafetyConfig | None = None,
+    forward: Sequence[str] = (),
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
@@ -67,6 +68,8 @@ async def fly_embedded(
     ``grounded``: the mock's pursuers start landed and disarmed below their deployment
     (``config.takeoff`` flies them up; the evaders wait meanwhile).
     ``safety``: the bridge's safety layer settings (None: the defaults).
+    ``forward``: other ground stations (``udp:HOST:PORT``) sharing the fleet
+    (:mod:`swarmctl.forward`).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
     clock: Clock = VirtualClock() if speedup == "max" else ScaledClock(float(speedup))
@@ -82,6 +85,7 @@ async def fly_embedded(
         signing=signing,
         adsb_icao=(adsb_icao or mock_icao(scenario.n_evaders)) if adsb else None,
         safety=safety,
+        forward=forward,
     )
     async with bridge:
         local = bridge.links[0].local_address

@@ -10,6 +10,7 @@ __all__ = [
     "CommandTimeout",
     "DiscoveryTimeout",
     "EngagementError",
+    "ForwardUrlError",
     "LinkError",
     "LinkUrlError",
     "ParamError",
@@ -32,6 +33,15 @@ class LinkError(SwarmctlError):
 
 class LinkUrlError(LinkError):
     """A connection URL is not one of ``udpin:``, ``udpout:``, ``tcp:`` HOST:PORT."""
+
+
+class ForwardUrlError(SwarmctlError, ValueError):
+    """A ``--forward`` target is not ``udp:HOST:PORT``; ``url`` and ``reason`` say why."""
+
+    def __init__(self, url: str, reason: str) -> None:
+        self.url = url
+        self.reason = reason
+        super().__init__(f"--forward {url!r}: {reason}")
 
 
 class CommandError(SwarmctlError):

@@ -63,6 +63,8 @@ Address = tuple[str, int]
 MessageHandler = Callable[[Any, "MavLink", Address], None]
 #: ``recorder(raw_frame)``: every frame received or sent, for the .tlog.
 FrameRecorder = Callable[[bytes], None]
+#: ``listener(msg, link, addr)``: each accepted frame; ``msg.get_msgbuf()`` is it as received.
+FrameListener = Callable[[Any, "MavLink", Address], None]
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
@@ -238,6 +240,7 @@ class MavLink:
         self.url = url if isinstance(url, LinkUrl) else parse_link_url(url)
         self.reconnect = reconnect
         self.listeners: list[LinkListener] = []
+        self.frame_listeners: list[FrameListener] = []  # raw frames out (swarmctl.forward)
         self._rng = random.Random()
         self._retry = 0  # tcp: failed attempts in a row since the last frame-bearing connection
         self._closing = False
@@ -486,6 +489,12 @@ class MavLink:
             self._retry = 0  # a connection that carries MAVLink: the backoff starts afresh
             if self.recorder is not None:
                 self.recorder(bytes(msg.get_msgbuf()))
+            for frame_listener in self.frame_listeners:
+                try:
+                    frame_listener(msg, self, addr)
+                except Exception:  # a failing listener must never kill the link either
+                    st.handler_errors += 1
+                    log.exception("%s: frame listener failed on %s", self.url, msg.get_type())
             if self.handler is not None:
                 try:
                     self.handler(msg, self, addr)
