@@ -3,6 +3,7 @@
 FROM python:3.11-slim-bookworm
 WORKDIR /opt/swarmctl
 COPY pyproject.toml constraints.txt README.md ./
+COPY swarmcore ./swarmcore
 COPY sitl_mock ./sitl_mock
 COPY policy ./policy
 COPY swarmctl ./swarmctl

@@ -3,13 +3,15 @@
 One :class:`~prometheus_client.CollectorRegistry` per app (no process-global registry),
 filled by a collector that reads the controller's, the hot-swap manager's and the MQTT
 publisher's counters when ``/metrics`` is scraped: the control tick never touches a
-metric object.
+metric object. The links' and forward targets' counters are the flying engagement's
+(labelled by link URL / forward target; they restart with each engagement, which
+Prometheus' ``rate()`` takes as a counter reset).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
@@ -17,6 +19,7 @@ from prometheus_client.registry import Collector
 
 if TYPE_CHECKING:
     from swarmctl.api.plane import ControlPlane
+    from swarmctl.bridge import Bridge
 
 __all__ = ["PlaneCollector", "make_registry"]
 
@@ -61,6 +64,9 @@ class PlaneCollector(Collector):
                 jit.add_metric(["0.99"], float(summary["jitter_ms_p99"]))
             yield jit
 
+        if host.bridge is not None:
+            yield from _link_metrics(host.bridge)
+
         pm = plane.policies
         swaps = CounterMetricFamily(
             "swarmctl_policy_swaps", "policy swaps and rollbacks", labels=["action"]
@@ -91,6 +97,70 @@ class PlaneCollector(Collector):
             for kind, n in st.dropped.items():
                 dropped.add_metric([kind], float(n))
             yield dropped
+
+
+# LinkStats fields by family: (metric, help, label, the LinkStats fields)
+_LINK_FAMILIES: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
+    ("swarmctl_link_frames", "MAVLink frames", "direction", ("received", "sent")),
+    (
+        "swarmctl_link_errors",
+        "frames refused or lost on a link",
+        "kind",
+        ("bad_crc", "garbage", "unknown_ids", "dropped", "handler_errors", "send_errors"),
+    ),
+    (
+        "swarmctl_link_signing_rejected",
+        "frames refused by MAVLink 2 signing",
+        "kind",
+        ("unsigned", "mavlink1", "bad_signature", "replayed"),
+    ),
+    (
+        "swarmctl_link_connection_events",
+        "tcp links: drops, failed attempts, reconnections",
+        "kind",
+        ("disconnects", "connect_failures", "reconnects"),
+    ),
+)
+_FORWARD_FAMILIES: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
+    (
+        "swarmctl_forward_frames",
+        "frames relayed to and from another ground station",
+        "direction",
+        ("to_gcs", "from_gcs", "to_vehicles"),
+    ),
+    (
+        "swarmctl_forward_dropped",
+        "frames not relayed",
+        "reason",
+        ("filtered", "unroutable", "garbage", "send_errors"),
+    ),
+)
+
+
+def _families(
+    specs: tuple[tuple[str, str, str, tuple[str, ...]], ...],
+    key: str,
+    rows: dict[str, dict[str, Any]],
+) -> Iterator[Metric]:
+    for name, doc, label, keys in specs:
+        fam = CounterMetricFamily(name, doc, labels=[key, label])
+        for url, counters in rows.items():
+            for k in keys:
+                fam.add_metric([url, k], float(counters[k]))
+        yield fam
+
+
+def _link_metrics(bridge: Bridge) -> Iterator[Metric]:
+    yield from _families(_LINK_FAMILIES, "link", bridge.link_stats())
+    forward = bridge.forward_stats()
+    if forward:
+        yield from _families(_FORWARD_FAMILIES, "target", forward)
+        modes = CounterMetricFamily(
+            "swarmctl_forward_mode_requests", "mode changes it asked for", labels=["target"]
+        )
+        for url, counters in forward.items():
+            modes.add_metric([url], float(counters["mode_requests"]))
+        yield modes
 
 
 def make_registry(plane: ControlPlane) -> CollectorRegistry:

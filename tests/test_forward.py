@@ -22,6 +22,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from sitl_helpers import free_udp_port
 
 from policy.registry import resolve_policy
 from swarmcore.scenario import load_scenario
@@ -31,11 +32,14 @@ from swarmctl.engagement import EngagementConfig
 from swarmctl.errors import ForwardUrlError
 from swarmctl.forward import Forwarder, ForwardUrl, parse_forward_url, parse_forward_urls
 from swarmctl.link import MavLink
-from tests.sitl_helpers import free_udp_port
+from swarmctl.protocol import CommandPolicy
 
 torch.set_num_threads(1)
-SPEEDUP = 2.0  # slow enough that a loaded host still switches every pursuer in
-FAST = EngagementConfig(discover_timeout_s=5.0, position_timeout_s=5.0)
+SPEEDUP = 1.0
+# A loaded host stalls the loop for a while: generous waits for discovery and acks.
+PATIENT = EngagementConfig(
+    discover_timeout_s=10.0, position_timeout_s=10.0, commands=CommandPolicy(timeout_s=3.0)
+)
 WAIT_S = 60.0  # wall bound of every condition wait (a loaded host is slow, never wrong)
 KEY = bytes(range(32))
 CLIENT_SYSID = 250
@@ -130,7 +134,7 @@ async def _fly_with(gcs: OtherGcs, script: Callable[[Any, Any], Any], **kw: Any)
             resolve_policy("heuristic", sc),
             seed=2,
             speedup=SPEEDUP,
-            config=FAST,
+            config=PATIENT,
             on_start=start,
             forward=[gcs.url],
             **kw,
