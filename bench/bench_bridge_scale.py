@@ -124,8 +124,9 @@ async def _bridge_only(sc: Scenario, seconds: float) -> dict[str, Any]:
                 await asyncio.sleep(0.05)
 
         fresher = asyncio.create_task(keep_fresh())
-        ctl.streaming = set(bridge.pursuer_ids)
-        ctl.team_mask[:] = True
+        ctl.start_streaming(*bridge.pursuer_ids)
+        for s in bridge.pursuer_ids:
+            ctl.include(s)
         ctl.engage()
         await asyncio.sleep(seconds)
         fresher.cancel()

@@ -14,6 +14,13 @@ along the commanded thrust direction and yaw = ``a_psi``, collective thrust =
 raises or returns non-finite actions is replaced for that tick by the rule-based pursuer.
 
 ``swap_policy`` takes effect at the next tick boundary (the REST hot-swap builds on it).
+
+Who flies is the controller's :class:`~swarmctl.membership.Membership`, changed only
+through its methods (``include``, ``exclude``, ``release``, ``start_streaming``,
+``stop_streaming``, ``capture``, ``engage``, ``disengage``); ``team_mask``, ``e_active``
+and ``streaming`` are read-only views of it. The ``checks`` (the engagement's link
+health) run at the start of each tick, before its state is built, so a membership change
+they make flies on that very tick, not the next one.
 """
 
 from __future__ import annotations
@@ -37,12 +44,13 @@ from swarmcore.frames import q_ned_from_thrust_dir
 from swarmcore.kinematics import thrust_direction
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
+from swarmctl.membership import Membership, Status
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyConfig, SafetyLayer
 from swarmctl.team import act_on_active
 from swarmctl.telemetry import TelemetryStore
 
-__all__ = ["ATTITUDE_TYPE_MASK", "Controller", "ControllerStats", "TickListener"]
+__all__ = ["ATTITUDE_TYPE_MASK", "Controller", "ControllerStats", "TickCheck", "TickListener"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +61,8 @@ BOUND_TOLERANCE = 1e-3
 
 #: ``listener(state, actions, t_s)`` after every tick's sends (capture judging, records).
 TickListener = Callable[[TeamState, torch.Tensor, float], None]
+#: ``check(t_s)`` at the start of every tick, before its state is built (link health).
+TickCheck = Callable[[float], None]
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -129,15 +139,12 @@ class Controller:
         #: ``on_event(kind, text)``: fallback ticks and such (the engagement's event log)
         self.on_event: Callable[[str, str], None] | None = None
         n_p, n_e = len(telemetry.pursuer_ids), len(telemetry.target_ids)
-        #: pursuers that receive setpoints (sysids); the engagement manages it
-        self.streaming: set[int] = set()
-        #: pursuers flying with the team (TeamState.p_active), by slot
-        self.team_mask = np.zeros(n_p, dtype=bool)
-        #: evaders still to be captured, by slot
-        self.e_active = np.ones(n_e, dtype=bool)
+        #: who flies, who is streamed, which targets play: changed by the methods below
+        self.members = Membership(telemetry.pursuer_ids, n_e)
         #: False: level hover setpoints (before the engagement starts); True: the policy
-        self.engaged = False
+        self._engaged = False
         self.t_engage_s: float | None = None
+        self.checks: list[TickCheck] = []
         self.listeners: list[TickListener] = []
         self._stop = asyncio.Event()
         self._hover_default = scenario.pursuer.hover_thrust
@@ -163,9 +170,67 @@ class Controller:
         st.policy_errors = st.policy_exceptions = st.policy_nonfinite = 0
         st.policy_out_of_bounds = 0
 
+    # ------------------------------------------------------------------ membership
+    @property
+    def engaged(self) -> bool:
+        return self._engaged
+
+    @property
+    def streaming(self) -> frozenset[int]:
+        """Pursuers (sysids) that receive setpoints."""
+        return self.members.streaming
+
+    @property
+    def team_mask(self) -> np.ndarray:
+        """``(Np,)`` read-only: pursuers flying with the team, by slot."""
+        return self.members.flying
+
+    @property
+    def e_active(self) -> np.ndarray:
+        """``(Ne,)`` read-only: targets still to be captured, by slot."""
+        return self.members.playing
+
+    def include(self, sysid: int) -> None:
+        """Fly ``sysid`` with the team from this tick on (never a released one)."""
+        self.members.include(sysid, self.clock.now())
+
+    def exclude(self, sysid: int, reason: str) -> bool:
+        """Out of the policy's team (still counted, still streamed level setpoints);
+        False when it was not active."""
+        return self.members.exclude(sysid, reason, self.clock.now())
+
+    def begin_rejoin(self, sysid: int) -> None:
+        self.members.begin_rejoin(sysid, self.clock.now())
+
+    def end_rejoin(self, sysid: int) -> None:
+        self.members.end_rejoin(sysid, self.clock.now())
+
+    def release(self, sysid: int, reason: str) -> None:
+        """Out for good: no more setpoints, never included again."""
+        self.members.release(sysid, reason, self.clock.now())
+
+    def start_streaming(self, *sysids: int) -> None:
+        for s in sysids:
+            self.members.start_streaming(s)
+
+    def stop_streaming(self, sysid: int | None = None) -> None:
+        """No more setpoints to ``sysid`` (None: to anyone)."""
+        self.members.stop_streaming(sysid)
+
+    def capture(self, slot: int) -> None:
+        """Target ``slot`` is captured: it stops playing."""
+        self.members.capture(slot)
+
+    def is_active(self, sysid: int) -> bool:
+        return self.members.status(sysid) is Status.ACTIVE
+
     def engage(self) -> None:
-        self.engaged = True
+        self._engaged = True
         self.t_engage_s = self.clock.now()
+
+    def disengage(self) -> None:
+        """Level hover setpoints again (the end of an engagement, while holds go through)."""
+        self._engaged = False
 
     def stop(self) -> None:
         self._stop.set()
@@ -251,6 +316,8 @@ class Controller:
     def tick(self) -> None:
         t_wall = time.perf_counter()
         now = self.clock.now()
+        for check in self.checks:
+            check(now)
         fresh = self.telemetry.fresh(0, now)
         state = self.telemetry.team_state(
             self.team_mask & fresh, self.e_active, self.t_engagement_s
@@ -275,14 +342,15 @@ class Controller:
             listener(state, act, now)
 
     def _send(self, act: torch.Tensor) -> None:
-        if not self.streaming:
+        members = self.members
+        if not members.is_streaming_any():
             return
         q = q_ned_from_thrust_dir(thrust_direction(act[:, 0], act[:, 1]), act[:, 1]).tolist()
         thrust = np.clip(act[:, 2].numpy() * self._hover, 0.0, 1.0).tolist()
         boot_ms = int(self.clock.now() * 1e3) & 0xFFFFFFFF
         vehicles = self.registry.vehicles
         for i, sysid in enumerate(self.telemetry.pursuer_ids):
-            if sysid not in self.streaming:
+            if not members.is_streaming(sysid):
                 continue
             v = vehicles.get(sysid)
             if v is None or v.released:

@@ -101,8 +101,9 @@ async def test_tick_encodes_attitude_and_thrust_per_streaming_pursuer() -> None:
     ctl, link, sock, _ = await _rig(pol, ScaledClock(1.0))
     try:
         ctl.set_hover_thrust(2, 0.4)
-        ctl.streaming = {1, 2}  # 3 is not streamed
-        ctl.team_mask[:] = [True, True, False]
+        ctl.start_streaming(1, 2)  # 3 is not streamed
+        ctl.include(1)
+        ctl.include(2)
         ctl.engage()
         ctl.tick()
         sps = await _recv_setpoints(sock, 2)
@@ -134,8 +135,9 @@ async def test_out_of_bounds_actions_hand_the_tick_to_the_fallback() -> None:
     events: list[tuple[str, str]] = []
     ctl.on_event = lambda kind, text: events.append((kind, text))
     try:
-        ctl.streaming = {1}
-        ctl.team_mask[:] = True
+        ctl.start_streaming(1)
+        for s in (1, 2, 3):
+            ctl.include(s)
         ctl.engage()
         ctl.tick()
         (m,) = await _recv_setpoints(sock, 1)
@@ -154,7 +156,8 @@ async def test_swap_at_tick_boundary_and_fallback_on_failure() -> None:
     first, second = Fixed([1.5, 0.0, 1.0], "first"), Fixed([1.5, 0.0, 1.0], "second")
     ctl, link, sock, _ = await _rig(first, ScaledClock(1.0))
     try:
-        ctl.team_mask[:] = True
+        for s in (1, 2, 3):
+            ctl.include(s)
         ctl.engage()
         ctl.tick()
         ctl.swap_policy(second)

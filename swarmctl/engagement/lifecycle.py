@@ -72,11 +72,15 @@ class Engagement:
         self.p_index = {s: i for i, s in enumerate(bridge.pursuer_ids)}
         self.captured_at: dict[int, float | None] = {s: None for s in bridge.target_ids}
         self.commanded: set[int] = set()  # pursuers we switched (so we must hold them)
-        self.team: set[int] = set()
         self.done = asyncio.Event()
         self.outcome: Outcome | None = None
         self.takeoff = TakeOff(self)
         self.health = LinkHealth(self)
+
+    @property
+    def team(self) -> set[int]:
+        """Pursuers counted in the team (the controller's membership)."""
+        return self.ctl.members.team
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, sysid: int | None, text: str) -> None:
@@ -204,7 +208,7 @@ class Engagement:
                 "refusing to arm or switch modes: these are not the embedded mock's vehicles; "
                 "add --live to fly them"
             )
-        self.ctl.streaming = {v.sysid for v in pursuers}
+        self.ctl.start_streaming(*(v.sysid for v in pursuers))
         await self.b.clock.sleep(self.cfg.stream_before_s)
 
         async def one(v: Vehicle) -> int | None:
@@ -216,7 +220,7 @@ class Engagement:
                     await arm(self.reg, v, policy=self.cfg.commands)
             except CommandError as exc:
                 self.event("mode-failed", v.sysid, str(exc))
-                self.ctl.streaming.discard(v.sysid)
+                self.ctl.stop_streaming(v.sysid)
                 return None
             return v.sysid
 
@@ -226,9 +230,8 @@ class Engagement:
                 f"only {len(ok)} pursuer(s) entered {pursuers[0].autopilot.offboard_mode().name}"  # type: ignore[union-attr]
                 f"; the capture rule needs {self.sc.capture.count}"
             )
-        self.team = set(ok)
         for s in ok:
-            self.ctl.team_mask[self.p_index[s]] = True
+            self.ctl.include(s)
         self.event("engaged", None, f"pursuers {sorted(ok)} under {self.ctl.policy.name}")
 
     # ------------------------------------------------------------------ flight
@@ -246,9 +249,7 @@ class Engagement:
 
     def release(self, v: Vehicle, why: str) -> None:
         v.released = True
-        self.team.discard(v.sysid)
-        self.ctl.streaming.discard(v.sysid)
-        self.ctl.team_mask[self.p_index[v.sysid]] = False
+        self.ctl.release(v.sysid, why)
         self.result.released.append(v.sysid)
         self.event("released", v.sysid, why)
 
@@ -256,7 +257,6 @@ class Engagement:
         if not self.ctl.engaged or self.outcome is not None:
             return
         t = self.ctl.t_engagement_s
-        self.health.check(now_s)
         p = state.p_pos[0].numpy()
         e = state.e_pos[0].numpy()
         self.result.trajectory.append((t, p.copy(), e.copy()))
@@ -266,7 +266,7 @@ class Engagement:
         captured, escaped = judge(self.sc, state.p_pos, state.p_active, state.e_pos, playing)
         for j, sysid in enumerate(self.b.target_ids):
             if bool(captured[0, j]):
-                self.ctl.e_active[j] = False
+                self.ctl.capture(j)
                 self.captured_at[sysid] = t
                 self.event("captured", sysid, f"evader {sysid} captured at {t:.1f} s")
             elif bool(escaped[0, j]):
@@ -302,7 +302,7 @@ class Engagement:
         return True
 
     async def hold_all(self) -> None:
-        self.ctl.engaged = False  # level hover setpoints while the hold switch goes through
+        self.ctl.disengage()  # level hover setpoints while the hold switch goes through
         self.takeoff.stop_positions()
         targets = [
             self.reg.vehicles[s]
@@ -321,14 +321,15 @@ class Engagement:
                 else:
                     await self._hold(v)
             finally:
-                self.ctl.streaming.discard(v.sysid)
+                self.ctl.stop_streaming(v.sysid)
 
         await asyncio.gather(*(one(v) for v in targets), *self.health.tasks)
-        self.ctl.streaming.clear()
+        self.ctl.stop_streaming()
 
     async def run(self) -> EngagementResult:
         self.reg.mode_listeners.append(self.on_mode)
         self.ctl.listeners.append(self.on_tick)
+        self.ctl.checks.append(self.health.check)
         for link in self.b.links:
             link.listeners.append(self.on_link)
         self.ctl.on_event = lambda kind, text: self.event(kind, None, text)
@@ -352,6 +353,7 @@ class Engagement:
             await self.hold_all()
             self.reg.mode_listeners.remove(self.on_mode)
             self.ctl.listeners.remove(self.on_tick)
+            self.ctl.checks.remove(self.health.check)
             for link in self.b.links:
                 link.listeners.remove(self.on_link)
             self.ctl.on_event = None
