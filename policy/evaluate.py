@@ -16,7 +16,9 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from policy.base import Policy
+from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
+from swarmcore.team_loss import TeamLoss
 from swarmcore.world import BatchedWorld, Outcome
 
 __all__ = ["EvalResult", "evaluate", "mean_ci95", "wilson_interval"]
@@ -67,6 +69,9 @@ class EvalResult:
     capture_time_s_ci95: tuple[float, float] | None
     paper_success: float | None = None
     paper_capture_time_s: float | None = None
+    evader: str = "threat"
+    dynamics: str = "pointmass"
+    team_loss: str | None = None
     capture_times_s: list[float] = field(default_factory=list, repr=False)
 
     def to_json(self) -> dict[str, object]:
@@ -76,12 +81,25 @@ class EvalResult:
 
 
 def _run_chunk(
-    scenario: Scenario, policy: Policy, batch: int, seed: int, device: str
+    scenario: Scenario,
+    policy: Policy,
+    batch: int,
+    seed: int,
+    device: str,
+    randomization: RandomizationConfig | None = None,
+    team_loss: TeamLoss | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    world = BatchedWorld(scenario, batch, seed=seed, device=device)
+    world = BatchedWorld(
+        scenario,
+        batch,
+        seed=seed,
+        device=device,
+        randomization=randomization,
+        team_loss=team_loss,
+    )
     with torch.inference_mode():
         for _ in range(world.max_steps):
-            world.step(policy.act(world.team_state()))
+            world.step(policy.act(world.observed_state()))
             if not bool(world.running.any()):
                 break
     return world.outcome.cpu(), world.capture_time_s().cpu()
@@ -95,10 +113,14 @@ def evaluate(
     seed: int = 0,
     device: str = "cpu",
     on_chunk: Callable[[str, int], None] | None = None,
+    randomization: RandomizationConfig | None = None,
+    team_loss: TeamLoss | None = None,
 ) -> list[EvalResult]:
     """Run ``episodes`` episodes of ``scenario`` for each policy, on the same seeds.
 
     ``on_chunk(policy_name, episodes_done)`` is called after each chunk (progress).
+    ``randomization`` / ``team_loss``: the world's options (``swarmcore.world``); the
+    evader is the scenario's (``swarmcore.evader.with_evader``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
@@ -109,7 +131,15 @@ def evaluate(
         chunk_index = 0
         while done < episodes:
             n = min(MAX_BATCH, episodes - done)
-            o, t = _run_chunk(scenario, policy, n, seed + 1_000_003 * chunk_index, device)
+            o, t = _run_chunk(
+                scenario,
+                policy,
+                n,
+                seed + 1_000_003 * chunk_index,
+                device,
+                randomization,
+                team_loss,
+            )
             outcomes.append(o)
             times.append(t)
             done += n
@@ -138,6 +168,9 @@ def evaluate(
                 capture_time_s_ci95=ci,
                 paper_success=paper.get(f"{policy.name}_success"),
                 paper_capture_time_s=paper.get(f"{policy.name}_capture_time_s"),
+                evader=scenario.evader.strategy,
+                dynamics="pointmass" if randomization is None else "randomized",
+                team_loss=None if team_loss is None else team_loss.label,
                 capture_times_s=ct,
             )
         )

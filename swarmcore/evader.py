@@ -1,6 +1,17 @@
-"""The evaders' threat-based strategy (paper §4.1, Table 1; decided in DESIGN.md).
+"""The evader library: the threat-based strategy (paper §4.1, Table 1; decided in
+DESIGN.md) and scripted alternatives, chosen by the scenario's ``evader.strategy`` (or
+``with_evader``).
 
-Each evader rates its threat by the distance ``d`` to the nearest pursuer:
+- ``threat`` (the calibrated default, below);
+- ``straight``: a fixed course at cruise speed toward its exit, whatever the pursuers
+  do, then a hover at the exit (held ``HOVER_MARGIN_M`` inside the rim, so it never
+  escapes: the pursuers must still catch it);
+- ``hover``: holds its spawn point (it brakes from its cruise start and flies back);
+- ``zigzag``: full speed along legs ``zigzag_angle_deg`` either side of the course to
+  its exit, switching every ``zigzag_period_s`` (de-synchronised per evader); it ignores
+  the pursuers.
+
+Threat-based: each evader rates its threat by the distance ``d`` to the nearest pursuer:
 
 - low (``d > threat_medium_m``): cruise toward its chosen exit at cruise speed;
 - medium (``threat_high_m < d <= threat_medium_m``): full speed away from the
@@ -18,11 +29,38 @@ import math
 import torch
 
 from swarmcore.kinematics import VehicleLimits, velocity_to_action
-from swarmcore.scenario import EvaderConfig
+from swarmcore.scenario import EVADER_STRATEGIES, EvaderConfig, Scenario
 
-__all__ = ["THREAT_HIGH", "THREAT_LOW", "THREAT_MEDIUM", "evader_actions"]
+__all__ = [
+    "EVADER_STRATEGIES",
+    "HOVER_MARGIN_M",
+    "THREAT_HIGH",
+    "THREAT_LOW",
+    "THREAT_MEDIUM",
+    "evader_actions",
+    "with_evader",
+]
 
 THREAT_LOW, THREAT_MEDIUM, THREAT_HIGH = 0, 1, 2
+
+#: ``straight``: the hover point lies this far inside the rim, on the course to the exit.
+HOVER_MARGIN_M = 10.0
+#: Position-hold gain of ``straight`` and ``hover`` [1/s]: the desired velocity is this
+#: times the distance to the point, capped at the strategy's speed (no overshoot).
+HOLD_GAIN_1_S = 0.3
+
+
+def with_evader(scenario: Scenario, strategy: str) -> Scenario:
+    """``scenario`` with its evaders flying ``strategy`` (validated; the rest unchanged)."""
+    if strategy not in EVADER_STRATEGIES:
+        raise ValueError(
+            f"unknown evader {strategy!r}: expected one of {', '.join(EVADER_STRATEGIES)}"
+        )
+    if scenario.evader.strategy == strategy:
+        return scenario
+    data = scenario.model_dump()
+    data["evader"]["strategy"] = strategy
+    return Scenario.model_validate(data)
 
 
 def _unit(v: torch.Tensor) -> torch.Tensor:
@@ -39,12 +77,70 @@ def evader_actions(
     p_pos: torch.Tensor,
     p_active: torch.Tensor,
     t_s: torch.Tensor,
+    e_home: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Actions ``(B, Ne, 3)`` and threat levels ``(B, Ne)`` of every evader.
 
     ``p_active`` ``(B, Np)`` masks pursuers that count (a lost pursuer is not a threat);
-    ``e_phase`` ``(B, Ne)`` de-synchronises the jinks; ``t_s`` ``(B,)`` is episode time.
+    ``e_phase`` ``(B, Ne)`` de-synchronises the jinks; ``t_s`` ``(B,)`` is episode time;
+    ``e_home`` ``(B, Ne, 3)`` is each evader's spawn point (``hover`` holds it). The
+    threat level is computed for every strategy (the scripted ones ignore it).
     """
+    if cfg.strategy == "threat":
+        return _threat(cfg, limits, e_pos, e_vel, e_exit, e_phase, p_pos, p_active, t_s)
+    threat = _threat_level(cfg, e_pos, p_pos, p_active)
+    if cfg.strategy == "zigzag":
+        course = e_exit - e_pos
+        base = torch.atan2(course[..., 1], course[..., 0])
+        leg = torch.sign(torch.sin(math.pi * t_s.unsqueeze(-1) / cfg.zigzag_period_s + e_phase))
+        leg = torch.where(leg == 0, torch.ones_like(leg), leg)
+        head = base + leg * math.radians(cfg.zigzag_angle_deg)
+        direction = torch.stack((torch.cos(head), torch.sin(head), torch.zeros_like(head)), -1)
+        # Hold the start altitude of the exit point (the exit carries it).
+        direction[..., 2] = (HOLD_GAIN_1_S * course[..., 2] / cfg.v_max_m_s).clamp(-0.5, 0.5)
+        vel_des = cfg.v_max_m_s * direction
+    else:
+        if cfg.strategy == "straight":
+            rim = torch.linalg.vector_norm(e_exit[..., :2], dim=-1, keepdim=True).clamp_min(1e-9)
+            target = e_exit.clone()
+            target[..., :2] = e_exit[..., :2] * ((rim - HOVER_MARGIN_M).clamp_min(0.0) / rim)
+        else:  # hover
+            if e_home is None:
+                raise ValueError("the hover evader needs e_home (its spawn points)")
+            target = e_home
+        err = target - e_pos
+        dist = torch.linalg.vector_norm(err, dim=-1, keepdim=True)
+        speed = (HOLD_GAIN_1_S * dist).clamp_max(cfg.cruise_speed_m_s)
+        vel_des = _unit(err) * speed
+    action = velocity_to_action(e_vel, vel_des, cfg.velocity_gain_1_s, limits)
+    return action, threat
+
+
+def _threat_level(
+    cfg: EvaderConfig, e_pos: torch.Tensor, p_pos: torch.Tensor, p_active: torch.Tensor
+) -> torch.Tensor:
+    dist = torch.linalg.vector_norm(e_pos.unsqueeze(2) - p_pos.unsqueeze(1), dim=-1)
+    dist = torch.where(p_active.unsqueeze(1), dist, torch.full_like(dist, math.inf))
+    d1 = dist.min(dim=-1).values
+    return torch.where(
+        d1 <= cfg.threat_high_m,
+        THREAT_HIGH,
+        torch.where(d1 <= cfg.threat_medium_m, THREAT_MEDIUM, THREAT_LOW),
+    )
+
+
+def _threat(
+    cfg: EvaderConfig,
+    limits: VehicleLimits,
+    e_pos: torch.Tensor,
+    e_vel: torch.Tensor,
+    e_exit: torch.Tensor,
+    e_phase: torch.Tensor,
+    p_pos: torch.Tensor,
+    p_active: torch.Tensor,
+    t_s: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The threat-based strategy (the calibrated default; unchanged since calibration)."""
     rel = e_pos.unsqueeze(2) - p_pos.unsqueeze(1)  # (B, Ne, Np, 3): pursuer -> evader
     dist = torch.linalg.vector_norm(rel, dim=-1)
     dist = torch.where(p_active.unsqueeze(1), dist, torch.full_like(dist, math.inf))

@@ -109,19 +109,31 @@ def step_point_mass(
     dt_s: float,
     alt_band_m: tuple[float, float],
     noise: torch.Tensor | None,
+    *,
+    v_max_m_s: torch.Tensor | None = None,
+    attitude_tau_s: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of the point mass; returns new ``(pos, vel, thrust_dir, yaw)``.
 
     ``action`` is ``(..., 3)`` in physical units and is clamped to the limits here, so a
     policy, the mock SITL and the bridge cannot command more than the vehicle can do.
     ``noise`` is standard normal of ``vel``'s shape (scaled here) or None.
+    ``v_max_m_s`` / ``attitude_tau_s``: per-vehicle values ``(..., 1)`` instead of the
+    limits' (domain randomisation); None: the limits'.
     """
     action = limits.bounds.clamp(action)
     u_cmd = thrust_direction(action[..., 0], action[..., 1])
-    alpha = 1.0 - math.exp(-dt_s / limits.attitude_tau_s)
+    alpha: float | torch.Tensor
+    if attitude_tau_s is None:
+        alpha = 1.0 - math.exp(-dt_s / limits.attitude_tau_s)
+        alpha_yaw: float | torch.Tensor = alpha
+    else:
+        # In double precision, as the scalar path: the same lag gives the same bits.
+        alpha = (1.0 - torch.exp(-dt_s / attitude_tau_s.double())).to(vel.dtype)
+        alpha_yaw = alpha[..., 0]
     new_dir = thrust_dir + alpha * (u_cmd - thrust_dir)
     new_dir = new_dir / torch.linalg.vector_norm(new_dir, dim=-1, keepdim=True).clamp_min(1e-9)
-    new_yaw = _wrap(yaw + alpha * _wrap(action[..., 1] - yaw))
+    new_yaw = _wrap(yaw + alpha_yaw * _wrap(action[..., 1] - yaw))
 
     acc = GRAVITY_M_S2 * action[..., 2:3] * new_dir
     acc[..., 2] -= GRAVITY_M_S2
@@ -129,7 +141,11 @@ def step_point_mass(
         acc = acc + limits.accel_sigma_m_s2 * noise
     new_vel = vel + acc * dt_s
     speed = torch.linalg.vector_norm(new_vel, dim=-1, keepdim=True)
-    new_vel = new_vel * (limits.v_max_m_s / speed.clamp_min(limits.v_max_m_s))
+    if v_max_m_s is None:
+        new_vel = new_vel * (limits.v_max_m_s / speed.clamp_min(limits.v_max_m_s))
+    else:
+        # ``float / tensor`` is ``tensor.reciprocal() * float``: the same bits as above.
+        new_vel = new_vel * (torch.maximum(speed, v_max_m_s).reciprocal() * v_max_m_s)
     new_pos = pos + new_vel * dt_s
 
     # Floor and ceiling (terrain and airspace ceiling): stop vertical motion at the band.

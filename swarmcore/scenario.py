@@ -16,13 +16,14 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from swarmcore.errors import ScenarioError
 
 __all__ = [
+    "EVADER_STRATEGIES",
     "ArenaConfig",
     "CaptureConfig",
     "DeploymentConfig",
@@ -94,8 +95,26 @@ class PursuerConfig(_VehicleConfig):
     )
 
 
+#: The evader library (``swarmcore.evader``): ``threat`` is the calibrated default.
+EvaderStrategy = Literal["threat", "straight", "hover", "zigzag"]
+EVADER_STRATEGIES: tuple[str, ...] = get_args(EvaderStrategy)
+
+
 class EvaderConfig(_VehicleConfig):
-    """The threat-based evasion strategy (paper Table 1, decided in DESIGN.md)."""
+    """The evaders: their vehicle, and the threat-based evasion strategy (paper Table 1,
+    decided in DESIGN.md) or another strategy of the library (``strategy``)."""
+
+    strategy: EvaderStrategy = Field(
+        default="threat",
+        description="threat (calibrated default), straight (cruise to the exit, hover there), "
+        "hover (hold the spawn point), zigzag (full-speed legs either side of the exit course)",
+    )
+    zigzag_angle_deg: float = Field(
+        default=45.0, ge=0, le=90, description="zigzag only: leg angle off the exit course"
+    )
+    zigzag_period_s: float = Field(
+        default=8.0, gt=0, description="zigzag only: time of one leg (a full weave is two)"
+    )
 
     cruise_speed_m_s: float = Field(gt=0, description="speed toward the exit at low threat")
     threat_medium_m: float = Field(gt=0, description="nearest pursuer closer than this: flee")

@@ -13,6 +13,13 @@ Rules (DESIGN.md, "The world model"):
 - escape: an active evader beyond the arena radius has escaped, and the episode fails;
 - success: every evader captured; timeout: ``max_time_s`` reached first. Capture time is
   the time of the last capture.
+
+Options (all off by default; off, the world is bit for bit the calibrated one):
+``randomization`` (``swarmcore.randomization``: per-episode pursuer dynamics, latency,
+observation noise and stale telemetry; the policy reads ``observed_state()``) and
+``team_loss`` (``swarmcore.team_loss``: pursuers that leave the team during an
+episode). Their draws come from generators of their own, so the deployments and the
+process noise of a seed are the same with and without them.
 """
 
 from __future__ import annotations
@@ -26,7 +33,12 @@ import torch
 
 from swarmcore.evader import evader_actions
 from swarmcore.kinematics import VehicleLimits, attitude_rpy, step_point_mass
+from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
+from swarmcore.team_loss import TeamDropout, TeamLoss, check_team_loss
+
+#: Offsets of the option generators' seeds from the world's seed.
+_RZ_SEED, _LOSS_SEED = 0x5EED_0001, 0x5EED_0002
 
 __all__ = ["BatchedWorld", "Outcome", "StepResult", "TeamState", "judge", "limits_of"]
 
@@ -112,12 +124,15 @@ class BatchedWorld:
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
         copies: int = 1,
+        randomization: RandomizationConfig | None = None,
+        team_loss: TeamLoss | TeamDropout | None = None,
     ) -> None:
         """``copies > 1``: the batch is that many copies of ``batch // copies`` episodes,
         with the same deployments and the same noise stream in every copy (common random
         numbers, to compare several policies episode by episode); episode
         ``c * (batch // copies) + k`` of a copy ``c`` is episode ``k`` of a world of
-        ``batch // copies`` with the same seed."""
+        ``batch // copies`` with the same seed. ``randomization`` and ``team_loss``: see
+        the module's docstring (copies share their draws too)."""
         if batch < 1:
             raise ValueError(f"batch must be at least 1, got {batch}")
         if copies < 1 or batch % copies:
@@ -150,15 +165,50 @@ class BatchedWorld:
         self.e_active = torch.ones(b, n_e, dtype=torch.bool, device=self.device)
         self.e_captured_at_s = torch.full((b, n_e), math.nan, **z3)
         self.e_threat = torch.zeros(b, n_e, dtype=torch.long, device=self.device)
+        self.e_home = torch.zeros(b, n_e, 3, **z3)
         self.step_count = torch.zeros(b, dtype=torch.long, device=self.device)
         self.outcome = torch.zeros(b, dtype=torch.long, device=self.device)
+        self.randomization = randomization
+        self.team_loss = team_loss
+        if team_loss is not None:
+            check_team_loss(team_loss, n_p, scenario.capture.count, scenario.name)
+        #: (B, Np) time each pursuer leaves the team (inf: never).
+        self.p_lost_at_s = torch.full((b, n_p), math.inf, **z3)
+        self._loss_gen = self._option_generator(seed, _LOSS_SEED)
+        self._rz_gen = self._option_generator(seed, _RZ_SEED)
+        if randomization is not None:
+            self.rz_v_max_m_s = torch.full((b, 1, 1), self.p_limits.v_max_m_s, **z3)
+            # The lag in double precision (see step_point_mass).
+            self.rz_tau_s = torch.full(
+                (b, 1, 1), self.p_limits.attitude_tau_s, dtype=torch.float64, device=self.device
+            )
+            self.rz_thrust = torch.ones(b, 1, **z3)
+            self.rz_delay = torch.zeros(b, dtype=torch.long, device=self.device)
+            self.rz_pos_sigma = torch.zeros(b, 1, 1, **z3)
+            self.rz_vel_sigma = torch.zeros(b, 1, 1, **z3)
+            self.rz_drop = torch.zeros(b, 1, **z3)
+            k = randomization.max_delay_steps(self.dt_s)
+            self._cmd_hist = torch.zeros(k + 1, b, n_p, 3, **z3)
+            self._observed: TeamState | None = None
         self.reset()
 
     # ------------------------------------------------------------------ sampling
+    def _option_generator(self, seed: int, offset: int) -> torch.Generator:
+        gen = torch.Generator(device=self.device)
+        gen.manual_seed((seed + offset) % (2**63))
+        return gen
+
     # Every draw is batch first; with copies, one copy's draw is repeated for the others.
-    def _draw(self, fn: Callable[..., torch.Tensor], b: int, *shape: int) -> torch.Tensor:
+    def _draw(
+        self,
+        fn: Callable[..., torch.Tensor],
+        b: int,
+        *shape: int,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         c = self.copies
-        x = fn(b // c, *shape, generator=self.generator, device=self.device, dtype=self.dtype)
+        gen = self.generator if generator is None else generator
+        x = fn(b // c, *shape, generator=gen, device=self.device, dtype=self.dtype)
         return x if c == 1 else x.repeat(c, *([1] * len(shape)))
 
     def _randn(self, b: int, *shape: int) -> torch.Tensor:
@@ -254,8 +304,100 @@ class BatchedWorld:
         self.e_active = torch.where(m2, True, self.e_active)
         self.e_captured_at_s = torch.where(m2, math.nan, self.e_captured_at_s)
         self.e_threat = torch.where(m2, 0, self.e_threat)
+        self.e_home = torch.where(m3, e_pos, self.e_home)
         self.step_count = torch.where(mask, 0, self.step_count)
         self.outcome = torch.where(mask, int(Outcome.RUNNING), self.outcome)
+        if self.team_loss is not None:
+            self._draw_team_loss(mask)
+            self._apply_team_loss()
+        if self.randomization is not None:
+            self._draw_randomization(mask)
+            self._observe(mask)
+
+    def _draw_team_loss(self, mask: torch.Tensor) -> None:
+        """Per episode, when each pursuer leaves (inf: never), for the episodes in mask."""
+        loss, b, n_p = self.team_loss, self.batch, self.scenario.n_pursuers
+        g = self._loss_gen
+        # A random order of the pursuers per episode: the first k of it leave.
+        rank = self._draw(torch.rand, b, n_p, generator=g).argsort(dim=1).argsort(dim=1)
+        if isinstance(loss, TeamLoss):
+            if loss.pursuers is not None:
+                out = torch.zeros(b, n_p, dtype=torch.bool, device=self.device)
+                out[:, list(loss.pursuers)] = True
+            else:
+                out = rank < loss.count
+            at = torch.where(out, loss.at_s, math.inf)
+        else:
+            assert loss is not None
+            hit = self._draw(torch.rand, b, generator=g) < loss.prob
+            k = 1 + (self._draw(torch.rand, b, generator=g) * loss.max_count).long()
+            k = k.clamp_max(loss.max_count)
+            lo, hi = loss.at_s
+            t = lo + (hi - lo) * self._draw(torch.rand, b, n_p, generator=g)
+            out = hit.unsqueeze(1) & (rank < k.unsqueeze(1))
+            at = torch.where(out, t, math.inf)
+        self.p_lost_at_s = torch.where(mask.view(b, 1), at, self.p_lost_at_s)
+
+    def _apply_team_loss(self) -> None:
+        self.p_active = self.p_active & (self.t_s.view(-1, 1) < self.p_lost_at_s)
+
+    def _draw_randomization(self, mask: torch.Tensor) -> None:
+        rz, b, g = self.randomization, self.batch, self._rz_gen
+        assert rz is not None
+
+        def uni(rng: tuple[float, float], *shape: int) -> torch.Tensor:
+            return rng[0] + (rng[1] - rng[0]) * self._draw(torch.rand, b, *shape, generator=g)
+
+        m1, m2, m3 = mask.view(b, 1), mask.view(b, 1, 1), mask
+        lim = self.p_limits
+        self.rz_v_max_m_s = torch.where(
+            m2, lim.v_max_m_s * uni(rz.v_max_scale, 1, 1), self.rz_v_max_m_s
+        )
+        self.rz_tau_s = torch.where(
+            m2, lim.attitude_tau_s * uni(rz.attitude_tau_scale, 1, 1).double(), self.rz_tau_s
+        )
+        self.rz_thrust = torch.where(m1, uni(rz.thrust_scale, 1), self.rz_thrust)
+        delay = torch.round(uni(rz.latency_s) / self.dt_s).long()
+        self.rz_delay = torch.where(m3, delay.clamp(0, self._cmd_hist.shape[0] - 1), self.rz_delay)
+        self.rz_pos_sigma = torch.where(m2, uni(rz.obs_pos_sigma_m, 1, 1), self.rz_pos_sigma)
+        self.rz_vel_sigma = torch.where(m2, uni(rz.obs_vel_sigma_m_s, 1, 1), self.rz_vel_sigma)
+        self.rz_drop = torch.where(m1, uni(rz.dropout_prob, 1), self.rz_drop)
+        # Commands in flight at the start: hover (level, heading kept, one g).
+        hover = torch.stack(
+            (torch.full_like(self.p_yaw, math.pi / 2), self.p_yaw, torch.ones_like(self.p_yaw)),
+            dim=-1,
+        )
+        self._cmd_hist = torch.where(m2.unsqueeze(0), hover.unsqueeze(0), self._cmd_hist)
+
+    def _observe(self, refresh_all: torch.Tensor | None) -> None:
+        """What the policy sees under randomisation: noisy, and stale where telemetry
+        dropped out (``refresh_all``: episodes whose every vehicle is observed afresh)."""
+        b, g = self.batch, self._rz_gen
+        true = self.team_state()
+        n_p, n_e = self.scenario.n_pursuers, self.scenario.n_evaders
+        noise = self._draw(torch.randn, b, n_p + n_e, 6, generator=g)
+        fresh = self._draw(torch.rand, b, n_p + n_e, generator=g) >= self.rz_drop
+        if refresh_all is not None:
+            fresh = fresh | refresh_all.view(b, 1)
+        pos = torch.cat((true.p_pos, true.e_pos), 1) + self.rz_pos_sigma * noise[..., :3]
+        vel = torch.cat((true.p_vel, true.e_vel), 1) + self.rz_vel_sigma * noise[..., 3:]
+        rpy = true.p_rpy
+        old = self._observed
+        if old is not None:
+            f3 = fresh.unsqueeze(-1)
+            pos = torch.where(f3, pos, torch.cat((old.p_pos, old.e_pos), 1))
+            vel = torch.where(f3, vel, torch.cat((old.p_vel, old.e_vel), 1))
+            rpy = torch.where(f3[:, :n_p], rpy, old.p_rpy)
+        self._observed = TeamState(
+            p_pos=pos[:, :n_p],
+            p_vel=vel[:, :n_p],
+            p_rpy=rpy,
+            p_active=true.p_active,
+            e_pos=pos[:, n_p:],
+            e_vel=vel[:, n_p:],
+            e_active=true.e_active,
+            t_s=true.t_s,
+        )
 
     # ------------------------------------------------------------------ views
     def team_state(self) -> TeamState:
@@ -268,6 +410,25 @@ class BatchedWorld:
             e_vel=self.e_vel,
             e_active=self.e_active,
             t_s=self.t_s,
+        )
+
+    def observed_state(self) -> TeamState:
+        """What a pursuer policy sees: the true state, or under randomisation the noisy,
+        possibly stale one of this step (drawn once per step)."""
+        if self.randomization is None:
+            return self.team_state()
+        assert self._observed is not None
+        obs = self._observed
+        # Membership is never stale (a caller may have taken a pursuer out since the draw).
+        return TeamState(
+            p_pos=obs.p_pos,
+            p_vel=obs.p_vel,
+            p_rpy=obs.p_rpy,
+            p_active=self.p_active,
+            e_pos=obs.e_pos,
+            e_vel=obs.e_vel,
+            e_active=self.e_active,
+            t_s=obs.t_s,
         )
 
     @property
@@ -305,10 +466,22 @@ class BatchedWorld:
             self.p_pos,
             self.p_active,
             t,
+            self.e_home,
         )
         p_noise = self._randn(*self.p_vel.shape)
         e_noise = self._randn(*self.e_vel.shape)
         p_action = torch.nan_to_num(p_action.to(self.dtype), nan=0.0)
+        rz_kw: dict[str, torch.Tensor] = {}
+        if self.randomization is not None:
+            # Commands in flight: the one applied now was given rz_delay steps ago.
+            self._cmd_hist = torch.cat((p_action.unsqueeze(0), self._cmd_hist[:-1]))
+            idx = torch.arange(self.batch, device=self.device)
+            p_action = self._cmd_hist[self.rz_delay, idx].clone()
+            n_max = self.p_limits.n_max
+            p_action[..., 2] = (p_action[..., 2].clamp(0.0, n_max) * self.rz_thrust).clamp_max(
+                n_max
+            )
+            rz_kw = {"v_max_m_s": self.rz_v_max_m_s, "attitude_tau_s": self.rz_tau_s}
         p_new = step_point_mass(
             self.p_pos,
             self.p_vel,
@@ -319,6 +492,7 @@ class BatchedWorld:
             self.dt_s,
             self._alt_band,
             p_noise,
+            **rz_kw,
         )
         e_new = step_point_mass(
             self.e_pos,
@@ -348,7 +522,12 @@ class BatchedWorld:
         self.e_yaw = torch.where(e_move, e_new[3], self.e_yaw)
         self.e_threat = torch.where(e_move, threat, self.e_threat)
         self.step_count = torch.where(run, self.step_count + 1, self.step_count)
-        return self._judge(run)
+        result = self._judge(run)
+        if self.team_loss is not None:
+            self._apply_team_loss()
+        if self.randomization is not None:
+            self._observe(None)
+        return result
 
     def _judge(self, run: torch.Tensor) -> StepResult:
         sc = self.scenario

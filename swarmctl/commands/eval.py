@@ -11,6 +11,9 @@ from rich.table import Table
 
 from swarmctl.commands._common import SCENARIO_HELP, fail, scenarios_or_exit
 
+#: ``--dynamics``: the pursuers' vehicle model in the evaluation world.
+DYNAMICS = ("pointmass", "randomized")
+
 
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.1f} %"
@@ -59,6 +62,25 @@ def eval_cmd(
     markdown: Path | None = typer.Option(
         None, "--markdown", help="Also write the table as Markdown to this file."
     ),
+    evader: str | None = typer.Option(
+        None,
+        "--evader",
+        help="Evader strategy for every scenario: threat (the calibrated default), straight, "
+        "hover or zigzag; default: each scenario's own (threat in the built-in ones).",
+    ),
+    dynamics: str = typer.Option(
+        "pointmass",
+        "--dynamics",
+        help="pointmass (the frozen world) or randomized (per-episode top speed, attitude "
+        "lag, thrust error, latency, observation noise and stale telemetry; the defaults of "
+        "swarmcore.randomization.RandomizationConfig).",
+    ),
+    team_loss: str | None = typer.Option(
+        None,
+        "--team-loss",
+        help="K@S: K pursuers (random per episode, the same for every policy) leave the "
+        "team at S seconds: not observed, not moving, no longer a threat (e.g. 1@10).",
+    ),
 ) -> None:
     """Evaluate policies on the same seeded episodes, beside the paper's figures.
 
@@ -67,10 +89,31 @@ def eval_cmd(
     """
     from policy.evaluate import evaluate
     from policy.registry import PolicySpecError, resolve_policy
+    from swarmcore.evader import EVADER_STRATEGIES, with_evader
+    from swarmcore.randomization import RandomizationConfig
+    from swarmcore.team_loss import check_team_loss, parse_team_loss
 
+    if evader is not None and evader not in EVADER_STRATEGIES:
+        fail(f"--evader {evader!r}: unknown evader; expected one of {', '.join(EVADER_STRATEGIES)}")
+    if dynamics not in DYNAMICS:
+        fail(f"--dynamics {dynamics!r}: unknown dynamics; expected one of {', '.join(DYNAMICS)}")
+    randomization = RandomizationConfig() if dynamics == "randomized" else None
+    loss = None
+    if team_loss is not None:
+        try:
+            loss = parse_team_loss(team_loss)
+        except ValueError as exc:
+            fail(f"--team-loss: {exc}")
     all_results = []
     console = Console(stderr=True)
     for sc in scenarios_or_exit(scenario):
+        if evader is not None:
+            sc = with_evader(sc, evader)
+        if loss is not None:
+            try:
+                check_team_loss(loss, sc.n_pursuers, sc.capture.count, sc.name)
+            except ValueError as exc:
+                fail(f"--team-loss {team_loss}: {exc}")
         try:
             policies = [resolve_policy(p.strip(), sc) for p in policy.split(",") if p.strip()]
         except PolicySpecError as exc:
@@ -80,7 +123,15 @@ def eval_cmd(
         if not policies:
             fail("no policy given")
         with console.status(f"{sc.name}: {episodes} episodes x {len(policies)} policies"):
-            results = evaluate(sc, policies, episodes=episodes, seed=seed, device=device)
+            results = evaluate(
+                sc,
+                policies,
+                episodes=episodes,
+                seed=seed,
+                device=device,
+                randomization=randomization,
+                team_loss=loss,
+            )
         all_results.extend(results)
         if as_json:
             for r in results:
@@ -90,7 +141,10 @@ def eval_cmd(
         markdown.write_text(markdown_table(all_results), encoding="utf-8")
     if as_json:
         return
-    table = Table(title=f"evaluation: {episodes} episodes per policy, seed {seed}")
+    world = f"evader {evader or 'scenario'}, {dynamics}"
+    if loss is not None:
+        world += f", team loss {loss.count} at {loss.at_s:g} s"
+    table = Table(title=f"evaluation: {episodes} episodes per policy, seed {seed} ({world})")
     for col in (
         "scenario",
         "policy",

@@ -1,0 +1,81 @@
+"""``swarmctl eval --evader / --dynamics / --team-loss`` and ``evaluate``'s world options."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from policy.evaluate import evaluate
+from policy.heuristic import HeuristicPursuer
+from swarmcore import load_scenario
+from swarmcore.evader import with_evader
+from swarmcore.randomization import RandomizationConfig
+from swarmcore.team_loss import TeamLoss
+
+
+def _eval(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "swarmctl.cli", "eval", "--episodes", "4", *args],
+        capture_output=True,
+        text=True,
+    )
+
+
+def _flat(text: str) -> str:
+    return " ".join(text.split())
+
+
+def test_options_change_the_world_and_are_reported() -> None:
+    sc = load_scenario("5v2")
+    pol = [HeuristicPursuer(sc)]
+    (base,) = evaluate(sc, pol, episodes=24, seed=3)
+    (rz,) = evaluate(sc, pol, episodes=24, seed=3, randomization=RandomizationConfig())
+    (lost,) = evaluate(sc, pol, episodes=24, seed=3, team_loss=TeamLoss(count=3, at_s=0.0))
+    (hov,) = evaluate(with_evader(sc, "hover"), pol, episodes=24, seed=3)
+    assert (base.evader, base.dynamics, base.team_loss) == ("threat", "pointmass", None)
+    assert (rz.dynamics, lost.team_loss, hov.evader) == ("randomized", "3@0", "hover")
+    assert rz.capture_times_s != base.capture_times_s
+    assert lost.successes < base.successes
+    assert hov.capture_times_s != base.capture_times_s
+
+
+def test_eval_command_flies_the_options() -> None:
+    out = _eval(
+        "--scenario",
+        "3v1-fan",
+        "--policy",
+        "heuristic",
+        "--evader",
+        "straight",
+        "--dynamics",
+        "randomized",
+        "--team-loss",
+        "1@5",
+        "--json",
+    )
+    assert out.returncode == 0, out.stderr
+    (row,) = [json.loads(line) for line in out.stdout.splitlines()]
+    assert (row["evader"], row["dynamics"], row["team_loss"]) == ("straight", "randomized", "1@5")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ("--evader", "ghost"),
+            "--evader 'ghost': unknown evader; expected one of threat, straight, hover, zigzag",
+        ),
+        (
+            ("--dynamics", "rigid"),
+            "--dynamics 'rigid': unknown dynamics; expected one of pointmass, randomized",
+        ),
+        (("--team-loss", "one@10"), "--team-loss: team loss 'one@10': expected K@S"),
+        (("--team-loss", "2@10"), "team loss of 2 leaves 1 of 3v1-fan's 3 pursuers"),
+    ],
+)
+def test_eval_command_refuses_bad_options_by_name(args: tuple[str, ...], message: str) -> None:
+    out = _eval("--scenario", "3v1-fan", "--policy", "heuristic", *args)
+    assert out.returncode == 2 and message in _flat(out.stderr), out.stderr
