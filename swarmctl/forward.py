@@ -136,7 +136,7 @@ class ForwardStats:
     to_vehicles: int = 0  # of those, relayed to a vehicle link (once per link)
     unroutable: int = 0  # for a system nobody has been heard from
     garbage: int = 0  # bytes that are no MAVLink frame, bad CRCs included
-    send_errors: int = 0  # sends that failed (nobody listening: ICMP port unreachable)
+    send_errors: int = 0  # sends that failed (nobody listening there: ICMP port unreachable)
     mode_requests: int = 0  # SET_MODE, DO_SET_MODE, RTL, LAND among what it sent
     seen: set[tuple[int, int]] = field(default_factory=set)  # (sysid, compid) heard from it
 
@@ -257,12 +257,12 @@ class Forwarder:
             for url in self.urls:
                 target = _Target(self, url)
                 try:
-                    # SO_BROADCAST as mavlink-router's UDP client: a subnet's broadcast
-                    # address reaches every ground station on it.
+                    # A connected socket: the kernel takes datagrams from the target only
+                    # (asyncio leaves a socket with allow_broadcast unconnected, so no
+                    # broadcast targets: anyone could talk to the vehicles through it).
                     await loop.create_datagram_endpoint(
                         lambda t=target: t,  # type: ignore[misc]
                         remote_addr=(url.host, url.port),
-                        allow_broadcast=True,
                     )
                 except OSError as exc:
                     why = f"cannot open forward: {exc.strerror or exc}"

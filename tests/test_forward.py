@@ -351,10 +351,17 @@ async def test_routing_by_target_system_as_mavlink_router() -> None:
                 and fwd.stats()[gcs.url]["garbage"] >= 1,
                 "the unroutable frame and the garbage counted",
             )
+            # Only the target itself is heard: a stranger writing to the forward socket
+            # reaches no vehicle (the socket is connected to the target's address).
+            sock = fwd.targets[0].transport.get_extra_info("sockname")  # type: ignore[union-attr]
+            stranger = FakeVehicle(250, sock[1])
+            stranger.send(stranger.enc.command_long_encode(7, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0))
+            stranger.close()
             hb = v7.heartbeat()
             await gcs.wait_for(
                 lambda: hb in {bytes(m.get_msgbuf()) for m in gcs.received}, "still relaying"
             )
+            assert not [m for m in v7.drain() if m.get_type() == "COMMAND_LONG"]
             st = fwd.stats()[gcs.url]
             assert st["to_vehicles"] == 2 and st["mode_requests"] == 0  # the command, the heartbeat
         finally:
@@ -386,6 +393,22 @@ async def test_a_mode_request_is_reported_for_the_engagement_log() -> None:
     assert [s for s, _ in requests] == [3, 0, 3]
     assert "DO_SET_MODE (1, 4, 5)" in requests[0][1] and "every vehicle" in requests[1][1]
     assert "NAV_LAND" in requests[2][1]
+
+
+async def test_nobody_listening_is_counted_not_fatal() -> None:
+    link = MavLink("udpin:127.0.0.1:0")
+    url = f"udp:127.0.0.1:{free_udp_port()}"  # nothing listens there
+    async with link, Forwarder([url], [link]) as fwd:
+        assert link.local_address is not None
+        v = FakeVehicle(7, link.local_address[1])
+        try:
+            await _until(
+                lambda: bool(v.heartbeat()) and fwd.stats()[url]["send_errors"] > 0,
+                "the kernel's port-unreachable counted",
+            )
+        finally:
+            v.close()
+    assert link.stats.handler_errors == 0
 
 
 # ---------------------------------------------------------------------- bad input
