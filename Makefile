@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ENGAGE_ARGS ?=
 
-.PHONY: install engage mosquitto test lint calibration results clean
+.PHONY: install engage mosquitto chromium test lint calibration results clean
 
 install: $(STAMP)
 
@@ -27,10 +27,17 @@ mosquitto:
 	  echo "installing mosquitto (Debian) for the MQTT tests"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto; }
 
+# The web view's browser test drives Debian's chromium through Playwright (the python
+# package comes with the dev extra; Playwright's own browser download is never used).
+chromium:
+	@command -v chromium >/dev/null || [ -x /usr/bin/chromium ] || { \
+	  echo "installing chromium (Debian) for the web view's browser test"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
+
 lint: install
 	$(VENV)/bin/ruff check .
 
-test: install mosquitto lint
+test: install mosquitto chromium lint
 	$(VENV)/bin/pytest -q
 
 # The calibration table of docs/calibration.md (1000 episodes per scenario, seed 0).

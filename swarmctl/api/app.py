@@ -7,6 +7,8 @@ Every error the routes raise on purpose answers ``{"error": code, "reason": ...}
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import TYPE_CHECKING
@@ -15,7 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
-from swarmctl.api import routes_engagements, routes_policy, routes_status
+from swarmctl.api import routes_engagements, routes_policy, routes_status, web
 from swarmctl.api.host import HostError
 from swarmctl.hotswap import HotSwapError
 
@@ -25,7 +27,8 @@ if TYPE_CHECKING:
 __all__ = ["create_app"]
 
 
-def create_app(plane: ControlPlane) -> FastAPI:
+def create_app(plane: ControlPlane, *, web_rate_hz: float = web.DEFAULT_RATE_HZ) -> FastAPI:
+    """``web_rate_hz``: frames per second of the live web view's stream."""
     from swarmctl.api.models import service_version
 
     __version__ = service_version()
@@ -35,8 +38,18 @@ def create_app(plane: ControlPlane) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.plane = plane
         app.state.metrics = make_registry(plane)
-        yield
-        del app.state.plane
+        feed = web.WebFeed(plane.host, plane.policies, rate_hz=web_rate_hz)
+        app.state.web = feed
+        feed.attach()
+        task = asyncio.create_task(feed.run(), name="web-view-feed")
+        try:
+            yield
+        finally:
+            feed.detach()
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            del app.state.plane
 
     app = FastAPI(
         title="swarmctl control plane",
@@ -64,4 +77,6 @@ def create_app(plane: ControlPlane) -> FastAPI:
     app.include_router(routes_status.router)
     app.include_router(routes_engagements.router)
     app.include_router(routes_policy.router)
+    app.include_router(web.router)
+    web.mount_static(app)
     return app

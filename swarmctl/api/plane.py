@@ -163,6 +163,9 @@ class ControlPlane:
         if self.server is None or self._server_task is None:
             return
         self.server.should_exit = True
+        feed = getattr(self.server.config.app.state, "web", None)
+        if feed is not None:
+            feed.close()  # end the web view's streams: uvicorn waits for every response
         with contextlib.suppress(asyncio.CancelledError):
             await self._server_task
         self.server = self._server_task = None
