@@ -107,6 +107,7 @@ async def test_frames_show_the_engagement_and_keep_to_the_rate() -> None:
             for s in (1, 2, 3):
                 p = by_id[s]
                 assert p["role"] == "pursuer" and p["mode"] == "OFFBOARD" and p["in_team"]
+                assert p["member"] == "active"
                 assert p["hb_age_s"] is not None and 0 <= p["hb_age_s"] < 3
                 assert all(math.isfinite(x) for x in p["pos_enu_m"])
             assert by_id[101]["role"] == "evader" and by_id[101]["active"]

@@ -167,6 +167,7 @@ def test_web_view_shows_5v2_moving_and_stops_it(tmp_path: Path) -> None:
         assert serve.stop() == 0, "".join(serve.lines)
         assert any("engagement ended: aborted: stopped over REST" in ln for ln in serve.lines)
     finally:
+        print("swarmctl serve said:\n" + "".join(serve.lines))  # shown when the test fails
         if serve.proc.poll() is None:
             serve.proc.kill()
             serve.proc.wait()

@@ -293,6 +293,8 @@ class WebFeed:
     def _vehicles(self, bridge: Bridge, state: TeamState, now_s: float) -> list[dict[str, Any]]:
         ctl, tel, reg = bridge.controller, bridge.telemetry, bridge.registry.vehicles
         now = bridge.clock.now()
+        streaming = ctl.streaming
+        members = getattr(ctl, "members", None)
         out: list[dict[str, Any]] = []
         groups = (
             ("pursuer", bridge.pursuer_ids, state.p_pos[0], state.p_vel[0], state.p_active[0]),
@@ -306,8 +308,9 @@ class WebFeed:
                 t_hb = float(tel.t_hb_s[role_i][i])
                 receiving = (
                     role == "pursuer" and v is not None and not v.released
-                    and sysid in ctl.streaming
+                    and sysid in streaming
                 )
+                m = members[sysid] if members is not None and role == "pursuer" else None
                 out.append({
                     "sysid": sysid,
                     "role": role,
@@ -319,6 +322,9 @@ class WebFeed:
                     "armed": v.armed if v is not None else None,
                     "released": v.released if v is not None else None,
                     "in_team": bool(ctl.team_mask[i]) if role == "pursuer" else None,
+                    # the controller's membership: active, excluded, rejoining, released...
+                    "member": str(m.status) if m is not None else None,
+                    "member_reason": m.reason if m is not None else None,
                     "hb_age_s": round(now - t_hb, 2) if math.isfinite(t_hb) else None,
                     "pos_age_s": round(now - t_pos, 2) if math.isfinite(t_pos) else None,
                     # every tick sends one setpoint to each pursuer receiving them

@@ -121,8 +121,10 @@ function renderTable(f) {
     tr.append(cell(v.mode ?? "–", v.released ? "bad" : ""));
     const age = v.hb_age_s;
     tr.append(cell(age == null ? "–" : age.toFixed(1), age == null || age > 3 ? "bad" : age > 1.5 ? "warn" : ""));
-    tr.append(cell(v.role === "pursuer" ? (v.released ? "released" : v.in_team ? "yes" : "no") : "–",
-      v.role === "pursuer" && !v.in_team ? "warn" : ""));
+    const member = v.role !== "pursuer" ? "–" : (v.member || (v.released ? "released" : v.in_team ? "active" : "out"));
+    const team = cell(member, v.role === "pursuer" && !v.in_team ? (v.released ? "bad" : "warn") : "");
+    if (v.member_reason) team.title = v.member_reason;
+    tr.append(team);
     tr.append(cell(v.role === "pursuer" ? v.setpoint_hz.toFixed(1) : "–", "num"));
     const p = v.pos_enu_m;
     for (let k = 0; k < 3; k++) tr.append(cell(p ? p[k].toFixed(0) : "–", "num pos"));
