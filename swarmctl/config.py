@@ -20,7 +20,6 @@ from pydantic import (
     Field,
     SecretStr,
     ValidationError,
-    ValidationInfo,
     field_validator,
 )
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
@@ -28,7 +27,8 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 from policy.checkpoint import MAX_CHECKPOINT_BYTES
 from swarmcore.faults import FaultConfig
 from swarmctl.errors import SwarmctlError
-from swarmctl.safety import SafetyConfig, SafetySettingError
+from swarmctl.safety import SafetyConfig
+from swarmctl.spec import EngagementSpec, VehiclesSpec, problems_of
 
 __all__ = [
     "ApiSettings",
@@ -39,6 +39,7 @@ __all__ = [
     "ServeSettings",
     "VehiclesSettings",
     "load_config",
+    "toml_name",
 ]
 
 
@@ -87,72 +88,23 @@ class MqttSettings(_Section):
         return v
 
 
-class VehiclesSettings(_Section):
-    connect: list[str] = Field(
-        default_factory=list,
-        description="MAVLink URLs (udpin:/udpout:/tcp:); empty: fly the embedded mock SITL",
-    )
-    live: bool = Field(default=False, description="allow arming and mode changes of real vehicles")
-    pursuers: list[int] | None = Field(default=None, description="pursuer system ids")
-    targets: list[int] | None = Field(default=None, description="target system ids")
-    takeoff: bool = Field(default=False, description="arm and take off grounded pursuers")
-    signing_key_file: Path | None = Field(
-        default=None, description="MAVLink 2 signing key file (also given to the embedded mock)"
-    )
+#: ``[vehicles]``: the engagement spec's own model (links or the embedded mock, roster,
+#: take-off, signing); ``[safety]`` and ``[faults]`` are the spec's too.
+VehiclesSettings = VehiclesSpec
+SafetySettings = SafetyConfig
 
 
 class EngagementSettings(_Section):
-    scenario: str = Field(default="5v2", description="scenario of engagements started without one")
-    policy: str = Field(default="heuristic", description="policy at start: heuristic, brnn, a path")
-    speedup: float = Field(default=1.0, gt=0, le=1000, description="simulated time (mock only)")
-    rate_hz: float | None = Field(default=None, gt=0, le=1000, description="default: 1/dt_s")
+    """``[engagement]``: the spec's own keys (the default of every engagement) and
+    ``autostart``, the one key that is serve's alone."""
+
+    scenario: str = EngagementSpec.model_fields["scenario"]  # type: ignore[assignment]
+    policy: str | None = EngagementSpec.model_fields["policy"]  # type: ignore[assignment]
+    seed: int = EngagementSpec.model_fields["seed"]  # type: ignore[assignment]
+    speedup: float = EngagementSpec.model_fields["speedup"]  # type: ignore[assignment]
+    rate_hz: float | None = EngagementSpec.model_fields["rate_hz"]  # type: ignore[assignment]
+    record_dir: Path | None = EngagementSpec.model_fields["record_dir"]  # type: ignore[assignment]
     autostart: bool = Field(default=False, description="start one engagement when serve starts")
-    record_dir: Path | None = Field(
-        default=None, description="a flight record (tlog, result, trajectory) per engagement here"
-    )
-
-
-_SAFE = SafetyConfig()
-
-
-class SafetySettings(_Section):
-    """The safety layer between the policy and the links (:mod:`swarmctl.safety`).
-
-    Each value is checked on its own here; against the arena (a fence at most half its
-    radius inside the wall, ...) when ``serve`` starts and when an engagement starts.
-    """
-
-    enabled: bool = Field(
-        default=_SAFE.enabled, description="false: no geofence, no separation (warned loudly)"
-    )
-    fence_margin_m: float = Field(
-        default=_SAFE.fence_margin_m, description="geofence this far inside the arena's wall"
-    )
-    vertical_margin_m: float = Field(
-        default=_SAFE.vertical_margin_m, description="and above its floor, below its ceiling"
-    )
-    min_separation_m: float = Field(
-        default=_SAFE.min_separation_m, description="closest two pursuers may come (0: off)"
-    )
-    reaction_s: float = Field(
-        default=_SAFE.reaction_s, description="flight before a correction bites (<= 5 s)"
-    )
-    horizon_s: float = Field(
-        default=_SAFE.horizon_s, description="near misses predicted this far ahead (<= 30 s)"
-    )
-
-    @field_validator(
-        "fence_margin_m", "vertical_margin_m", "min_separation_m", "reaction_s", "horizon_s"
-    )
-    @classmethod
-    def _usable(cls, v: float, info: ValidationInfo) -> float:
-        try:
-            return SafetyConfig.check_value(str(info.field_name), v)
-        except SafetySettingError as exc:
-            raise ValueError(exc.problem) from None
-
-    def to_config(self) -> SafetyConfig:
-        return SafetyConfig(**self.model_dump())
 
 
 class ServeSettings(BaseSettings):
@@ -164,13 +116,12 @@ class ServeSettings(BaseSettings):
 
     api: ApiSettings = Field(default_factory=ApiSettings)
     mqtt: MqttSettings = Field(default_factory=MqttSettings)
-    vehicles: VehiclesSettings = Field(default_factory=VehiclesSettings)
+    vehicles: VehiclesSpec = Field(default_factory=VehiclesSpec)
     engagement: EngagementSettings = Field(default_factory=EngagementSettings)
-    safety: SafetySettings = Field(default_factory=SafetySettings)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
     faults: FaultConfig = Field(
         default_factory=FaultConfig,
-        description="what the embedded mock SITL injects (sitl_mock.mavlink.faults); "
-        "refused with vehicles.connect",
+        description="what the embedded mock SITL injects; refused with vehicles.connect",
     )
 
     @classmethod
@@ -185,19 +136,40 @@ class ServeSettings(BaseSettings):
         # The file's values arrive as init kwargs; the environment overrides them.
         return (env_settings, init_settings)
 
+    def spec(self) -> EngagementSpec:
+        """The engagement spec these settings describe (every engagement's default);
+        a :class:`~swarmctl.spec.SpecError` names its keys as this file writes them
+        (:func:`toml_name`)."""
+        eng = self.engagement.model_dump(exclude_unset=True, exclude={"autostart"})
+        return EngagementSpec.build(
+            eng
+            | {
+                "vehicles": self.vehicles.model_dump(exclude_unset=True),
+                "safety": self.safety.model_dump(exclude_unset=True),
+                "faults": self.faults.model_dump(exclude_unset=True),
+            }
+        )
+
     @property
     def token(self) -> str | None:
         return self.api.token.get_secret_value() if self.api.token is not None else None
 
 
+def toml_name(field: str) -> str:
+    """A spec field as ``swarmctl.toml`` writes it: the spec's own keys live in
+    ``[engagement]``, its sections are the file's."""
+    if not field:
+        return "(top level)"
+    head = field.split(".", 1)[0]
+    return field if head in ("vehicles", "safety", "faults") else f"engagement.{field}"
+
+
 def _describe(exc: ValidationError) -> list[str]:
     out = []
-    for err in exc.errors():
-        field = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = str(err["msg"]).removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
+    for field, msg in problems_of(exc):
+        if msg.startswith("unknown key"):
             msg = "unknown key (check its spelling; see deploy/swarmctl.toml)"
-        out.append(f"{field}: {msg}")
+        out.append(f"{field or '(top level)'}: {msg}")
     return out
 
 

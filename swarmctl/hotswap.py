@@ -467,6 +467,17 @@ class PolicyManager:
         if self._on_change is not None:
             self._on_change(entry, record)
 
+    async def select(self, spec: str, scenario: Scenario) -> PolicyRecord:
+        """Swap to the policy ``spec`` names (``heuristic``, ``brnn``, a path), built
+        for ``scenario``; a :class:`~policy.registry.PolicySpecError` leaves all as it was."""
+        async with self._lock:
+            record = await asyncio.to_thread(builtin_record, spec, scenario)
+            if record.id != self.current.id:
+                self._apply("swap", record)
+            else:
+                self.current = record
+            return self.current
+
     async def rebuild_for(self, scenario: Scenario) -> PolicyRecord:
         """The current policy re-made for a new engagement's ``scenario`` (same id)."""
         async with self._lock:

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationInfo, field_validator
 
 from swarmcore.kinematics import GRAVITY_M_S2, ActionBounds
 from swarmcore.scenario import Scenario
@@ -58,31 +59,48 @@ class SafetySettingError(ValueError):
         super().__init__(f"safety {key}: {problem}")
 
 
-@dataclass(frozen=True)
-class SafetyConfig:
-    """``fence_margin_m``: how far inside the arena's wall the fence stands;
+class SafetyConfig(BaseModel):
+    """The safety layer's settings: one model for the layer, ``swarmctl.toml``'s
+    ``[safety]``, the engagement spec and a REST start request (unknown keys refused).
+
+    ``fence_margin_m``: how far inside the arena's wall the fence stands;
     ``vertical_margin_m``: how far above its floor and below its ceiling;
     ``min_separation_m``: the closest two pursuers may come (0: separation off);
     ``reaction_s``: the flight time before a correction bites (attitude lag, latency,
     one tick); ``horizon_s``: how far ahead near misses are predicted.
-    ``enabled=False`` flies the policy's actions unchanged (counted, never corrected)."""
+    ``enabled=False`` flies the policy's actions unchanged (counted, never corrected).
+    Each value is checked on its own here, against the arena by :meth:`check`."""
 
-    enabled: bool = True
-    fence_margin_m: float = 20.0
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: StrictBool = Field(
+        default=True, description="false: no geofence, no separation (warned loudly)"
+    )
+    fence_margin_m: float = Field(
+        default=20.0, description="geofence this far inside the arena's wall, m"
+    )
     # Floor and ceiling: the world already clamps every vehicle to the arena's band, and
     # evaders hug the ceiling. A fence 20 m inside it kept pursuers (plus their stopping
     # distance) out of capture range below them, and cut the rule-based pursuer's
     # 3v1-fan success from 77 % to 50 % in the batched world; 2 m costs nothing.
-    vertical_margin_m: float = 2.0
-    min_separation_m: float = 8.0  # well inside capture radius x 2: teams still close in
-    reaction_s: float = 0.8
-    horizon_s: float = 2.0  # how far ahead pursuer-pursuer closest approaches are predicted
+    vertical_margin_m: float = Field(
+        default=2.0, description="and above its floor, below its ceiling, m"
+    )
+    # well inside capture radius x 2: teams still close in
+    min_separation_m: float = Field(
+        default=8.0, description="closest two pursuers may come, m (0: off)"
+    )
+    reaction_s: float = Field(default=0.8, description="flight before a correction bites (<= 5 s)")
+    # how far ahead pursuer-pursuer closest approaches are predicted
+    horizon_s: float = Field(default=2.0, description="near misses predicted this far ahead")
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.enabled, bool):
-            raise SafetySettingError("enabled", f"must be true or false, got {self.enabled!r}")
-        for name in SAFETY_KEYS[1:]:
-            self.check_value(name, getattr(self, name))
+    @field_validator(*SAFETY_KEYS[1:], mode="before")
+    @classmethod
+    def _usable(cls, v: Any, info: ValidationInfo) -> float:
+        try:
+            return cls.check_value(str(info.field_name), v)
+        except SafetySettingError as exc:
+            raise ValueError(exc.problem) from None
 
     @staticmethod
     def check_value(name: str, v: object) -> float:
@@ -118,7 +136,7 @@ class SafetyConfig:
         return self
 
     def as_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in SAFETY_KEYS}
+        return self.model_dump()
 
 
 @dataclass

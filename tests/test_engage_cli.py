@@ -88,7 +88,7 @@ async def test_bad_arguments_are_refused_clearly() -> None:
     code, _, err = await _run("engage", "--connect", "serial:/dev/ttyS0")
     assert code == 2 and "udpin:HOST:PORT" in err
     code, _, err = await _run("engage", "--connect", "udpin:127.0.0.1:14550", "--speedup", "4")
-    assert code == 2 and "--speedup only applies" in err
+    assert code == 2 and "--speedup: only applies" in err
     code, _, err = await _run("engage", "--policy", "nonsense")
     assert code == 2 and "unknown policy" in err
     code, _, err = await _run("engage", "--scenario", "3v1-fan", "--pursuers", "1,2")

@@ -36,6 +36,7 @@ from swarmctl.controller import Controller
 from swarmctl.engagement import EngagementResult, Event
 from swarmctl.errors import SwarmctlError
 from swarmctl.hotswap import HotSwapError, PolicyManager
+from swarmctl.spec import Engagement
 
 __all__ = [
     "EngagementHost",
@@ -50,12 +51,23 @@ log = logging.getLogger(__name__)
 
 State = Literal["idle", "starting", "running", "stopping", "finished"]
 
-#: ``launcher(scenario, policy, seed, on_event, on_start, request)`` checks the request's
-#: settings at once (raising a :class:`HostError`) and returns the flight to await.
-Launcher = Callable[
-    [Scenario, Policy, int, Callable[[Event], None], Callable[..., None], StartEngagement],
-    Coroutine[Any, Any, EngagementResult],
-]
+class Launcher(Protocol):
+    """What ``swarmctl serve`` flies engagements with (``launchers.SpecLauncher``).
+
+    ``plan(request, default)`` checks the request against serve's spec at once (raising
+    a :class:`HostError`) and resolves it (``default``: the scenario already loaded for
+    requests that name none); ``fly(plan, policy, on_event, on_start)`` is the flight."""
+
+    def plan(self, request: StartEngagement | None, default: Scenario | None = None) -> Engagement:
+        ...
+
+    def fly(
+        self,
+        plan: Engagement,
+        policy: Policy,
+        on_event: Callable[[Event], None],
+        on_start: Callable[..., None],
+    ) -> Coroutine[Any, Any, EngagementResult]: ...
 
 
 class TickSink(Protocol):
@@ -81,9 +93,11 @@ class StartRefused(HostError):
     code = "start_refused"
 
 
-class BadScenario(HostError):
+class BadPolicy(HostError):
+    """A start request names a policy that cannot fly its scenario (400)."""
+
     status_code = 400
-    code = "bad_scenario"
+    code = "bad_policy"
 
 
 class EngagementHost:
@@ -110,6 +124,7 @@ class EngagementHost:
         self.tick_sinks: list[TickSink] = []
         self._task: asyncio.Task[Any] | None = None
         self._running_scenario: Scenario | None = None
+        self._starting_policy: str | None = None  # what start() set flying, until it ticks
 
     # ------------------------------------------------------------ engagement hooks
     def on_start(self, bridge: Bridge, _sitl: object = None) -> None:
@@ -207,7 +222,9 @@ class EngagementHost:
     def info(self) -> EngagementInfo:
         ctl = self.controller()
         res = self.result
-        policy = ctl.policy.name if ctl is not None else (res.policy if res else None)
+        policy = (
+            ctl.policy.name if ctl is not None else (res.policy if res else self._starting_policy)
+        )
         return EngagementInfo(
             state=self.state,
             scenario=self.scenario_label,
@@ -257,7 +274,12 @@ class EngagementHost:
 
     # ------------------------------------------------------------ what the API asks
     async def start(self, req: StartEngagement, policies: PolicyManager) -> EngagementInfo:
-        from swarmcore import ScenarioError, load_scenario
+        """Start the engagement ``req`` asks for (its keys over serve's spec).
+
+        Every check runs before any state changes: a refusal (400 naming the key, 409)
+        leaves the last engagement's result in place. A request naming a ``policy``
+        swaps to it (in the swap history, so a rollback restores the one before)."""
+        from policy.registry import PolicySpecError
 
         if self.launcher is None:
             raise StartRefused(
@@ -266,24 +288,24 @@ class EngagementHost:
             )
         if self.flying:
             raise StartRefused(f"an engagement is already {self.state}: stop it first")
+        plan = self.launcher.plan(req, self.default_scenario)
+        scenario = plan.scenario
         try:
-            scenario = load_scenario(req.scenario) if req.scenario else self.default_scenario
-        except ScenarioError as exc:
-            raise BadScenario(str(exc)) from exc
-        try:
-            record = await policies.rebuild_for(scenario)
+            if req.policy is not None:
+                record = await policies.select(req.policy, scenario)
+            else:
+                record = await policies.rebuild_for(scenario)
+        except PolicySpecError as exc:
+            raise BadPolicy(f"policy: {exc}") from exc
         except HotSwapError as exc:
             raise StartRefused(
                 f"the active policy cannot fly {scenario.name}: {exc.reason}"
             ) from exc
         if self.flying:  # another start won the race while the policy was rebuilt
             raise StartRefused(f"an engagement is already {self.state}: stop it first")
-        # The request's safety settings and faults are checked here, before any state
-        # changes (a 400 leaves the last engagement's result in place).
-        flight = self.launcher(
-            scenario, record.policy, req.seed, self.on_event, self.on_start, req
-        )
+        flight = self.launcher.fly(plan, record.policy, self.on_event, self.on_start)
         self.result, self.stop_reason = None, None
+        self._starting_policy = record.name
         self.events.clear()
         self.scenario_label = scenario.label
         self._running_scenario = scenario

@@ -1,14 +1,12 @@
-"""Launchers for ``swarmctl serve``: how one engagement is flown when REST asks for it.
+"""How ``swarmctl serve`` flies one engagement when REST asks for it.
 
-- :func:`embedded_launcher`: against a fresh embedded mock SITL on loopback (the default);
-- :func:`links_launcher`: over configured MAVLink links to real vehicles (or SITL), which
-  arms and switches modes only when ``live`` is set.
+:class:`SpecLauncher` holds serve's :class:`~swarmctl.spec.EngagementSpec` (built from
+``swarmctl.toml``); each start request's keys overlay it (:meth:`SpecLauncher.plan`),
+validated by the same model and checks as ``engage``'s flags, before anything flies (400
+naming the key). Whether the engagement flies the embedded mock or the configured links
+is the spec's ``vehicles.connect``; :func:`~swarmctl.flight.fly` flies either.
 
-Each engagement's safety settings and (embedded only) mock faults are serve's config with
-the start request's keys over it, validated when the request arrives (400 naming the key
-and its bound), before anything flies.
-
-With a ``record_dir`` every engagement leaves a flight record in its own folder
+With ``record_dir`` set every engagement leaves a flight record in its own folder
 ``<record_dir>/<UTC time>-<scenario>/``: the .tlog (every frame, as it is flown), then
 ``result.json`` and ``trajectory.png`` when it ends, also when it ends by SIGTERM.
 """
@@ -19,20 +17,25 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import AsyncIterator, Callable, Coroutine, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from policy.base import Policy
-from swarmcore.clock import ScaledClock
-from swarmcore.faults import FaultConfig
 from swarmcore.scenario import Scenario
-from swarmctl.api.host import HostError, Launcher
+from swarmctl.api.host import HostError
 from swarmctl.api.models import StartEngagement
-from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
+from swarmctl.engagement import EngagementConfig, EngagementResult, Event
 from swarmctl.safety import SafetyConfig
+from swarmctl.spec import Engagement, EngagementSpec, SpecError
 
-__all__ = ["BadStartRequest", "EmbeddedLauncher", "embedded_launcher", "links_launcher"]
+__all__ = [
+    "BadStartRequest",
+    "EmbeddedLauncher",
+    "SpecLauncher",
+    "embedded_launcher",
+    "links_launcher",
+]
 
 log = logging.getLogger(__name__)
 
@@ -62,126 +65,74 @@ async def _flight_record(
 
 
 class BadStartRequest(HostError):
-    """The start request's safety settings or faults cannot fly this scenario (400)."""
+    """The start request cannot fly: a setting the scenario cannot take, faults with
+    real vehicles, an unknown scenario or policy (400)."""
 
     status_code = 400
     code = "bad_settings"
 
 
-def _settings(
-    scenario: Scenario,
-    request: StartEngagement | None,
-    safety: SafetyConfig | None,
-    faults: FaultConfig | None,
-    *,
-    embedded: bool,
-) -> tuple[SafetyConfig, FaultConfig | None]:
-    """This engagement's safety settings and faults: the request's keys over the
-    launcher's (serve's config), validated by the builders ``engage`` uses."""
-    from swarmctl.faults_cli import FaultOptionError, build_faults, build_safety
+class SpecLauncher:
+    """Flies each engagement of ``swarmctl serve`` (see the module doc).
 
-    req = request or StartEngagement()
-    try:
-        safe = build_safety(
-            req.overrides("safety"), scenario, names=lambda k: f"safety.{k}", base=safety
-        )
-        flt = faults
-        asked = req.overrides("faults")
-        if asked or faults is not None:
-            flt = build_faults(
-                asked,
-                embedded=embedded,
-                scenario=scenario,
-                names=lambda k: f"faults.{k}",
-                base=faults,
-                where="vehicles.connect (real vehicles)",
-            )
-    except FaultOptionError as exc:
-        raise BadStartRequest(str(exc)) from None
-    if not safe.enabled:
-        log.warning(
-            "SAFETY LAYER OFF for this %s engagement: no geofence, no pursuer separation",
-            scenario.name,
-        )
-    return safe, flt
-
-
-class EmbeddedLauncher:
-    """Flies each engagement against a fresh embedded mock SITL (see the module doc).
-
-    ``safety`` and ``faults``: serve's settings, which a start request's keys overlay.
-    ``last_mock_counters``: the mock's :meth:`~sitl_mock.mavlink.MockSitl.counters` at
-    the end of the latest engagement (its fault counters: datagrams lost, delayed, ...).
+    ``base``: serve's spec, which a start request's keys overlay. ``config``: the
+    lifecycle's timeouts (tests shorten them; None: from each plan).
+    ``last_mock_counters``: the embedded mock's counters at the end of the latest
+    engagement (its fault counters: datagrams lost, delayed, ...).
     """
 
-    def __init__(
-        self,
-        *,
-        speedup: float = 1.0,
-        rate_hz: float | None = None,
-        config: EngagementConfig | None = None,
-        record_dir: Path | None = None,
-        signing_key: bytes | None = None,
-        safety: SafetyConfig | None = None,
-        faults: FaultConfig | None = None,
-    ) -> None:
-        self.speedup = speedup
-        self.rate_hz = rate_hz
+    def __init__(self, base: EngagementSpec, *, config: EngagementConfig | None = None) -> None:
+        self.base = base
         self.config = config
-        self.record_dir = record_dir
-        self.signing_key = signing_key
-        self.safety = safety
-        self.faults = faults
         self.last_mock_counters: dict[str, Any] | None = None
 
-    def __call__(
-        self,
-        scenario: Scenario,
-        policy: Policy,
-        seed: int,
-        on_event: Callable[[Event], None],
-        on_start: Callable[..., None],
-        request: StartEngagement | None = None,
-    ) -> Coroutine[Any, Any, EngagementResult]:
-        """Checks the request now (a :class:`BadStartRequest`), flies when awaited."""
-        safety, faults = _settings(scenario, request, self.safety, self.faults, embedded=True)
-        return self._fly(scenario, policy, seed, on_event, on_start, safety, faults)
+    @property
+    def embedded(self) -> bool:
+        return self.base.vehicles.embedded
 
-    async def _fly(
+    def plan(self, request: StartEngagement | None, default: Scenario | None = None) -> Engagement:
+        """The engagement ``request`` asks for over serve's spec, resolved; a
+        :class:`BadStartRequest` naming the request's key otherwise (nothing changes)."""
+        req = request or StartEngagement()
+        try:
+            spec = EngagementSpec.build(req.overrides(), base=self.base)
+            same = default is not None and spec.scenario == self.base.scenario
+            plan = spec.resolve(default if same else None)
+        except SpecError as exc:
+            raise BadStartRequest(exc.render()) from None
+        if not plan.safety.enabled:
+            log.warning(
+                "SAFETY LAYER OFF for this %s engagement: no geofence, no pursuer separation",
+                plan.scenario.name,
+            )
+        return plan
+
+    async def fly(
         self,
-        scenario: Scenario,
+        plan: Engagement,
         policy: Policy,
-        seed: int,
         on_event: Callable[[Event], None],
         on_start: Callable[..., None],
-        safety: SafetyConfig,
-        faults: FaultConfig | None,
     ) -> EngagementResult:
-        from swarmctl.embedded import fly_embedded
-        from swarmctl.registry import default_roster
+        from swarmctl.flight import fly
 
         mock: list[Any] = []
 
-        def started(bridge: Any, sitl: Any) -> None:
-            mock.append(sitl)
+        def started(bridge: Any, sitl: Any = None) -> None:
+            if sitl is not None:
+                mock.append(sitl)
             on_start(bridge, sitl)
 
-        ids = default_roster(scenario)
+        ids = (plan.pursuer_ids, plan.target_ids)
         try:
-            async with _flight_record(self.record_dir, scenario, ids) as (rec, out):
-                result = await fly_embedded(
-                    scenario,
+            async with _flight_record(plan.spec.record_dir, plan.scenario, ids) as (rec, out):
+                result = await fly(
+                    plan,
                     policy,
-                    seed=seed,
-                    speedup=self.speedup,
-                    rate_hz=self.rate_hz,
-                    config=self.config,
                     recorder=rec,
                     on_event=on_event,
                     on_start=started,
-                    signing_key=self.signing_key,
-                    faults=faults,
-                    safety=safety,
+                    config=self.config,
                 )
                 out.append(result)
                 return result
@@ -190,8 +141,25 @@ class EmbeddedLauncher:
                 self.last_mock_counters = mock[0].counters()
 
 
-#: The embedded-mock launcher (the name callers and configs use).
-embedded_launcher = EmbeddedLauncher
+#: serve's launcher against the embedded mock (the name tests and benches use)
+EmbeddedLauncher = SpecLauncher
+
+
+def embedded_launcher(
+    *,
+    speedup: float = 1.0,
+    rate_hz: float | None = None,
+    config: EngagementConfig | None = None,
+    record_dir: Path | None = None,
+    safety: SafetyConfig | None = None,
+) -> SpecLauncher:
+    """A launcher flying the embedded mock with these settings (the spec's defaults
+    otherwise)."""
+    spec: dict[str, Any] = {"speedup": speedup, "rate_hz": rate_hz, "record_dir": record_dir}
+    if safety is not None:
+        spec["safety"] = safety
+    return SpecLauncher(EngagementSpec.build({k: v for k, v in spec.items() if v is not None}),
+                        config=config)
 
 
 def links_launcher(
@@ -199,57 +167,12 @@ def links_launcher(
     *,
     live: bool,
     rate_hz: float | None = None,
-    pursuer_ids: Sequence[int] | None = None,
-    target_ids: Sequence[int] | None = None,
     takeoff: bool = False,
-    record_dir: Path | None = None,
-    signing_key: bytes | None = None,
-    safety: SafetyConfig | None = None,
-) -> Launcher:
-    def launch(
-        scenario: Scenario,
-        policy: Policy,
-        seed: int,
-        on_event: Callable[[Event], None],
-        on_start: Callable[..., None],
-        request: StartEngagement | None = None,
-    ) -> Coroutine[Any, Any, EngagementResult]:
-        safe, _ = _settings(scenario, request, safety, None, embedded=False)
-        return fly(scenario, policy, seed, on_event, on_start, safe)
-
-    async def fly(
-        scenario: Scenario,
-        policy: Policy,
-        seed: int,
-        on_event: Callable[[Event], None],
-        on_start: Callable[..., None],
-        safe: SafetyConfig,
-    ) -> EngagementResult:
-        from swarmctl.bridge import Bridge
-        from swarmctl.faults_cli import signing_config
-        from swarmctl.registry import default_roster
-
-        d_p, d_t = default_roster(scenario)
-        ids = (list(pursuer_ids or d_p), list(target_ids or d_t))
-        async with _flight_record(record_dir, scenario, ids) as (rec, out):
-            bridge = Bridge(
-                scenario,
-                list(urls),
-                policy,
-                clock=ScaledClock(1.0),
-                rate_hz=rate_hz,
-                pursuer_ids=pursuer_ids,
-                target_ids=target_ids,
-                recorder=rec,
-                signing=signing_config(signing_key),
-                safety=safe,
-            )
-            async with bridge:
-                on_start(bridge)
-                # --takeoff flies to the deployment of the request's seed, as engage does.
-                cfg = EngagementConfig(allow_arm=live, takeoff=takeoff, deployment_seed=seed)
-                result = await run_engagement(bridge, cfg, on_event=on_event)
-            out.append(result)
-            return result
-
-    return launch
+    config: EngagementConfig | None = None,
+) -> SpecLauncher:
+    """A launcher flying the vehicles at ``urls`` (arming them only when ``live``)."""
+    vehicles = {"connect": list(urls), "live": live, "takeoff": takeoff}
+    spec: dict[str, Any] = {"vehicles": vehicles}
+    if rate_hz is not None:
+        spec["rate_hz"] = rate_hz
+    return SpecLauncher(EngagementSpec.build(spec), config=config)

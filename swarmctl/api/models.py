@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from swarmcore.faults import FaultConfig
-from swarmctl.config import SafetySettings
+from swarmctl.safety import SafetyConfig
+from swarmctl.spec import EngagementSpec, VehiclesSpec
 
 __all__ = [
     "EngagementInfo",
@@ -66,12 +67,49 @@ class EngagementInfo(_Model):
     events: list[EventInfo] = Field(default_factory=list, description="the most recent events")
 
 
+#: What a start request may change of serve's ``[vehicles]``: how this engagement
+#: starts, never which links it flies or whether real vehicles may be armed.
+REQUEST_VEHICLE_KEYS = (
+    "takeoff", "grounded", "deploy_tolerance_m", "autopilot", "adsb", "adsb_icao",
+)
+#: Keys only swarmctl.toml sets (a request naming one is refused, 422)
+SERVICE_ONLY_KEYS = ("connect", "live", "pursuers", "targets", "signing_key_file")
+
+VehiclesOverrides: type[BaseModel] = create_model(  # the same fields as VehiclesSpec's
+    "VehiclesOverrides",
+    __config__=ConfigDict(extra="forbid"),
+    **{  # type: ignore[call-overload]
+        k: (
+            VehiclesSpec.model_fields[k].annotation | None,
+            Field(default=None, description=VehiclesSpec.model_fields[k].description),
+        )
+        for k in REQUEST_VEHICLE_KEYS
+    },
+)
+
+
+def _spec_field(name: str) -> Any:
+    f = EngagementSpec.model_fields[name]
+    return Field(default=None, description=f"{f.description} (default: serve's)")
+
+
 class StartEngagement(_Model):
-    scenario: str | None = Field(
-        default=None, description="built-in scenario name or TOML path (default: the configured)"
+    """A start request: any key of the engagement spec (``swarmctl engage``'s options,
+    ``swarmctl.toml``'s sections) over serve's configuration, for this engagement only;
+    validated as the spec is, against the scenario's arena (400 names the key)."""
+
+    scenario: str | None = _spec_field("scenario")
+    policy: str | None = _spec_field("policy")
+    seed: int | None = Field(default=None, ge=0, description="deployment seed (and the mock's)")
+    speedup: float | None = _spec_field("speedup")
+    rate_hz: float | None = _spec_field("rate_hz")
+    vehicles: VehiclesOverrides | None = Field(  # type: ignore[valid-type]
+        default=None,
+        description="how this engagement starts: "
+        + ", ".join(REQUEST_VEHICLE_KEYS)
+        + " (links, live and the roster are serve's configuration)",
     )
-    seed: int = Field(default=0, ge=0, description="mock SITL deployment seed")
-    safety: SafetySettings | None = Field(
+    safety: SafetyConfig | None = Field(
         default=None,
         description="safety layer settings of this engagement: the keys given replace "
         "serve's [safety] ones; checked against the scenario's arena (400 names the key "
@@ -84,10 +122,22 @@ class StartEngagement(_Model):
         "refused (400) when serve flies real vehicles",
     )
 
-    def overrides(self, part: Literal["safety", "faults"]) -> dict[str, Any]:
-        """The keys of ``safety`` or ``faults`` this request set (what overlays serve's)."""
-        m = getattr(self, part)
-        return {} if m is None else {k: getattr(m, k) for k in m.model_fields_set}
+    @model_validator(mode="before")
+    @classmethod
+    def _service_only(cls, data: Any) -> Any:
+        veh = data.get("vehicles") if isinstance(data, dict) else None
+        if isinstance(veh, dict):
+            fixed = [k for k in SERVICE_ONLY_KEYS if k in veh]
+            if fixed:
+                raise ValueError(
+                    f"vehicles.{fixed[0]} is serve's configuration (swarmctl.toml "
+                    "[vehicles]); a start request cannot change it"
+                )
+        return data
+
+    def overrides(self) -> dict[str, Any]:
+        """The keys this request set, in the spec's shape (what overlays serve's)."""
+        return self.model_dump(exclude_unset=True, exclude_none=True)
 
 
 class StatusInfo(_Model):

@@ -21,24 +21,10 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from swarmctl.commands._common import SCENARIO_HELP, fail, scenario_or_exit
+from swarmctl.commands._common import SCENARIO_HELP, fail
+from swarmctl.faults_cli import ENGAGE_FAULT_FLAGS, ENGAGE_SAFETY_FLAGS
 
 log = logging.getLogger(__name__)
-
-
-def _default_policy(scenario_name: str) -> tuple[str, str]:
-    """``brnn`` when a checkpoint ships for the scenario, else ``heuristic`` (and why)."""
-    try:
-        from policy.learned import shipped_checkpoint
-
-        if shipped_checkpoint("brnn", scenario_name) is not None:
-            return "brnn", "the shipped brnn checkpoint"
-    except ImportError:
-        pass
-    return (
-        "heuristic",
-        f"no brnn checkpoint ships for {scenario_name}: flying the rule-based pursuer",
-    )
 
 
 def _adsb_targets(text: str | None) -> tuple[bool, list[int] | None]:
@@ -95,22 +81,14 @@ class _View:
 
 
 async def _fly(
-    args: dict[str, Any], scenario: Any, policy: Any, view: _View | None, recorder: Any
+    plan: Any, policy: Any, view: _View | None, recorder: Any, cp: Any
 ) -> Any:
-    from swarmcore.clock import ScaledClock
-    from swarmctl.bridge import Bridge
-    from swarmctl.embedded import fly_embedded
-    from swarmctl.engagement import EngagementConfig, run_engagement
-    from swarmctl.faults_cli import signing_config
+    """Fly ``plan`` with the live view and the control plane (``--api``/``--mqtt``)
+    hooked to it."""
+    from swarmctl.api.engage_hook import fly_tracked
+    from swarmctl.flight import fly
 
-    cfg = EngagementConfig(
-        allow_arm=args["live"] or not args["connect"],
-        takeoff=args["takeoff"],
-        deployment_seed=args["seed"],
-        deploy_tolerance_m=args.get("deploy_tolerance", 5.0),
-    )
     on_event = view.on_event if view else None
-    cp = args.get("control_plane")  # swarmctl.api.engage_hook: --api / --mqtt
     if cp is not None:
         on_event = cp.chain_event(on_event)
     live_ctx: Any = contextlib.nullcontext()
@@ -129,52 +107,41 @@ async def _fly(
 
     if cp is not None:
         start = cp.chain_start(start)
-    from swarmctl.api.engage_hook import fly_tracked
-
     if view is not None:
         live_ctx = Live(view.render(), console=Console(stderr=True), refresh_per_second=4)
     with live_ctx:
         try:
-            if not args["connect"]:
-                return await fly_tracked(cp, fly_embedded(
-                    scenario,
-                    policy,
-                    seed=args["seed"],
-                    speedup=args["speedup"],
-                    rate_hz=args["rate"],
-                    config=cfg,
-                    recorder=recorder,
-                    on_event=on_event,
-                    on_start=start,
-                    pursuer_ids=args["pursuers"],
-                    target_ids=args["targets"],
-                    signing_key=args.get("signing_key"),
-                    adsb=args.get("adsb", False),
-                    adsb_icao=args.get("adsb_icao"),
-                    faults=args.get("faults"),
-                    safety=args.get("safety"),
-                    grounded=args.get("grounded", False),
-                ))
-            bridge = Bridge(
-                scenario,
-                args["connect"],
-                policy,
-                clock=ScaledClock(1.0),
-                rate_hz=args["rate"],
-                recorder=recorder,
-                pursuer_ids=args["pursuers"],
-                target_ids=args["targets"],
-                signing=signing_config(args.get("signing_key")),
-                adsb_icao=args.get("adsb_icao"),
-                safety=args.get("safety"),
+            return await fly_tracked(
+                cp, fly(plan, policy, recorder=recorder, on_event=on_event, on_start=start)
             )
-            async with bridge:
-                start(bridge)
-                return await fly_tracked(cp, run_engagement(bridge, cfg, on_event=on_event))
         finally:
             if refresher is not None:
                 refresher.cancel()
                 live_ctx.update(view.render())  # type: ignore[union-attr]  # the final state
+
+
+#: EngagementSpec field -> the flag that sets it (every refusal names what was typed)
+FLAGS = {
+    "scenario": "--scenario",
+    "policy": "--policy",
+    "seed": "--seed",
+    "speedup": "--speedup",
+    "rate_hz": "--rate",
+    "record_dir": "--record",
+    "vehicles.connect": "--connect",
+    "vehicles.live": "--live",
+    "vehicles.pursuers": "--pursuers",
+    "vehicles.targets": "--targets",
+    "vehicles.adsb": "--targets adsb",
+    "vehicles.adsb_icao": "--targets adsb:",
+    "vehicles.takeoff": "--takeoff",
+    "vehicles.grounded": "--grounded",
+    "vehicles.deploy_tolerance_m": "--deploy-tolerance",
+    "vehicles.autopilot": "--autopilot",
+    "vehicles.signing_key_file": "--signing-key",
+    **{f"safety.{k}": v for k, v in ENGAGE_SAFETY_FLAGS.items()},
+    **{f"faults.{k}": v for k, v in ENGAGE_FAULT_FLAGS.items()},
+}
 
 
 def engage(
@@ -225,6 +192,11 @@ def engage(
         "--grounded",
         help="Embedded mock only: its pursuers start disarmed on the ground below their "
         "deployment (without --takeoff the engagement waits for them, then times out).",
+    ),
+    autopilot: str = typer.Option(
+        "px4",
+        "--autopilot",
+        help="Embedded mock only: the autopilot its vehicles behave as (px4 or ardupilot).",
     ),
     deploy_tolerance: float = typer.Option(
         5.0,
@@ -281,100 +253,76 @@ def engage(
         False, "--no-safety", help="DANGER: no geofence, no separation (warned loudly)."
     ),
 ) -> None:
-    """Fly one engagement: the policy at the control rate, SET_ATTITUDE_TARGET over MAVLink."""
+    """Fly one engagement: the policy at the control rate, SET_ATTITUDE_TARGET over MAVLink.
+
+    Every option lands in one EngagementSpec (swarmctl/spec.py), the model that
+    swarmctl.toml and POST /engagements build too; a refusal names the flag.
+    """
     import torch
 
     from policy.registry import PolicySpecError, resolve_policy
     from swarmctl.errors import LinkError
-    from swarmctl.link import parse_link_url
     from swarmctl.record import TlogWriter, write_record
-    from swarmctl.registry import default_roster, parse_id_list
+    from swarmctl.registry import parse_id_list
+    from swarmctl.spec import EngagementSpec, SpecError, default_policy
 
     torch.set_num_threads(1)  # one small batch per tick: threads only add jitter
-    sc = scenario_or_exit(scenario)
     err = Console(stderr=True)
-    if connect:
-        for url in connect:
-            try:
-                parse_link_url(url)
-            except LinkError as exc:
-                fail(str(exc))
-        if speedup != 1.0:
-            fail("--speedup only applies to the embedded mock SITL; real vehicles fly in real time")
-        if grounded:
-            fail(
-                "--grounded starts the embedded mock's pursuers on the ground; real "
-                "vehicles are where they are"
-            )
-    if not (math.isfinite(deploy_tolerance) and deploy_tolerance > 0):
-        fail(f"--deploy-tolerance must be a positive number of metres, got {deploy_tolerance}")
-    if not (math.isfinite(speedup) and 0 < speedup <= 1000):
-        fail(f"--speedup must be in (0, 1000], got {speedup}")
-    if rate is not None and not (0 < rate <= 1000):
-        fail(f"--rate must be in (0, 1000] Hz, got {rate}")
+    margins = (fence_margin_m, vertical_margin_m, separation_m)
+    if no_safety and any(v is not None for v in margins):
+        fail("--no-safety turns the safety layer off: its margins cannot be set with it")
     try:
         p_ids = parse_id_list(pursuers, "--pursuers") if pursuers else None
         adsb, adsb_icao = _adsb_targets(targets)
         t_ids = parse_id_list(targets, "--targets") if targets and not adsb else None
     except ValueError as exc:
         fail(str(exc))
-    if adsb and connect and adsb_icao is None:
-        fail(
-            "--targets adsb with --connect needs the targets' ICAO addresses "
-            "(--targets adsb:HEX,HEX): only the embedded mock's are known"
-        )
-    if adsb_icao is not None and len(adsb_icao) != sc.n_evaders:
-        fail(
-            f"scenario {sc.name} flies {sc.n_evaders} target(s); --targets adsb: names "
-            f"{len(adsb_icao)} ICAO address(es)"
-        )
-    if not connect and (p_ids or t_ids):
-        fail(
-            "--pursuers/--targets renumber real vehicles; the embedded mock numbers its own "
-            "(pursuers 1..N, targets 101..)"
-        )
-    d_p, d_t = default_roster(sc)
-    p_ids, t_ids = p_ids or d_p, t_ids or d_t
-    if len(p_ids) != sc.n_pursuers or len(t_ids) != sc.n_evaders:
-        fail(
-            f"scenario {sc.name} flies {sc.n_pursuers} pursuers and {sc.n_evaders} targets; "
-            f"got {len(p_ids)} pursuer id(s) and {len(t_ids)} target id(s)"
-        )
-    from swarmctl.faults_cli import (
-        FaultOptionError,
-        build_safety,
-        engage_faults,
-        read_signing_key,
-    )
-
-    margins = (fence_margin_m, vertical_margin_m, separation_m)
-    if no_safety and any(v is not None for v in margins):
-        fail("--no-safety turns the safety layer off: its margins cannot be set with it")
-    fault_values = {
-        "loss_pct": loss,
-        "latency_ms": latency_ms,
-        "jitter_ms": jitter_ms,
-        "reorder": reorder,
-        "telemetry_rate_factor": telemetry_rate_factor,
-        "telemetry_rate_from_s": telemetry_rate_from_s,
-        "kill": kill_vehicle or [],
-        "refuse_modes": refuse_modes or [],
-        "gps_glitch": gps_glitch or [],
-        "seed": fault_seed,
-    }
-    safety_values = {
-        "fence_margin_m": fence_margin_m,
-        "vertical_margin_m": vertical_margin_m,
-        "min_separation_m": separation_m,
+    given: dict[str, Any] = {
+        "scenario": scenario,
+        "policy": policy,
+        "seed": seed,
+        "speedup": speedup,
+        "rate_hz": rate,
+        "record_dir": record,
+        "vehicles": {
+            "connect": connect or [],
+            "live": live,
+            "pursuers": p_ids,
+            "targets": t_ids,
+            "adsb": adsb,
+            "adsb_icao": adsb_icao,
+            "takeoff": takeoff,
+            "grounded": grounded,
+            "deploy_tolerance_m": deploy_tolerance,
+            "autopilot": autopilot,
+            "signing_key_file": signing_key,
+        },
+        "safety": {
+            "enabled": not no_safety,
+            "fence_margin_m": fence_margin_m,
+            "vertical_margin_m": vertical_margin_m,
+            "min_separation_m": separation_m,
+        },
+        "faults": {
+            "loss_pct": loss,
+            "latency_ms": latency_ms,
+            "jitter_ms": jitter_ms,
+            "reorder": reorder,
+            "telemetry_rate_factor": telemetry_rate_factor,
+            "telemetry_rate_from_s": telemetry_rate_from_s,
+            "kill": kill_vehicle or [],
+            "refuse_modes": refuse_modes or [],
+            "gps_glitch": gps_glitch or [],
+            "seed": fault_seed,
+        },
     }
     try:
-        key = read_signing_key(signing_key)
-        faults = engage_faults(fault_values, embedded=not connect, scenario=sc)
-        safety = build_safety(safety_values | {"enabled": not no_safety}, sc)
-    except FaultOptionError as exc:
-        fail(str(exc))
+        plan = EngagementSpec.build(_given(given)).resolve()
+    except SpecError as exc:
+        fail(exc.render(FLAGS))
+    sc, spec = plan.scenario, plan.spec
     if no_safety:
-        Console(stderr=True).print(
+        err.print(
             "[bold red]WARNING: --no-safety: the safety layer is OFF. No geofence, no "
             "pursuer separation: the policy's commands go to the "
             f"{'REAL VEHICLES' if connect else 'vehicles'} unchanged.[/]"
@@ -386,10 +334,9 @@ def engage(
     except ValueError as exc:
         fail(str(exc))
     if policy is None:
-        policy, why = _default_policy(sc.name)
-        err.print(f"policy: {policy} ({why})")
+        err.print(f"policy: {plan.policy} ({default_policy(sc.name)[1]})")
     try:
-        pol = resolve_policy(policy, sc)
+        pol = resolve_policy(plan.policy, sc)
     except PolicySpecError as exc:
         fail(str(exc))
     if connect and not live:
@@ -398,46 +345,42 @@ def engage(
             "check their telemetry, but refuses to arm or switch modes of real vehicles."
         )
     tlog = None
-    if record is not None:
-        record.mkdir(parents=True, exist_ok=True)
-        tlog = TlogWriter(record / "engagement.tlog")
+    if spec.record_dir is not None:
+        spec.record_dir.mkdir(parents=True, exist_ok=True)
+        tlog = TlogWriter(spec.record_dir / "engagement.tlog")
     view = None if as_json or not err.is_terminal else _View()
-    args = {
-        "connect": connect or [],
-        "live": live,
-        "takeoff": takeoff,
-        "grounded": grounded or (takeoff and not connect),
-        "deploy_tolerance": deploy_tolerance,
-        "seed": seed,
-        "speedup": speedup,
-        "rate": rate,
-        "pursuers": p_ids,
-        "targets": t_ids,
-        "adsb": adsb,
-        "adsb_icao": adsb_icao,
-        "signing_key": key,
-        "faults": faults,
-        "safety": safety,
-    }
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         from swarmctl.api.engage_hook import with_control_plane
 
         def flight(cp: Any) -> Any:
-            return _fly(args | {"control_plane": cp}, sc, pol, view, tlog)
+            return _fly(plan, pol, view, tlog, cp)
 
-        result = asyncio.run(with_control_plane(cp_opts, sc, pol, policy, flight))
+        result = asyncio.run(with_control_plane(cp_opts, sc, pol, plan.policy, flight))
     except LinkError as exc:
         fail(str(exc))
     finally:
         if tlog is not None:
             tlog.close()
-    paths = write_record(record, result, p_ids, t_ids) if record is not None else {}
+    paths = (
+        write_record(spec.record_dir, result, plan.pursuer_ids, plan.target_ids)
+        if spec.record_dir is not None
+        else {}
+    )
     if as_json:
         print(json.dumps(result.as_dict() | ({"record": paths} if paths else {})))
     else:
         _summary(result, paths)
     raise typer.Exit(0 if result.outcome != "aborted" else 1)
+
+
+def _given(values: dict[str, Any]) -> dict[str, Any]:
+    """The options the user set: None (an option left out) keeps the spec's default."""
+    return {
+        k: _given(v) if isinstance(v, dict) else v
+        for k, v in values.items()
+        if v is not None
+    }
 
 
 def _summary(result: Any, paths: dict[str, str]) -> None:

@@ -25,63 +25,25 @@ log = logging.getLogger(__name__)
 
 
 def build_launcher(settings: Any, scenario: Any, err: Console) -> Any:
-    """The launcher of ``settings`` (embedded mock, or the configured links), its safety
-    settings and faults checked against the default ``scenario`` (exit 2 naming the key;
-    each engagement's scenario is checked again when it starts)."""
-    from swarmctl.api.launchers import embedded_launcher, links_launcher
-    from swarmctl.engagement import EngagementConfig
-    from swarmctl.faults_cli import (
-        FaultOptionError,
-        build_faults,
-        build_safety,
-        read_signing_key,
-    )
+    """serve's launcher: the spec of ``settings`` (the embedded mock, or the configured
+    links) checked against the default ``scenario`` (exit 2 naming the key as the file
+    writes it; each engagement is checked again when it starts)."""
+    from swarmctl.api.launchers import SpecLauncher
+    from swarmctl.config import toml_name
+    from swarmctl.spec import SpecError
 
-    eng, veh = settings.engagement, settings.vehicles
     try:
-        signing_key = read_signing_key(veh.signing_key_file)
-    except FaultOptionError as exc:
-        fail(f"vehicles.signing_key_file: {exc.problem}")
-    try:
-        safety = build_safety(
-            settings.safety.model_dump(), scenario, names=lambda k: f"safety.{k}"
-        )
-        faults = build_faults(
-            settings.faults.model_dump(),
-            embedded=not veh.connect,
-            scenario=scenario,
-            names=lambda k: f"faults.{k}",
-            where="vehicles.connect (real vehicles)",
-        )
-    except FaultOptionError as exc:
-        fail(str(exc))
-    if not safety.enabled:
+        spec = settings.spec()
+        spec.resolve(scenario)
+    except SpecError as exc:
+        fail(exc.render(toml_name))
+    if not spec.safety.enabled:
         err.print(
             "[bold red]WARNING: safety.enabled = false: the safety layer is OFF. No "
             "geofence, no pursuer separation: the policy's commands go to the vehicles "
             "unchanged.[/]"
         )
-    if veh.connect:
-        return links_launcher(
-            veh.connect,
-            live=veh.live,
-            rate_hz=eng.rate_hz,
-            pursuer_ids=veh.pursuers,
-            target_ids=veh.targets,
-            takeoff=veh.takeoff,
-            record_dir=eng.record_dir,
-            signing_key=signing_key,
-            safety=safety,
-        )
-    return embedded_launcher(
-        speedup=eng.speedup,
-        rate_hz=eng.rate_hz,
-        config=EngagementConfig(),
-        record_dir=eng.record_dir,
-        signing_key=signing_key,
-        safety=safety,
-        faults=faults,
-    )
+    return SpecLauncher(spec)
 
 
 async def _serve(settings: Any, err: Console) -> int:
@@ -96,10 +58,13 @@ async def _serve(settings: Any, err: Console) -> int:
     scenario = scenario_or_exit(eng.scenario)
     from policy.registry import PolicySpecError
 
+    from swarmctl.spec import default_policy
+
+    policy = eng.policy or default_policy(scenario.name)[0]
     try:
-        record = builtin_record(eng.policy, scenario)
+        record = builtin_record(policy, scenario)
     except PolicySpecError as exc:
-        fail(str(exc))
+        fail(f"engagement.policy: {exc}")
     launcher = build_launcher(settings, scenario, err)
     host = EngagementHost(scenario, launcher=launcher)
     cfg = ControlPlaneConfig(
