@@ -28,7 +28,7 @@ from policy.checkpoint import MAX_CHECKPOINT_BYTES
 from swarmcore.faults import FaultConfig
 from swarmctl.errors import SwarmctlError
 from swarmctl.safety import SafetyConfig
-from swarmctl.spec import EngagementSpec, VehiclesSpec, problems_of
+from swarmctl.spec import EngagementSpec, Speedup, VehiclesSpec, problems_of
 
 __all__ = [
     "ApiSettings",
@@ -101,7 +101,7 @@ class EngagementSettings(_Section):
     scenario: str = EngagementSpec.model_fields["scenario"]  # type: ignore[assignment]
     policy: str | None = EngagementSpec.model_fields["policy"]  # type: ignore[assignment]
     seed: int = EngagementSpec.model_fields["seed"]  # type: ignore[assignment]
-    speedup: float = EngagementSpec.model_fields["speedup"]  # type: ignore[assignment]
+    speedup: Speedup = EngagementSpec.model_fields["speedup"]  # type: ignore[assignment]
     rate_hz: float | None = EngagementSpec.model_fields["rate_hz"]  # type: ignore[assignment]
     record_dir: Path | None = EngagementSpec.model_fields["record_dir"]  # type: ignore[assignment]
     autostart: bool = Field(default=False, description="start one engagement when serve starts")

@@ -67,6 +67,7 @@ async def fly(
             adsb_icao=plan.adsb_icao,
             grounded=veh.grounded or veh.takeoff,
             safety=plan.safety,
+            forward=veh.forward,
         )
     from swarmcore.clock import ScaledClock
     from swarmcore.signing import SigningConfig
@@ -84,6 +85,7 @@ async def fly(
         signing=SigningConfig(plan.signing_key) if plan.signing_key is not None else None,
         adsb_icao=plan.adsb_icao,
         safety=plan.safety,
+        forward=veh.forward,
     )
     async with bridge:
         if on_start is not None:

@@ -25,6 +25,7 @@ The layout follows ``swarmctl.toml``: the engagement's own keys at the top, then
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -50,6 +52,7 @@ __all__ = [
     "Engagement",
     "EngagementSpec",
     "SpecError",
+    "Speedup",
     "VehiclesSpec",
     "deep_merge",
     "describe_validation",
@@ -57,6 +60,24 @@ __all__ = [
 ]
 
 SysId = Annotated[int, Field(ge=1, le=254)]
+
+
+def _speedup(v: Any) -> float | str:
+    if isinstance(v, str) and v.strip().lower() == "max":
+        return "max"
+    if isinstance(v, bool) or not isinstance(v, int | float | str):
+        raise ValueError(f"must be a number in (0, 1000] or \"max\", got {v!r}")
+    try:
+        x = float(v)
+    except ValueError:
+        raise ValueError(f"must be a number in (0, 1000] or \"max\", got {v!r}") from None
+    if not (math.isfinite(x) and 0 < x <= 1000):
+        raise ValueError(f"must be a number in (0, 1000] or \"max\", got {v!r}")
+    return x
+
+
+#: ``speedup``: simulated seconds per wall second in (0, 1000], or ``"max"`` (lockstep)
+Speedup = Annotated[float | Literal["max"], BeforeValidator(_speedup)]
 Icao = Annotated[int, Field(ge=0, le=0xFFFFFF)]
 #: How a front end names a field: a mapping of dotted paths, or a function of one.
 Names = Mapping[str, str] | Callable[[str], str]
@@ -161,6 +182,12 @@ class VehiclesSpec(_Model):
         description="MAVLink 2 signing key file (32 raw bytes or 64 hex); the embedded mock "
         "gets the same key",
     )
+    forward: list[str] = Field(
+        default_factory=list,
+        description="other ground stations (udp:HOST:PORT) that get every vehicle's MAVLink "
+        "and may send to the vehicles, as mavlink-router does; a mode change from one "
+        "releases that vehicle",
+    )
 
     @field_validator("connect")
     @classmethod
@@ -173,6 +200,14 @@ class VehiclesSpec(_Model):
                 parse_link_url(url)
             except LinkError as exc:
                 raise ValueError(f"{url!r}: {exc.reason}") from None
+        return urls
+
+    @field_validator("forward")
+    @classmethod
+    def _forward(cls, urls: list[str]) -> list[str]:
+        from swarmctl.forward import parse_forward_urls
+
+        parse_forward_urls(urls)  # a ValueError naming the bad one
         return urls
 
     @field_validator("pursuers", "targets", "adsb_icao")
@@ -229,9 +264,11 @@ class EngagementSpec(_Model):
         "brnn where a checkpoint ships for the scenario, else heuristic)",
     )
     seed: int = Field(default=0, ge=0, description="deployment seed (and the mock's)")
-    speedup: float = Field(
-        default=1.0, gt=0, le=1000, allow_inf_nan=False,
-        description="simulated-time factor (embedded mock only)",
+    speedup: Speedup = Field(
+        default=1.0,
+        description="simulated seconds per wall second (embedded mock only), or \"max\": "
+        "mock and bridge in lockstep on a virtual clock, as fast as the host allows and "
+        "the same engagement for the same seed",
     )
     rate_hz: float | None = Field(
         default=None, gt=0, le=1000, allow_inf_nan=False,

@@ -73,7 +73,7 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     cfg = tmp_path / "swarmctl.toml"
     cfg.write_text(
         f'[api]\nport = {port}\n[engagement]\nscenario = "{_scenario_file(tmp_path)}"\n'
-        "speedup = 1.0\n"
+        'speedup = 1.0\npolicy = "heuristic"\n'
         "autostart = true\n"
     )
     good, bad = tmp_path / "good.safetensors", tmp_path / "bad.safetensors"

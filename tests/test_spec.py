@@ -40,7 +40,8 @@ def test_defaults_fly_the_shipped_brnn_against_the_embedded_mock() -> None:
     ("data", "field", "words"),
     [
         ({"seed": -1}, "seed", "greater than or equal to 0"),
-        ({"speedup": 0}, "speedup", "greater than 0"),
+        ({"speedup": 0}, "speedup", "a number in (0, 1000] or \"max\""),
+        ({"speedup": "fast"}, "speedup", "got 'fast'"),
         ({"scenerio": "5v2"}, "scenerio", "unknown key"),
         ({"vehicles": {"connect": ["serial:/dev/ttyS0"]}}, "vehicles.connect", "udpin:HOST"),
         ({"vehicles": {"pursuers": [1, 2]}}, "vehicles.pursuers", "mock numbers its own"),

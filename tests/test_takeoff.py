@@ -359,7 +359,8 @@ def test_engage_grounded_is_for_the_embedded_mock_only() -> None:
     proc = _swarmctl("engage", "--connect", "udpin:127.0.0.1:0", "--grounded")
     assert proc.returncode == 2 and "--grounded" in proc.stderr and "real" in proc.stderr
     proc = _swarmctl("engage", "--takeoff", "--deploy-tolerance", "0")
-    assert proc.returncode == 2 and "--deploy-tolerance: Input should be greater than 0" in proc.stderr
+    assert proc.returncode == 2
+    assert "--deploy-tolerance: Input should be greater than 0" in proc.stderr
 
 
 async def test_takeoff_timeout_names_the_laggards_and_holds_what_flies() -> None:

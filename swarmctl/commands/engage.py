@@ -139,6 +139,7 @@ FLAGS = {
     "vehicles.deploy_tolerance_m": "--deploy-tolerance",
     "vehicles.autopilot": "--autopilot",
     "vehicles.signing_key_file": "--signing-key",
+    "vehicles.forward": "--forward",
     **{f"safety.{k}": v for k, v in ENGAGE_SAFETY_FLAGS.items()},
     **{f"faults.{k}": v for k, v in ENGAGE_FAULT_FLAGS.items()},
 }
@@ -162,7 +163,13 @@ def engage(
             "one link per vehicle. Default: start the embedded mock SITL on loopback.",
         ),
     ] = None,
-    speedup: float = typer.Option(1.0, "--speedup", help="Simulated-time factor (mock only)."),
+    speedup: str = typer.Option(
+        "1",
+        "--speedup",
+        help="Embedded mock only: simulated seconds per wall second (0 < X <= 1000), or "
+        "max: mock and bridge in lockstep on a virtual clock, as fast as the host allows, "
+        "the same engagement for the same --seed.",
+    ),
     rate: float = typer.Option(None, "--rate", help="Control rate in Hz (default: 1/dt_s)."),
     seed: int = typer.Option(0, "--seed", help="Mock SITL deployment seed."),
     record: Annotated[
@@ -203,6 +210,15 @@ def engage(
         "--deploy-tolerance",
         help="--takeoff: metres from its deployment point that count as there.",
     ),
+    forward: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--forward",
+            help="udp:HOST:PORT of another ground station (QGroundControl, MAVProxy) that "
+            "gets every vehicle's MAVLink and may send to them; repeatable. A mode change "
+            "it sends counts as a pilot taking over.",
+        ),
+    ] = None,
     api: str = typer.Option(None, "--api", help="Serve the REST API on HOST:PORT (hot swap)."),
     token: str = typer.Option(None, "--token", help="API bearer token (or SWARMCTL_TOKEN)."),
     mqtt: str = typer.Option(None, "--mqtt", help="Publish telemetry to mqtt://HOST:PORT."),
@@ -281,7 +297,7 @@ def engage(
         "scenario": scenario,
         "policy": policy,
         "seed": seed,
-        "speedup": speedup,
+        "speedup": _speedup(speedup),
         "rate_hz": rate,
         "record_dir": record,
         "vehicles": {
@@ -296,6 +312,7 @@ def engage(
             "deploy_tolerance_m": deploy_tolerance,
             "autopilot": autopilot,
             "signing_key_file": signing_key,
+            "forward": forward or [],
         },
         "safety": {
             "enabled": not no_safety,
@@ -372,6 +389,16 @@ def engage(
     else:
         _summary(result, paths)
     raise typer.Exit(0 if result.outcome != "aborted" else 1)
+
+
+def _speedup(text: str) -> float | str:
+    """``--speedup``: a number, or ``max`` (the spec checks the range)."""
+    if text.strip().lower() == "max":
+        return "max"
+    try:
+        return float(text)
+    except ValueError:
+        fail(f"--speedup: expected a number of simulated seconds per second or max, got {text!r}")
 
 
 def _given(values: dict[str, Any]) -> dict[str, Any]:

@@ -57,7 +57,6 @@ async def _serve(settings: Any, err: Console) -> int:
 
     scenario = scenario_or_exit(eng.scenario)
     from policy.registry import PolicySpecError
-
     from swarmctl.spec import default_policy
 
     policy = eng.policy or default_policy(scenario.name)[0]
@@ -141,7 +140,10 @@ def serve(
         str | None, typer.Option("--policy", "-p", help="Policy at start (heuristic, brnn, path).")
     ] = None,
     speedup: Annotated[
-        float | None, typer.Option("--speedup", help="Simulated-time factor (embedded mock).")
+        str | None,
+        typer.Option(
+            "--speedup", help="Embedded mock: simulated-time factor, or max (lockstep)."
+        ),
     ] = None,
     autostart: Annotated[
         bool, typer.Option("--autostart", help="Start one engagement right away.")
@@ -162,7 +164,7 @@ def serve(
         "mqtt.url": mqtt,
         "engagement.scenario": scenario,
         "engagement.policy": policy,
-        "engagement.speedup": speedup,
+        "engagement.speedup": _speedup(speedup) if speedup is not None else None,
         "engagement.autostart": True if autostart else None,
         "engagement.record_dir": record,
     }
@@ -186,6 +188,12 @@ def serve(
     except OSError as exc:
         fail(str(exc), code=1)
     raise typer.Exit(code)
+
+
+def _speedup(text: str) -> float | str:
+    from swarmctl.commands.engage import _speedup as parse
+
+    return parse(text)
 
 
 def register(app: typer.Typer) -> None:
