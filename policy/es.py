@@ -24,6 +24,13 @@ All candidates are flown through one world of ``(population + 1) × episodes`` e
 and one vectorised actor call per step (``torch.func.vmap`` over the candidates'
 parameters); the BRNN's GRU runs as plain tensor operations here because ``nn.GRU`` has
 no batching rule.
+
+Spread over an :class:`~policy.executor.Executor` (``finetune --ray``), the candidates
+are cut into one contiguous slice per worker, and each slice flies its own world of the
+same episodes (same seed, ``copies`` = its size). A candidate's episodes do not depend
+on which others share its world (every draw is per episode and repeated per copy, every
+operation per episode or per candidate), so the scores, the step and the weights are the
+same bits however the population is cut (``tests/test_policy_es_ray.py`` checks it).
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
@@ -44,6 +52,7 @@ from torch.func import functional_call, vmap
 from policy.action_head import unit_to_action
 from policy.checkpoint import git_commit, write_checkpoint
 from policy.errors import TrainingError
+from policy.executor import Executor, LocalExecutor, cached, content_key, split
 from policy.learned import LearnedPolicy, load_policy
 from policy.networks import BRNNActor
 from policy.obs import build_observations
@@ -212,6 +221,53 @@ def fly_candidates(
     return score, ok.float().mean(dim=1), t.nanmean(dim=1)
 
 
+@dataclass(frozen=True)
+class _Flight:
+    """What every slice of a run shares: the starting checkpoint (its architecture,
+    observation layout and action head; the weights flown come with each slice), the
+    scenario, the episodes per candidate and the failure cost."""
+
+    key: str
+    checkpoint: bytes
+    scenario_json: str
+    episodes: int
+    fail_cost_s: float
+
+
+@dataclass(frozen=True)
+class _Slice:
+    """Some candidates' parameter vectors ``(k, D)`` and the generation's episode seed."""
+
+    flats: np.ndarray
+    seed: int
+
+
+def _fly_slice(flight: _Flight, part: _Slice) -> tuple[np.ndarray, ...]:
+    """One slice of a generation (an executor task): :func:`fly_candidates` on it."""
+
+    def build() -> tuple[_Flat, LearnedPolicy, Scenario]:
+        sc = Scenario.model_validate_json(flight.scenario_json)
+        lp = load_policy(flight.checkpoint, sc)
+        return _Flat(lp.actor), lp, sc
+
+    flat, lp, sc = cached(flight.key, build)
+    flats = torch.tensor(part.flats)
+    out = fly_candidates(flat, lp, sc, flats, flight.episodes, part.seed, flight.fail_cost_s)
+    return tuple(t.numpy() for t in out)
+
+
+def fly_population(
+    executor: Executor, flight: _Flight, flats: torch.Tensor, seed: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`fly_candidates` for all of ``flats``, one slice per worker of ``executor``."""
+    arr = flats.numpy()
+    parts = [_Slice(arr[a:b], seed) for a, b in split(arr.shape[0], executor.workers)]
+    done = executor.map(_fly_slice, flight, parts)
+    return tuple(  # type: ignore[return-value]
+        torch.from_numpy(np.concatenate([d[i] for d in done])) for i in range(3)
+    )
+
+
 def _centred_ranks(x: torch.Tensor) -> torch.Tensor:
     """Ranks of ``x`` scaled to ``[-0.5, 0.5]``; tied values share their mean rank (so a
     population whose scores all tie, none captured for instance, takes no step)."""
@@ -237,9 +293,14 @@ def es_finetune(
     out: str | Path,
     *,
     on_progress: Callable[[ESProgress], None] | None = None,
+    executor: Executor | None = None,
 ) -> Path:
-    """Fine-tune ``cfg.init``'s actor by ES on ``scenario``; returns the best checkpoint."""
+    """Fine-tune ``cfg.init``'s actor by ES on ``scenario``; returns the best checkpoint.
+
+    ``executor`` flies each generation's candidates (default: this process); the result
+    is the same whichever flies them."""
     torch.set_num_threads(cfg.threads)
+    executor = executor or LocalExecutor()
     out = Path(out)
     if (out / "metrics.csv").exists():
         raise TrainingError(f"{out} holds an ES run already: choose another --out")
@@ -257,6 +318,11 @@ def es_finetune(
     t0 = time.monotonic()
     probe_last = (math.nan, math.nan)
     init_meta = lp.meta
+    init_bytes = Path(cfg.init).read_bytes()
+    scenario_json = scenario.model_dump_json()
+    flight = _Flight(
+        content_key(init_bytes, scenario_json), init_bytes, scenario_json, cfg.episodes, fail_cost
+    )
 
     def fraction(g: int) -> float:
         fr = 0.0
@@ -315,9 +381,7 @@ def es_finetune(
             flats = torch.cat(
                 (centre.unsqueeze(0), centre + cfg.sigma * eps, centre - cfg.sigma * eps)
             )
-            score, success, ct = fly_candidates(
-                flat, lp, scenario, flats, cfg.episodes, cfg.seed * 1_000_003 + g, fail_cost
-            )
+            score, success, ct = fly_population(executor, flight, flats, cfg.seed * 1_000_003 + g)
             opt.zero_grad(set_to_none=True)
             opt_param.grad = es_gradient(score[1 : 1 + half], score[1 + half :], eps, cfg.sigma)
             opt.step()

@@ -5,17 +5,28 @@ Episode ``k`` of an evaluation with seed ``S`` is fixed by ``S`` alone: the worl
 its deployments and its noise from its own generator for the whole batch at every step,
 whatever the policy does, so two policies meet identical deployments and identical
 perturbations. Episodes are never reset mid-evaluation.
+
+Evaluations larger than ``chunk`` episodes (``MAX_BATCH`` unless given) run in chunks,
+chunk ``i`` with seed ``S + 1_000_003 i``. Every (policy, chunk) is one task of an
+:class:`~policy.executor.Executor` (``eval --ray`` spreads them over Ray workers); a
+chunk's figures depend on its seed and size alone, so they are the same whichever runs it.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
+from safetensors.torch import save as st_save
 
 from policy.base import Policy
+from policy.executor import Executor, LocalExecutor, cached
+from policy.learned import LearnedPolicy, load_policy
 from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
 from swarmcore.team_loss import TeamLoss
@@ -105,6 +116,58 @@ def _run_chunk(
     return world.outcome.cpu(), world.capture_time_s().cpu()
 
 
+@dataclass(frozen=True)
+class _Fleet:
+    """What every chunk of an evaluation shares: the scenario and the policies, each a
+    checkpoint (safetensors bytes and its label) or a scripted policy object."""
+
+    key: str
+    scenario_json: str
+    policies: tuple[tuple[str, bytes] | Policy, ...]
+    device: str
+    randomization: RandomizationConfig | None = None
+    team_loss: TeamLoss | None = None
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    policy: int
+    episodes: int
+    seed: int
+
+
+def _portable(policy: Policy) -> tuple[str, bytes] | Policy:
+    """A learned policy as its checkpoint bytes (weights and metadata, exact)."""
+    if not isinstance(policy, LearnedPolicy):
+        return policy
+    tensors = {f"actor.{k}": v.detach().contiguous() for k, v in policy.actor.state_dict().items()}
+    return (policy.name, st_save(tensors, metadata={"swarmctl": json.dumps(policy.meta)}))
+
+
+def _fly_chunk(fleet: _Fleet, chunk: _Chunk) -> tuple[np.ndarray, np.ndarray]:
+    """One chunk of episodes of one policy (an executor task)."""
+
+    def build() -> tuple[Scenario, list[Policy]]:
+        sc = Scenario.model_validate_json(fleet.scenario_json)
+        pols = [
+            load_policy(p[1], sc, name=p[0]) if isinstance(p, tuple) else p
+            for p in fleet.policies
+        ]
+        return sc, pols
+
+    sc, pols = cached(fleet.key, build)
+    o, t = _run_chunk(
+        sc,
+        pols[chunk.policy],
+        chunk.episodes,
+        chunk.seed,
+        fleet.device,
+        fleet.randomization,
+        fleet.team_loss,
+    )
+    return o.numpy(), t.numpy()
+
+
 def evaluate(
     scenario: Scenario,
     policies: Sequence[Policy],
@@ -115,39 +178,50 @@ def evaluate(
     on_chunk: Callable[[str, int], None] | None = None,
     randomization: RandomizationConfig | None = None,
     team_loss: TeamLoss | None = None,
+    executor: Executor | None = None,
+    chunk: int = MAX_BATCH,
 ) -> list[EvalResult]:
     """Run ``episodes`` episodes of ``scenario`` for each policy, on the same seeds.
 
     ``on_chunk(policy_name, episodes_done)`` is called after each chunk (progress).
     ``randomization`` / ``team_loss``: the world's options (``swarmcore.world``); the
     evader is the scenario's (``swarmcore.evader.with_evader``).
+    ``executor`` runs the chunks of ``chunk`` episodes (default: in this process).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1 episode, got {chunk}")
+    executor = executor or LocalExecutor()
+    # A fresh key per evaluation: a worker builds this evaluation's policies once.
+    fleet = _Fleet(
+        uuid.uuid4().hex,
+        scenario.model_dump_json(),
+        tuple(_portable(p) for p in policies),
+        device,
+        randomization,
+        team_loss,
+    )
+    sizes = [min(chunk, episodes - start) for start in range(0, episodes, chunk)]
+    tasks = [
+        _Chunk(i, n, seed + 1_000_003 * k)
+        for i in range(len(policies))
+        for k, n in enumerate(sizes)
+    ]
+    done_by_policy = [0] * len(policies)
+
+    def progress(t: int) -> None:
+        i = tasks[t].policy
+        done_by_policy[i] += tasks[t].episodes
+        if on_chunk is not None:
+            on_chunk(policies[i].name, done_by_policy[i])
+
+    flown = executor.map(_fly_chunk, fleet, tasks, on_done=progress)
     results = []
-    for policy in policies:
-        outcomes, times = [], []
-        done = 0
-        chunk_index = 0
-        while done < episodes:
-            n = min(MAX_BATCH, episodes - done)
-            o, t = _run_chunk(
-                scenario,
-                policy,
-                n,
-                seed + 1_000_003 * chunk_index,
-                device,
-                randomization,
-                team_loss,
-            )
-            outcomes.append(o)
-            times.append(t)
-            done += n
-            chunk_index += 1
-            if on_chunk is not None:
-                on_chunk(policy.name, done)
-        outcome = torch.cat(outcomes)
-        time_s = torch.cat(times)
+    for i, policy in enumerate(policies):
+        mine = [f for t, f in zip(tasks, flown, strict=True) if t.policy == i]
+        outcome = torch.from_numpy(np.concatenate([o for o, _ in mine]))
+        time_s = torch.from_numpy(np.concatenate([t for _, t in mine]))
         succ = int((outcome == int(Outcome.CAPTURED)).sum())
         ct = time_s[~torch.isnan(time_s)].tolist()
         mean, ci = mean_ci95(ct)

@@ -42,7 +42,11 @@ for _name in _COMMANDS:
 
 
 def main() -> None:
-    app()
+    import sys
+
+    from swarmctl.commands._common import fill_optional_values
+
+    app(args=fill_optional_values(sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -19,7 +19,10 @@ SCENARIO_HELP = (
 
 def fail(message: str, code: int = 2) -> NoReturn:
     """Print a clear error on stderr and exit with ``code``."""
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    from rich.markup import escape
+
+    # Escaped: a message quoting brackets (``swarmctl[cluster]``) is text, not markup.
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
     raise typer.Exit(code)
 
 
@@ -59,3 +62,43 @@ def invalid_options(what: str, exc: Any) -> NoReturn:
             for e in exc.errors()
         )
     )
+
+
+#: Options whose value may be left out, and the value they then take.
+OPTIONAL_VALUES = {"--ray": "local"}
+
+RAY_HELP = (
+    "Spread the work over Ray workers. Alone: a local Ray runtime (loopback only, as many "
+    "workers as CPUs or --workers); with ADDRESS (HOST:PORT of a head started by "
+    "`ray start --head`, or `auto`): that cluster (deploy/RAY.md). Same results as without. "
+    "Needs the cluster extra: pip install 'swarmctl[cluster]'."
+)
+WORKERS_HELP = "With --ray: how many tasks run at once (default: the runtime's CPUs)."
+
+
+def fill_optional_values(argv: list[str]) -> list[str]:
+    """``--ray`` given without a value (last, or before another option) gets its default,
+    since Typer options always take one: ``--ray --episodes 9`` -> ``--ray local ...``."""
+    out: list[str] = []
+    for i, arg in enumerate(argv):
+        out.append(arg)
+        if arg in OPTIONAL_VALUES and (i + 1 == len(argv) or argv[i + 1].startswith("-")):
+            out.append(OPTIONAL_VALUES[arg])
+    return out
+
+
+def executor_or_exit(ray: str | None, workers: int | None, threads: int = 1) -> Any:
+    """The executor ``--ray`` / ``--workers`` ask for (this process without ``--ray``)."""
+    from policy.executor import ClusterError, make_executor
+
+    if ray is None and workers is not None:
+        fail("--workers needs --ray")
+    if workers is not None and workers < 1:
+        fail(f"--workers must be at least 1, got {workers}")
+    if ray is not None:
+        where = "a local Ray runtime" if ray == "local" else f"the Ray cluster at {ray}"
+        err_console.print(f"connecting to {where} ...", highlight=False)
+    try:
+        return make_executor(ray, workers=workers, threads=threads)
+    except ClusterError as exc:
+        fail(str(exc))

@@ -9,7 +9,14 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from swarmctl.commands._common import SCENARIO_HELP, fail, scenarios_or_exit
+from swarmctl.commands._common import (
+    RAY_HELP,
+    SCENARIO_HELP,
+    WORKERS_HELP,
+    executor_or_exit,
+    fail,
+    scenarios_or_exit,
+)
 
 #: ``--dynamics``: the pursuers' vehicle model in the evaluation world.
 DYNAMICS = ("pointmass", "randomized")
@@ -81,6 +88,15 @@ def eval_cmd(
         help="K@S: K pursuers (random per episode, the same for every policy) leave the "
         "team at S seconds: not observed, not moving, no longer a threat (e.g. 1@10).",
     ),
+    ray: str | None = typer.Option(None, "--ray", metavar="[ADDRESS]", help=RAY_HELP),
+    workers: int | None = typer.Option(None, "--workers", help=WORKERS_HELP),
+    chunk: int = typer.Option(
+        2048,
+        "--chunk",
+        min=1,
+        help="Episodes flown together, one task each (chunk k has seed S + 1000003 k); "
+        "the figures depend on it, not on --ray.",
+    ),
 ) -> None:
     """Evaluate policies on the same seeded episodes, beside the paper's figures.
 
@@ -88,6 +104,7 @@ def eval_cmd(
     the successful episodes with its 95 % interval.
     """
     from policy.evaluate import evaluate
+    from policy.executor import ClusterError
     from policy.registry import PolicySpecError, resolve_policy
     from swarmcore.evader import EVADER_STRATEGIES, with_evader
     from swarmcore.randomization import RandomizationConfig
@@ -104,8 +121,8 @@ def eval_cmd(
             loss = parse_team_loss(team_loss)
         except ValueError as exc:
             fail(f"--team-loss: {exc}")
-    all_results = []
     console = Console(stderr=True)
+    plan = []  # every scenario's policies resolved before anything flies or starts
     for sc in scenarios_or_exit(scenario):
         if evader is not None:
             sc = with_evader(sc, evader)
@@ -122,20 +139,31 @@ def eval_cmd(
             fail(f"{sc.name}: {exc}")
         if not policies:
             fail("no policy given")
-        with console.status(f"{sc.name}: {episodes} episodes x {len(policies)} policies"):
-            results = evaluate(
-                sc,
-                policies,
-                episodes=episodes,
-                seed=seed,
-                device=device,
-                randomization=randomization,
-                team_loss=loss,
-            )
-        all_results.extend(results)
-        if as_json:
-            for r in results:
-                print(json.dumps(r.to_json()))
+        plan.append((sc, policies))
+    all_results = []
+    executor = executor_or_exit(ray, workers)
+    try:
+        for sc, policies in plan:
+            with console.status(f"{sc.name}: {episodes} episodes x {len(policies)} policies"):
+                results = evaluate(
+                    sc,
+                    policies,
+                    episodes=episodes,
+                    seed=seed,
+                    device=device,
+                    randomization=randomization,
+                    team_loss=loss,
+                    executor=executor,
+                    chunk=chunk,
+                )
+            all_results.extend(results)
+            if as_json:
+                for r in results:
+                    print(json.dumps(r.to_json()))
+    except ClusterError as exc:
+        fail(str(exc))
+    finally:
+        executor.close()
     if markdown is not None:
         markdown.parent.mkdir(parents=True, exist_ok=True)
         markdown.write_text(markdown_table(all_results), encoding="utf-8")

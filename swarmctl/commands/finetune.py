@@ -8,7 +8,10 @@ from pathlib import Path
 import typer
 
 from swarmctl.commands._common import (
+    RAY_HELP,
     SCENARIO_HELP,
+    WORKERS_HELP,
+    executor_or_exit,
     fail,
     invalid_options,
     scenario_or_exit,
@@ -38,6 +41,8 @@ def finetune_cmd(
         None, "--config", help="TOML file of further ESConfig fields (the options win)."
     ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    ray: str | None = typer.Option(None, "--ray", metavar="[ADDRESS]", help=RAY_HELP),
+    workers: int | None = typer.Option(None, "--workers", help=WORKERS_HELP),
 ) -> None:
     """Fine-tune a checkpoint's actor by evolution strategies on whole episodes.
 
@@ -46,6 +51,7 @@ def finetune_cmd(
     seconds holds success and speed. Every candidate flies the same episodes (common
     random numbers); the fastest greedy probe with at least min_success (0.97) lands in
     OUT/best.safetensors with the starting checkpoint's metadata and an "es" stage.
+    With --ray each generation's candidates are cut into one slice per worker.
     """
     from pydantic import ValidationError
     from rich.console import Console
@@ -74,6 +80,7 @@ def finetune_cmd(
         cfg = ESConfig(init=str(init), **overrides)  # type: ignore[arg-type]
     except ValidationError as exc:
         invalid_options("fine-tuning", exc)
+    executor = executor_or_exit(ray, workers, threads=cfg.threads)
 
     console = Console(stderr=True)
     bar = Progress(
@@ -105,9 +112,11 @@ def finetune_cmd(
             )
 
         try:
-            best = es_finetune(cfg, sc, out, on_progress=on_progress)
+            best = es_finetune(cfg, sc, out, on_progress=on_progress, executor=executor)
         except PolicyError as exc:
             fail(str(exc))
+        finally:
+            executor.close()
     console.print(f"best checkpoint: {best}")
 
 
