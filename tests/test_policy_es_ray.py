@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import operator
 import subprocess
 import sys
 from pathlib import Path
@@ -152,8 +153,8 @@ def test_ray_finetune_is_the_single_process_run(tmp_path: Path, ray_runtime: Ray
 
 
 @pytest.mark.slow
-def test_ray_eval_is_the_single_process_eval(ray_runtime: RayExecutor) -> None:
-    sc = load_scenario("3v1-fan")
+def test_ray_eval_is_the_single_process_eval(tmp_path: Path, ray_runtime: RayExecutor) -> None:
+    sc = load_scenario(_close_fan(tmp_path))
     data = checkpoint_bytes(sc, hidden=8)
     pols = [HeuristicPursuer(sc), InterceptPursuer(sc), load_policy(data, sc, name="tiny")]
     single = evaluate(sc, pols, episodes=21, seed=5, chunk=8)
@@ -166,15 +167,12 @@ def test_ray_eval_is_the_single_process_eval(ray_runtime: RayExecutor) -> None:
 
 @pytest.mark.slow
 def test_ray_task_error_is_the_workers_error(ray_runtime: RayExecutor) -> None:
+    # A function the workers can import (this test module is not on their path).
     with pytest.raises(ZeroDivisionError):
-        ray_runtime.map(_divide, 1, [1, 0, 2])
+        ray_runtime.map(operator.floordiv, 1, [1, 0, 2])
     seen: list[int] = []
-    assert ray_runtime.map(_divide, 6, [1, 2, 3], on_done=seen.append) == [6, 3, 2]
+    assert ray_runtime.map(operator.floordiv, 6, [1, 2, 3], on_done=seen.append) == [6, 3, 2]
     assert sorted(seen) == [0, 1, 2]
-
-
-def _divide(a: int, b: int) -> float:
-    return a // b
 
 
 @pytest.mark.slow
@@ -182,7 +180,8 @@ def test_eval_cli_starts_its_own_ray_runtime(tmp_path: Path) -> None:
     """``eval --ray`` with no address, as a user types it: a local runtime of its own,
     quiet, the same JSON as without it."""
     pytest.importorskip("ray", reason="the cluster extra is not installed")
-    base = [sys.executable, "-m", "swarmctl.cli", "eval", "--scenario", "3v1-fan", "--json"]
+    fan = str(_close_fan(tmp_path))
+    base = [sys.executable, "-m", "swarmctl.cli", "eval", "--scenario", fan, "--json"]
     base += ["--policy", "heuristic", "--episodes", "12", "--chunk", "5", "--seed", "2"]
     env = {**_env(), "RAY_ADDRESS": ""}
     single = subprocess.run(base, capture_output=True, text=True, env=env, timeout=600)
