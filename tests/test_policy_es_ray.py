@@ -27,6 +27,8 @@ from policy.executor import LocalExecutor, RayExecutor, content_key, split
 from policy.heuristic import HeuristicPursuer, InterceptPursuer
 from policy.learned import load_policy
 from swarmcore import load_scenario
+from swarmcore.randomization import RandomizationConfig
+from swarmcore.team_loss import parse_team_loss
 from swarmctl.cli import app
 from swarmctl.commands._common import fill_optional_values
 
@@ -161,8 +163,13 @@ def test_ray_eval_is_the_single_process_eval(tmp_path: Path, ray_runtime: RayExe
     spread = evaluate(sc, pols, episodes=21, seed=5, chunk=8, executor=ray_runtime)
     for a, b in zip(single, spread, strict=True):
         assert a == b and a.capture_times_s == b.capture_times_s
-    # The chunking fixes the episodes; today's default (one chunk) is another set.
     assert [r.episodes for r in single] == [21, 21, 21]
+    # The world's options travel with the tasks (randomised dynamics, a pursuer lost).
+    opts = {"randomization": RandomizationConfig(), "team_loss": parse_team_loss("1@1")}
+    single = evaluate(sc, pols[:1], episodes=9, seed=2, chunk=4, **opts)
+    spread = evaluate(sc, pols[:1], episodes=9, seed=2, chunk=4, executor=ray_runtime, **opts)
+    assert single == spread and single[0].dynamics == "randomized"
+    assert single != evaluate(sc, pols[:1], episodes=9, seed=2, chunk=4)
 
 
 @pytest.mark.slow
