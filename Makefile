@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ENGAGE_ARGS ?=
 
-.PHONY: install engage mosquitto chromium test lint calibration results clean
+.PHONY: install engage mosquitto chromium test test-fast lint calibration results clean
 
 install: $(STAMP)
 
@@ -39,6 +39,10 @@ lint: install
 
 test: install mosquitto chromium lint
 	$(VENV)/bin/pytest -q
+
+# The suite without the tests marked slow (long end-to-end runs): a quick check.
+test-fast: install mosquitto lint
+	$(VENV)/bin/pytest -q -m "not slow"
 
 # The calibration table of docs/calibration.md (1000 episodes per scenario, seed 0).
 calibration: install

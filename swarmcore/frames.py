@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pymap3d
 import torch
 
@@ -26,6 +27,7 @@ __all__ = [
     "geodetic_to_enu",
     "q_ned_from_body_axes",
     "q_ned_from_thrust_dir",
+    "q_ned_from_thrust_dir_np",
     "thrust_dir_yaw_from_q_ned",
 ]
 
@@ -137,10 +139,49 @@ def body_axes_from_q_ned(q_ned_frd: torch.Tensor) -> torch.Tensor:
 
 
 def q_ned_from_thrust_dir(thrust_dir_enu: torch.Tensor, yaw_enu_rad: torch.Tensor) -> torch.Tensor:
-    """The SET_ATTITUDE_TARGET quaternion that puts body z along ``thrust_dir_enu``."""
-    from swarmcore.kinematics import body_axes
+    """The SET_ATTITUDE_TARGET quaternion that puts body z along ``thrust_dir_enu``
+    (``(..., 3)`` and ``(...)``; ``(..., 4)`` in their dtype). Computed in numpy (see
+    :func:`q_ned_from_thrust_dir_np`): a few small arrays per call, where torch's per-op
+    overhead made this the largest part of a control tick."""
+    q = q_ned_from_thrust_dir_np(
+        thrust_dir_enu.detach().to(torch.float64).numpy(),
+        yaw_enu_rad.detach().to(torch.float64).numpy(),
+    )
+    return torch.from_numpy(q).to(thrust_dir_enu.dtype)
 
-    return q_ned_from_body_axes(body_axes(thrust_dir_enu, yaw_enu_rad))
+
+def q_ned_from_thrust_dir_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray) -> np.ndarray:
+    """``q_ned_from_body_axes(body_axes(thrust_dir, yaw))`` in numpy float64, ``(..., 4)``.
+
+    Body x is the heading projected onto the plane normal to body z (as
+    :func:`swarmcore.kinematics.body_axes`); ENU <- FLU becomes NED <- FRD by swapping
+    rows x and y, negating row z and columns y and z; then Shepperd's method.
+    """
+    z = np.asarray(thrust_dir_enu, dtype=np.float64)
+    yaw = np.asarray(yaw_enu_rad, dtype=np.float64)
+    hx, hy = np.cos(yaw), np.sin(yaw)
+    dot = hx * z[..., 0] + hy * z[..., 1]
+    x = np.stack((hx - dot * z[..., 0], hy - dot * z[..., 1], -dot * z[..., 2]), -1)
+    x /= np.maximum(np.sqrt((x * x).sum(-1, keepdims=True)), 1e-9)
+    y = np.cross(z, x)
+    # r[i][j] of NED <- FRD, from the ENU <- FLU columns (x, y, z): W R B.
+    r00, r01, r02 = x[..., 1], -y[..., 1], -z[..., 1]
+    r10, r11, r12 = x[..., 0], -y[..., 0], -z[..., 0]
+    r20, r21, r22 = -x[..., 2], y[..., 2], z[..., 2]
+    trace = r00 + r11 + r22
+    cands = np.stack(
+        (
+            np.stack((1 + trace, r21 - r12, r02 - r20, r10 - r01), -1),
+            np.stack((r21 - r12, 1 + r00 - r11 - r22, r01 + r10, r02 + r20), -1),
+            np.stack((r02 - r20, r01 + r10, 1 - r00 + r11 - r22, r12 + r21), -1),
+            np.stack((r10 - r01, r02 + r20, r12 + r21, 1 - r00 - r11 + r22), -1),
+        ),
+        -2,
+    )
+    pick = np.stack((trace, r00, r11, r22), -1).argmax(-1)
+    q = np.take_along_axis(cands, pick[..., None, None], -2)[..., 0, :]
+    q /= np.sqrt((q * q).sum(-1, keepdims=True))
+    return np.where(q[..., :1] < 0, -q, q)
 
 
 def thrust_dir_yaw_from_q_ned(q_ned_frd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

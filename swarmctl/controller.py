@@ -40,8 +40,7 @@ import torch
 from policy.base import Policy
 from policy.heuristic import HeuristicPursuer
 from swarmcore.clock import Clock
-from swarmcore.frames import q_ned_from_thrust_dir
-from swarmcore.kinematics import thrust_direction
+from swarmcore.frames import q_ned_from_thrust_dir_np
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 from swarmctl.membership import Membership, Status
@@ -132,6 +131,10 @@ class Controller:
             raise ValueError(f"control rate must be in (0, 1000] Hz, got {self.rate_hz}")
         self.period_s = 1.0 / self.rate_hz
         self.bounds = limits_of(scenario.pursuer).bounds
+        self._low = np.array(self.bounds.low())
+        self._high = np.array(self.bounds.high())
+        self._low_t = torch.tensor(self.bounds.low()) - BOUND_TOLERANCE
+        self._high_t = torch.tensor(self.bounds.high()) + BOUND_TOLERANCE
         self.stats = ControllerStats(rate_hz=self.rate_hz)
         #: geofence and separation between policy and link (replaceable: tests, config)
         self.safety = SafetyLayer(scenario, self.bounds, safety)
@@ -164,8 +167,7 @@ class Controller:
         state = self.telemetry.team_state(
             np.ones(len(self.telemetry.pursuer_ids), dtype=bool), self.e_active, 0.0
         )
-        act = self._actions(state)[0]
-        q_ned_from_thrust_dir(thrust_direction(act[:, 0], act[:, 1]), act[:, 1])
+        _attitude_targets(self._actions(state), self._hover)
         st = self.stats
         st.policy_errors = st.policy_exceptions = st.policy_nonfinite = 0
         st.policy_out_of_bounds = 0
@@ -267,7 +269,8 @@ class Controller:
                 k += skipped
 
     # ------------------------------------------------------------------ one tick
-    def _actions(self, state: TeamState) -> torch.Tensor:
+    def _actions(self, state: TeamState) -> np.ndarray:
+        """``(Np, 3)`` float64 actions within bounds: the policy's, or the fallback's."""
         if self._pending is not None:
             log.info("policy swapped: %s -> %s", self.policy.name, self._pending.name)
             self.policy, self._pending = self._pending, None
@@ -296,7 +299,7 @@ class Controller:
                     )
             with torch.inference_mode():
                 act = self.fallback.act(state)
-        return self.bounds.clamp(act)
+        return np.clip(act[0].numpy().astype(np.float64), self._low, self._high)
 
     def _insane(self, act: Any, state: TeamState) -> str | None:
         """Why ``act`` must not fly (None: it may): shape, non-finite, out of bounds."""
@@ -306,9 +309,7 @@ class Controller:
         if not bool(torch.isfinite(act).all()):
             self.stats.policy_nonfinite += 1
             return "returned non-finite actions"
-        low = torch.tensor(self.bounds.low(), dtype=act.dtype) - BOUND_TOLERANCE
-        high = torch.tensor(self.bounds.high(), dtype=act.dtype) + BOUND_TOLERANCE
-        if bool(((act < low) | (act > high)).any()):
+        if bool(((act < self._low_t) | (act > self._high_t)).any()):
             self.stats.policy_out_of_bounds += 1
             return "returned out-of-bound actions"
         return None
@@ -318,35 +319,37 @@ class Controller:
         now = self.clock.now()
         for check in self.checks:
             check(now)
-        fresh = self.telemetry.fresh(0, now)
-        state = self.telemetry.team_state(
-            self.team_mask & fresh, self.e_active, self.t_engagement_s
-        )
+        tel = self.telemetry
+        active = self.team_mask & tel.fresh(0, now)
+        state = tel.team_state(active, self.e_active, self.t_engagement_s)
+        # Past the policy the tick stays in numpy (float64, the telemetry's own arrays):
+        # one conversion of the policy's output instead of a torch op per small step.
         # Level, heading held, hover thrust: the safe setpoint before OFFBOARD, and for a
         # streaming pursuer outside the team (stale telemetry): it keeps receiving
         # setpoints, so a short telemetry gap does not trip its setpoint-loss failsafe.
-        yaw = state.p_rpy[0, :, 2]
-        level = torch.stack((torch.full_like(yaw, math.pi / 2), yaw, torch.ones_like(yaw)), -1)
+        yaw = tel.rpy_enu_rad[0][:, 2]
+        level = np.stack((np.full_like(yaw, math.pi / 2), yaw, np.ones_like(yaw)), -1)
         if self.engaged:
-            safe = self.safety.apply(
-                state.p_pos[0], state.p_vel[0], state.p_active[0], self._actions(state)[0]
+            safe = self.safety.apply_np(
+                tel.pos_enu_m[0], tel.vel_enu_m_s[0], active, self._actions(state)
             )
             self.stats.safety = self.safety.stats.as_dict()
-            act = torch.where(state.p_active[0].unsqueeze(-1), safe, level)
+            act = np.where(active[:, None], safe, level)
         else:
             act = level
         self._send(act)
         self.stats.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
         self.stats.ticks += 1
-        for listener in self.listeners:
-            listener(state, act, now)
+        if self.listeners:
+            act_t = torch.from_numpy(act.astype(np.float32))
+            for listener in self.listeners:
+                listener(state, act_t, now)
 
-    def _send(self, act: torch.Tensor) -> None:
+    def _send(self, act: np.ndarray) -> None:
         members = self.members
         if not members.is_streaming_any():
             return
-        q = q_ned_from_thrust_dir(thrust_direction(act[:, 0], act[:, 1]), act[:, 1]).tolist()
-        thrust = np.clip(act[:, 2].numpy() * self._hover, 0.0, 1.0).tolist()
+        q, thrust = _attitude_targets(act, self._hover)
         boot_ms = int(self.clock.now() * 1e3) & 0xFFFFFFFF
         vehicles = self.registry.vehicles
         for i, sysid in enumerate(self.telemetry.pursuer_ids):
@@ -360,3 +363,13 @@ class Controller:
             )
             v.send(msg)
             self.stats.setpoints_sent += 1
+
+
+def _attitude_targets(act: np.ndarray, hover: np.ndarray) -> tuple[list[Any], list[float]]:
+    """SET_ATTITUDE_TARGET's quaternions (NED <- FRD, body z along the commanded thrust
+    direction, yaw = ``a_psi``) and thrusts (``a_n * hover``, 0..1) of ``(Np, 3)`` actions."""
+    theta, psi = act[:, 0], act[:, 1]
+    c = np.cos(theta)
+    thrust_dir = np.stack((c * np.cos(psi), c * np.sin(psi), np.sin(theta)), -1)
+    q = q_ned_from_thrust_dir_np(thrust_dir, psi).tolist()
+    return q, np.clip(act[:, 2] * hover, 0.0, 1.0).tolist()

@@ -192,6 +192,8 @@ class SafetyLayer:
         self.a_up_m_s2 = GRAVITY_M_S2 * max(n_max - 1.0, 0.05)
         self.a_down_m_s2 = 0.5 * GRAVITY_M_S2  # half a g down: throttle back, never free fall
         self.stats = SafetyStats(settings=self.config.as_dict())
+        self._low = np.array(bounds.low())
+        self._high = np.array(bounds.high())
 
     # ------------------------------------------------------------------ public
     def apply(
@@ -202,13 +204,25 @@ class SafetyLayer:
         action: torch.Tensor,
     ) -> torch.Tensor:
         """Corrected actions ``(Np, 3)`` for the pursuers in ``active`` (others unchanged)."""
+        a = action.detach().to(torch.float64).numpy()
+        out = self.apply_np(
+            pos_enu_m.detach().to(torch.float64).numpy(),
+            vel_enu_m_s.detach().to(torch.float64).numpy(),
+            active.detach().numpy(),
+            a,
+        )
+        return action if out is a else torch.from_numpy(out).to(action.dtype)
+
+    def apply_np(
+        self, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray, active: np.ndarray, action: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`apply` on float64 numpy arrays (the control tick's own path); returns
+        ``action`` itself when nothing needed correcting."""
         self.stats.ticks += 1
         if not self.config.enabled:
             return action
-        p = pos_enu_m.detach().to(torch.float64).numpy()
-        v = vel_enu_m_s.detach().to(torch.float64).numpy()
-        on = active.detach().numpy().astype(bool) & np.isfinite(p).all(1) & np.isfinite(v).all(1)
-        a = action.detach().to(torch.float64).numpy().copy()
+        p, v, a = pos_enu_m, vel_enu_m_s, action
+        on = active.astype(bool) & np.isfinite(p).all(1) & np.isfinite(v).all(1)
         acc = self._accel(a)
         touched = np.zeros(len(a), dtype=bool)
         self._separate(p, v, on, acc, touched)
@@ -217,8 +231,7 @@ class SafetyLayer:
             return action
         out = a.copy()
         out[touched] = self._action(acc[touched], a[touched, 1])
-        res = torch.from_numpy(out).to(action.dtype)
-        return self.bounds.clamp(res)
+        return np.clip(out, self._low, self._high)
 
     # ------------------------------------------------------------------ parts
     @staticmethod
@@ -262,10 +275,19 @@ class SafetyLayer:
         pi, vi = p[idx], v[idx]
         first, second = np.triu_indices(len(idx), 1)
         r = pi[first] - pi[second]
-        d = np.linalg.norm(r, axis=-1)
+        d = np.sqrt((r * r).sum(axis=-1))
         st.min_separation_seen_m = min(st.min_separation_seen_m, float(d.min()))
         if d_min <= 0:
             return
+        guard = 1.1 * d_min  # a 10 % buffer: the noise on a vehicle is not predicted
+        # Only pairs that can come within the guard in the horizon (closing at most at the
+        # sum of their speeds) need the closest approach: a conservative cut, the same
+        # answer, and at 200 pursuers a handful of the 19,900 pairs.
+        speed = np.sqrt((vi * vi).sum(axis=-1))
+        maybe = d - (speed[first] + speed[second]) * self.config.horizon_s < guard
+        if not maybe.any():
+            return
+        first, second, r, d = first[maybe], second[maybe], r[maybe], d[maybe]
         up = np.array([0.0, 0.0, 1.0])
         away_now = np.where(d[:, None] > 1e-6, r / np.maximum(d, 1e-12)[:, None], up)
         # Closest approach within the horizon on the current velocities: only a real near
@@ -283,7 +305,6 @@ class SafetyLayer:
         widen = np.where(
             d_star[:, None] > 1e-3, miss / np.maximum(d_star, 1e-12)[:, None], sideways
         )
-        guard = 1.1 * d_min  # a 10 % buffer: the noise on a vehicle is not predicted
         nrm = np.where((d < guard)[:, None], away_now, widen)
         near = (d < guard) | (d_star < guard)
         push = np.zeros_like(acc)
@@ -300,25 +321,24 @@ class SafetyLayer:
     def _fence(
         self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
     ) -> None:
+        # Every pursuer at once (numpy): a Python loop cost 200 pursuers milliseconds a tick.
+        idx = np.flatnonzero(on)
+        if len(idx) == 0:
+            return
         t_r = self.config.reaction_s
-        for i in np.flatnonzero(on):
-            bent = False
-            r = math.hypot(p[i, 0], p[i, 1])
-            e_r = p[i, :2] / r if r > 1e-6 else np.zeros(2)
-            v_out = max(float(np.dot(v[i, :2], e_r)), 0.0)
-            if r + v_out**2 / (2 * self.a_lat_m_s2) + v_out * t_r > self.fence_radius_m:
-                # All lateral authority inward: tangential motion can wait.
-                acc[i, :2] = -self.a_lat_m_s2 * e_r
-                bent = True
-            vz = float(v[i, 2])
-            down = max(-vz, 0.0)
-            up = max(vz, 0.0)
-            if p[i, 2] - down**2 / (2 * self.a_up_m_s2) - down * t_r < self.floor_m:
-                acc[i, 2] = max(acc[i, 2], self.a_up_m_s2)
-                bent = True
-            elif p[i, 2] + up**2 / (2 * self.a_down_m_s2) + up * t_r > self.ceiling_m:
-                acc[i, 2] = min(acc[i, 2], -self.a_down_m_s2)
-                bent = True
-            if bent:
-                touched[i] = True
-                self.stats.geofence_corrections += 1
+        pi, vi = p[idx], v[idx]
+        r = np.hypot(pi[:, 0], pi[:, 1])
+        e_r = np.where((r > 1e-6)[:, None], pi[:, :2] / np.maximum(r, 1e-12)[:, None], 0.0)
+        v_out = np.maximum((vi[:, :2] * e_r).sum(axis=1), 0.0)
+        # All lateral authority inward: tangential motion can wait.
+        out = r + v_out**2 / (2 * self.a_lat_m_s2) + v_out * t_r > self.fence_radius_m
+        down = np.maximum(-vi[:, 2], 0.0)
+        up = np.maximum(vi[:, 2], 0.0)
+        low = pi[:, 2] - down**2 / (2 * self.a_up_m_s2) - down * t_r < self.floor_m
+        high = ~low & (pi[:, 2] + up**2 / (2 * self.a_down_m_s2) + up * t_r > self.ceiling_m)
+        acc[idx[out], :2] = -self.a_lat_m_s2 * e_r[out]
+        acc[idx[low], 2] = np.maximum(acc[idx[low], 2], self.a_up_m_s2)
+        acc[idx[high], 2] = np.minimum(acc[idx[high], 2], -self.a_down_m_s2)
+        bent = out | low | high
+        touched[idx[bent]] = True
+        self.stats.geofence_corrections += int(bent.sum())

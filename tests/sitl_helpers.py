@@ -91,6 +91,18 @@ class Gcs:
         )
 
 
+async def sim_sleep(sitl: Any, sim_s: float, timeout_s: float = 120.0) -> None:
+    """Wait until the mock's world has run ``sim_s`` more simulated seconds of its own
+    steps: a condition on the simulation, not a wall-clock sleep, so a slow host makes
+    the wait longer, never the flight shorter."""
+    target = sitl.steps_run + max(1, round(sim_s / sitl.world.dt_s))
+    deadline = time.monotonic() + timeout_s
+    while sitl.steps_run < target:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the mock ran no {sim_s} s of steps in {timeout_s} s")
+        await asyncio.sleep(0.005)
+
+
 def q_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[float]:
     """ZYX Euler angles (NED/FRD) to a (w, x, y, z) quaternion: written here, not
     taken from ``swarmcore.frames``, so the frame test checks the mock independently."""

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from conftest import LOCKSTEP
 
 from policy.registry import resolve_policy
 from swarmcore.clock import ScaledClock
@@ -29,8 +30,6 @@ from swarmctl.engagement import EngagementConfig
 from swarmctl.registry import Registry
 from swarmctl.telemetry import TelemetryStore
 
-torch.set_num_threads(1)
-SPEEDUP = 5.0
 FAST = EngagementConfig(discover_timeout_s=5.0, position_timeout_s=5.0)
 
 
@@ -77,7 +76,7 @@ async def test_a_dead_link_leaves_the_team_and_rejoins_when_it_comes_back() -> N
         sc,
         policy,
         seed=3,
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         config=FAST,
         faults=FaultConfig(kill=("2@8-18",)),
         on_start=start,
@@ -132,7 +131,7 @@ async def test_a_failing_policy_hands_its_ticks_to_the_rule_based_pursuer() -> N
     sc = _no_capture("3v1-triangle", 12.0)
     events: list[Any] = []
     result = await fly_embedded(
-        sc, Faulty(sc), seed=1, speedup=SPEEDUP, config=FAST, on_event=events.append
+        sc, Faulty(sc), seed=1, speedup=LOCKSTEP, config=FAST, on_event=events.append
     )
     assert result.outcome == "timeout", result.reason
     lp = result.loop

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import torch
+from conftest import LOCKSTEP
 
 from swarmcore.scenario import load_scenario
 from swarmcore.world import TeamState
@@ -37,7 +38,7 @@ async def test_a_policy_flying_out_is_kept_inside_the_arena_through_the_bridge()
     sc = load_scenario("3v1-triangle")
     sc = sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": 40.0})})
     policy = FlyOut(math.radians(sc.pursuer.tilt_max_deg))
-    result = await fly_embedded(sc, policy, seed=1, speedup=5.0, config=FAST)
+    result = await fly_embedded(sc, policy, seed=1, speedup=LOCKSTEP, config=FAST)
     assert result.outcome in ("timeout", "escaped"), result.reason
     r = [float(np.linalg.norm(p[:, :2], axis=1).max()) for _, p, _ in result.trajectory]
     assert max(r) > sc.arena.radius_m - 100.0  # it did fly out to the fence

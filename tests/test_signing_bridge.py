@@ -16,6 +16,7 @@ from typing import Any
 
 import pytest
 import torch
+from conftest import LOCKSTEP
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from policy.registry import resolve_policy
@@ -179,7 +180,7 @@ async def test_signed_engagement_against_the_signed_mock_captures() -> None:
         sc,
         resolve_policy("heuristic", sc),
         seed=2,
-        speedup=5.0,
+        speedup=LOCKSTEP,
         config=FAST,
         signing_key=KEY,
         on_start=start,

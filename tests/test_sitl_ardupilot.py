@@ -8,32 +8,14 @@ import math
 from collections.abc import AsyncIterator
 
 import pytest
-from sitl_helpers import Gcs, q_from_euler_ned, stream_attitude
+from sitl_helpers import Gcs, q_from_euler_ned, sim_sleep, stream_attitude
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
-from swarmcore import load_scenario
 
-SPEEDUP = 5.0
+pytestmark = pytest.mark.fleet(scenario="3v1-fan", seed=5, autopilot="ardupilot")
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 GUIDED_NOGPS, LOITER, STABILIZE = 20, 5, 0
-
-
-@pytest.fixture
-async def fleet() -> AsyncIterator[tuple[MockSitl, Gcs]]:
-    gcs = Gcs()
-    try:
-        async with MockSitl(
-            load_scenario("3v1-fan"),
-            seed=5,
-            speedup=SPEEDUP,
-            gcs=("127.0.0.1", gcs.port),
-            autopilot="ardupilot",
-        ) as sitl:
-            await gcs.wait_heartbeat(1)
-            yield sitl, gcs
-    finally:
-        gcs.close()
 
 
 @contextlib.asynccontextmanager
@@ -80,7 +62,7 @@ async def test_guided_nogps_holds_until_the_first_setpoint(fleet: tuple[MockSitl
     # Unlike PX4, ArduPilot enters GUIDED_NOGPS without a setpoint stream.
     assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_NOGPS) == 0
     start = sitl.truth().p_pos[0, 0].clone()
-    await asyncio.sleep(3.0 / SPEEDUP)
+    await sim_sleep(sitl, 3.0)
     assert float((sitl.truth().p_pos[0, 0] - start).norm()) < 3.0
     assert sitl.vehicle(1).mode.name == "GUIDED_NOGPS"
 
@@ -94,7 +76,7 @@ async def test_thrust_is_a_climb_rate_by_default(
     async with streaming(gcs, 1, level, thrust):
         await asyncio.sleep(0.05)
         assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_NOGPS) == 0
-        await asyncio.sleep(2.0 / SPEEDUP)  # settle on the climb rate
+        await sim_sleep(sitl, 2.0)  # settle on the climb rate
         vz = float(sitl.truth().p_vel[0, 0, 2])
     expected = {0: 0.0, 1: 2.5, -1: -1.5}[climb_sign]  # WPNAV_SPEED_UP / _DN, m/s
     assert vz == pytest.approx(expected, abs=0.6)
@@ -114,7 +96,7 @@ async def test_guid_options_bit_3_reads_thrust_as_thrust(fleet: tuple[MockSitl, 
         await asyncio.sleep(0.05)
         assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_NOGPS) == 0
         start = sitl.truth().p_pos[0, 0].tolist()
-        await asyncio.sleep(4.0 / SPEEDUP)
+        await sim_sleep(sitl, 4.0)
         end = sitl.truth().p_pos[0, 0].tolist()
     assert end[1] - start[1] < -10.0  # south is -y in ENU
     assert abs(end[0] - start[0]) < 0.3 * abs(end[1] - start[1])
@@ -127,9 +109,9 @@ async def test_guid_timeout_levels_off_and_stays_guided(fleet: tuple[MockSitl, G
     async with streaming(gcs, 1, q, 0.55):
         await asyncio.sleep(0.05)
         assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_NOGPS) == 0
-        await asyncio.sleep(3.0 / SPEEDUP)
+        await sim_sleep(sitl, 3.0)
     assert float(sitl.truth().p_vel[0, 0].norm()) > 3.0
-    await asyncio.sleep(10.0 / SPEEDUP)  # GUID_TIMEOUT (3 s), then braking to rest
+    await sim_sleep(sitl, 10.0)  # GUID_TIMEOUT (3 s), then braking to rest
     assert sitl.vehicle(1).mode.name == "GUIDED_NOGPS"
     assert sitl.vehicle(1).counters.failsafes == 1
     assert float(sitl.truth().p_vel[0, 0].norm()) < 1.5

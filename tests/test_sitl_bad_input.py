@@ -8,6 +8,7 @@ import socket
 from collections.abc import AsyncIterator
 
 import pytest
+from conftest import open_fleet
 from sitl_helpers import Gcs
 
 from sitl_mock.mavlink import MockSitl, SitlConfigError
@@ -19,17 +20,10 @@ SPEEDUP = 5.0
 
 @pytest.fixture
 async def fleet() -> AsyncIterator[tuple[MockSitl, Gcs, socket.socket]]:
-    gcs = Gcs()
-    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        async with MockSitl(
-            load_scenario("3v1-triangle"), speedup=SPEEDUP, gcs=("127.0.0.1", gcs.port)
-        ) as sitl:
-            await gcs.wait_heartbeat(1)
+    """The shared fleet (conftest's ``open_fleet``) and a raw socket to send garbage from."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        async with open_fleet("3v1-triangle") as (sitl, gcs):
             yield sitl, gcs, raw
-    finally:
-        raw.close()
-        gcs.close()
 
 
 def _packet(msg: mavlink.MAVLink_message, sysid: int = 200) -> bytes:

@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import math
 
-from sitl_helpers import Gcs, q_from_euler_ned, stream_attitude
+from sitl_helpers import Gcs, q_from_euler_ned, sim_sleep, stream_attitude
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
@@ -34,7 +34,7 @@ async def test_pursuers_keep_flying_after_the_episode_and_reset_redeploys() -> N
                 assert sitl.outcome is Outcome.TIMEOUT
                 frozen_t = float(sitl.world.t_s[0])
                 y0 = float(sitl.truth().p_pos[0, 0, 1])
-                await asyncio.sleep(2.0 / SPEEDUP)
+                await sim_sleep(sitl, 2.0)
                 # The world's clock stopped with the episode; the vehicle did not.
                 assert float(sitl.world.t_s[0]) == frozen_t
                 assert float(sitl.truth().p_pos[0, 0, 1]) > y0 + 2.0
@@ -65,7 +65,7 @@ async def test_return_to_launch_and_land() -> None:
             assert await gcs.command(2, mavlink.MAV_CMD_NAV_LAND) == 0
             assert (await gcs.wait_heartbeat(1)).custom_mode == (4 << 16) | (5 << 24)
             assert (await gcs.wait_heartbeat(2)).custom_mode == (4 << 16) | (6 << 24)
-            await asyncio.sleep(10.0 / SPEEDUP)
+            await sim_sleep(sitl, 10.0)
             assert math.hypot(*sitl.truth().p_pos[0, 0, :2].tolist()) < r0 - 40.0
             assert float(sitl.truth().p_pos[0, 1, 2]) < z0 - 20.0
     finally:

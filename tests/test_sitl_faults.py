@@ -9,11 +9,11 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
-from collections.abc import AsyncIterator, Callable
-from contextlib import asynccontextmanager
+from collections.abc import Callable
 from typing import Any
 
 import pytest
+from conftest import open_fleet
 from sitl_helpers import Gcs, stream_attitude
 from typer.testing import CliRunner
 
@@ -28,19 +28,11 @@ SPEEDUP = 5.0
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
-@asynccontextmanager
-async def fleet(speedup: float = SPEEDUP, **faults: Any) -> AsyncIterator[tuple[MockSitl, Gcs]]:
-    gcs = Gcs()
-    try:
-        async with MockSitl(
-            load_scenario("3v1-triangle"),
-            speedup=speedup,
-            gcs=("127.0.0.1", gcs.port),
-            faults=FaultConfig(**faults),
-        ) as sitl:
-            yield sitl, gcs
-    finally:
-        gcs.close()
+def fleet(speedup: float = SPEEDUP, **faults: Any) -> Any:
+    """The shared fleet (conftest's ``open_fleet``) of 3v1-triangle with these faults."""
+    return open_fleet(
+        "3v1-triangle", speedup=speedup, wait_heartbeat=False, faults=FaultConfig(**faults)
+    )
 
 
 def _of(kind: str, sysid: int) -> Callable[[Any], bool]:

@@ -10,7 +10,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import Attitude, OffboardAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-from sitl_helpers import free_udp_port
+from sitl_helpers import free_udp_port, sim_sleep
 
 from sitl_mock.mavlink import MockSitl
 from swarmcore import load_scenario
@@ -65,7 +65,7 @@ async def test_mavsdk_flies_a_pursuer_in_offboard_attitude() -> None:
             await offboard.start()
             assert await offboard.is_active()
             start = sitl.truth().p_pos[0, 2].tolist()
-            await asyncio.sleep(5.0 / SPEEDUP)
+            await sim_sleep(sitl, 5.0)
             end = sitl.truth().p_pos[0, 2].tolist()
             assert sitl.vehicle(3).mode.name == "OFFBOARD"
             dx, dy, dz = (end[i] - start[i] for i in range(3))

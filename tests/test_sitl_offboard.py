@@ -13,27 +13,13 @@ import math
 from collections.abc import AsyncIterator
 
 import pytest
-from sitl_helpers import PX4_LOITER, PX4_OFFBOARD, Gcs, q_from_euler_ned, stream_attitude
+from sitl_helpers import PX4_LOITER, PX4_OFFBOARD, Gcs, q_from_euler_ned, sim_sleep, stream_attitude
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
-from swarmcore import load_scenario
 
-SPEEDUP = 5.0
+pytestmark = pytest.mark.fleet(scenario="3v1-fan", seed=1)
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-
-
-@pytest.fixture
-async def fleet() -> AsyncIterator[tuple[MockSitl, Gcs]]:
-    gcs = Gcs()
-    try:
-        async with MockSitl(
-            load_scenario("3v1-fan"), seed=1, speedup=SPEEDUP, gcs=("127.0.0.1", gcs.port)
-        ) as sitl:
-            await gcs.wait_heartbeat(1)
-            yield sitl, gcs
-    finally:
-        gcs.close()
 
 
 @contextlib.asynccontextmanager
@@ -73,7 +59,7 @@ async def test_attitude_in_ned_moves_the_vehicle_in_enu(
         hb = await gcs.wait_heartbeat(1)
         assert hb.custom_mode == PX4_OFFBOARD
         start = sitl.truth().p_pos[0, 0].tolist()
-        await asyncio.sleep(4.0 / SPEEDUP)
+        await sim_sleep(sitl, 4.0)
         end = sitl.truth().p_pos[0, 0].tolist()
         vel = await gcs.recv_until(
             lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 1
@@ -95,7 +81,7 @@ async def test_setpoints_outside_offboard_do_not_steer(fleet: tuple[MockSitl, Gc
     q = q_from_euler_ned(0.0, math.radians(-30.0), 0.0)
     start = sitl.truth().p_pos[0, 0].clone()
     async with streaming(gcs, 1, q, 0.8):
-        await asyncio.sleep(3.0 / SPEEDUP)
+        await sim_sleep(sitl, 3.0)
     assert float((sitl.truth().p_pos[0, 0] - start).norm()) < 3.0  # still holding
 
 
@@ -105,7 +91,7 @@ async def test_offboard_loss_fails_safe_into_hold(fleet: tuple[MockSitl, Gcs]) -
     async with streaming(gcs, 2, q, 0.55):
         await asyncio.sleep(0.05)
         assert await gcs.command(2, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
-        await asyncio.sleep(3.0 / SPEEDUP)
+        await sim_sleep(sitl, 3.0)
     lost_at = sitl.sim_time_s
     assert sitl.vehicle(2).mode.name == "OFFBOARD"
     hb = await gcs.recv_until(
@@ -119,7 +105,7 @@ async def test_offboard_loss_fails_safe_into_hold(fleet: tuple[MockSitl, Gcs]) -
     assert sitl.sim_time_s - lost_at < 3.0
     assert sitl.vehicle(2).counters.failsafes == 1
     hold = sitl.vehicle(2).target_enu_m
-    await asyncio.sleep(12.0 / SPEEDUP)  # braking from ~15 m/s, then back to the point
+    await sim_sleep(sitl, 12.0)  # braking from ~15 m/s, then back to the point
     speed = float(sitl.truth().p_vel[0, 1].norm())
     off = math.dist(sitl.truth().p_pos[0, 1].tolist(), hold)
     assert speed < 3.0 and off < 15.0, (speed, off)
@@ -134,7 +120,7 @@ async def test_forced_disarm_drops_the_vehicle_and_rearm_holds(fleet: tuple[Mock
     assert await gcs.command(3, arm, 0.0, 21196) == 0
     hb = await gcs.wait_heartbeat(3)
     assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    await asyncio.sleep(2.0 / SPEEDUP)
+    await sim_sleep(sitl, 2.0)
     assert float(sitl.truth().p_pos[0, 2, 2]) < z0 - 5.0  # falling
     # A disarmed vehicle refuses OFFBOARD and other mode changes.
     assert await gcs.command(3, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 4, 3) != 0

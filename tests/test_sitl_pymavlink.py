@@ -7,30 +7,16 @@ import itertools
 import math
 import statistics
 import struct
-from collections.abc import AsyncIterator
 
 import pytest
-from sitl_helpers import PX4_LOITER, Gcs
+from conftest import FLEET_SPEEDUP
+from sitl_helpers import PX4_LOITER, Gcs, sim_sleep
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
-from swarmcore import load_scenario
 from swarmcore.frames import geodetic_to_enu
 
-SPEEDUP = 5.0
-
-
-@pytest.fixture
-async def fleet() -> AsyncIterator[tuple[MockSitl, Gcs]]:
-    gcs = Gcs()
-    try:
-        async with MockSitl(
-            load_scenario("5v2"), seed=3, speedup=SPEEDUP, gcs=("127.0.0.1", gcs.port)
-        ) as sitl:
-            await gcs.wait_heartbeat(1)
-            yield sitl, gcs
-    finally:
-        gcs.close()
+pytestmark = pytest.mark.fleet(scenario="5v2", seed=3)
 
 
 async def test_every_system_heartbeats_like_px4_or_a_target(fleet: tuple[MockSitl, Gcs]) -> None:
@@ -97,7 +83,7 @@ async def test_geodetic_and_local_positions_agree_within_centimetres(
 async def test_pursuers_hold_their_deployment(fleet: tuple[MockSitl, Gcs]) -> None:
     sitl, _ = fleet
     start = sitl.truth().p_pos[0].clone()
-    await asyncio.sleep(8.0 / SPEEDUP)
+    await sim_sleep(sitl, 8.0)
     drift = (sitl.truth().p_pos[0] - start).norm(dim=-1)
     assert float(drift.max()) < 3.0
 
@@ -165,7 +151,7 @@ async def test_set_message_interval_changes_the_simulated_rate(
     assert await gcs.command(3, interval, gpi, -1) == 0  # off
     await asyncio.sleep(0.3)
     stamps: dict[int, list[int]] = {1: [], 2: [], 3: []}
-    for msg in await gcs.collect(6.0 / SPEEDUP):
+    for msg in await gcs.collect(6.0 / FLEET_SPEEDUP):
         if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() in stamps:
             stamps[msg.get_srcSystem()].append(msg.time_boot_ms)
 

@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import math
 
-from sitl_helpers import Gcs, q_from_euler_ned, stream_attitude
+from sitl_helpers import Gcs, q_from_euler_ned, sim_sleep, stream_attitude
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
@@ -28,7 +28,7 @@ async def test_world_is_paused_until_a_pursuer_is_flown_in_offboard() -> None:
         ) as sitl:
             await gcs.wait_heartbeat(101)
             e0 = sitl.truth().e_pos[0, 0].clone()
-            await asyncio.sleep(2.0 / SPEEDUP)
+            await sim_sleep(sitl, 2.0)
             assert torch_dist(sitl.truth().e_pos[0, 0], e0) == 0.0, "the evader got a head start"
             assert sitl.world.step_count.item() == 0
 
@@ -37,7 +37,7 @@ async def test_world_is_paused_until_a_pursuer_is_flown_in_offboard() -> None:
             try:
                 await asyncio.sleep(0.05)
                 assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
-                await asyncio.sleep(2.0 / SPEEDUP)
+                await sim_sleep(sitl, 2.0)
             finally:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):

@@ -21,6 +21,7 @@ from typing import Any
 
 import pytest
 import torch
+from conftest import LOCKSTEP
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from sitl_helpers import Gcs
 
@@ -32,11 +33,7 @@ from swarmcore.scenario import Scenario, load_scenario
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 
-torch.set_num_threads(1)
-SPEEDUP = 5.0
-# Whole engagements: slower, so a stalled process (a loaded machine) does not starve
-# the telemetry past the bridge's stale limits, which are in simulated seconds.
-E2E_SPEEDUP = 3.0
+SPEEDUP = 5.0  # the mock-only tests (a real-time pymavlink GCS); engagements: lockstep
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
 TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
@@ -207,7 +204,7 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
         sc,
         resolve_policy("heuristic", sc),
         seed=3,
-        speedup=E2E_SPEEDUP,
+        speedup=LOCKSTEP,
         autopilot=autopilot,  # type: ignore[arg-type]
         config=_config(takeoff=True, deployment_seed=3),
         grounded=True,
@@ -251,7 +248,7 @@ async def test_without_takeoff_grounded_pursuers_time_out_by_name(
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         autopilot=autopilot,  # type: ignore[arg-type]
         config=_config(airborne_timeout_s=2.0),
         grounded=True,
@@ -275,7 +272,7 @@ async def test_refused_takeoff_ends_safely_with_the_reason(autopilot: str) -> No
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         autopilot=autopilot,  # type: ignore[arg-type]
         config=_config(takeoff=True),
         grounded=True,
@@ -286,7 +283,6 @@ async def test_refused_takeoff_ends_safely_with_the_reason(autopilot: str) -> No
     assert "pursuer 2" in result.reason and "take-off refused" in result.reason, result.reason
     sitl = seen["sitl"]
     assert sitl.vehicle(2).counters.fault_refusals >= 1
-    await asyncio.sleep(0.3)  # let the last heartbeats settle
     for v in sitl.pursuers:
         # Safe: nothing is left armed on the ground; what flies, holds.
         if v.on_ground():
@@ -303,7 +299,7 @@ async def test_takeoff_of_real_vehicles_needs_live() -> None:
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         config=_config(takeoff=True, allow_arm=False),
         grounded=True,
         on_start=lambda bridge, sitl: seen.update(sitl=sitl),
@@ -369,7 +365,7 @@ async def test_takeoff_timeout_names_the_laggards_and_holds_what_flies() -> None
     result = await fly_embedded(
         sc,
         resolve_policy("heuristic", sc),
-        speedup=SPEEDUP,
+        speedup=LOCKSTEP,
         config=_config(takeoff=True, takeoff_timeout_s=6.0),  # a 40 m climb takes ~27 s
         grounded=True,
         on_start=lambda bridge, sitl: seen.update(sitl=sitl),
@@ -406,7 +402,7 @@ async def test_a_pilot_taking_a_pursuer_on_its_way_up_ends_the_takeoff() -> None
         result = await fly_embedded(
             sc,
             resolve_policy("heuristic", sc),
-            speedup=SPEEDUP,
+            speedup=LOCKSTEP,
             config=_config(takeoff=True),
             grounded=True,
             on_start=start,

@@ -253,6 +253,7 @@ class MockSitl:
         self._next_step_s = 0.0
         self._prev_rpy: torch.Tensor | None = None
         self.sim_steps = 0
+        self.steps_run = 0  # every pass of the world's step, engaged or not (tests wait on it)
         self.free_flight_steps = 0
         self.late_steps = 0  # world steps run late by more than one step
         self.skipped_steps = 0  # world steps dropped after a stall
@@ -554,6 +555,7 @@ class MockSitl:
                 log.exception("mock SITL world step failed (%d so far)", self.step_errors)
 
     def _step(self) -> None:
+        self.steps_run += 1
         world = self.world
         now = self.clock.now()
         action = self._actions(now)
