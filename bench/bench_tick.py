@@ -1,0 +1,171 @@
+"""Where a control tick's time goes: the tick against the policy alone, and a profile.
+
+The bridge runs with synthetic, fresh telemetry and real sends to a loopback sink (as
+``bench_bridge_scale.py --bridge``), and the loop is not running: the script calls
+``Controller.tick()`` itself, ``--ticks`` times per fleet size, and times each call
+(wall clock, ``perf_counter``, and the thread's CPU time, which a loaded machine
+inflates less). The baseline, measured in the same run on the same
+states, is the policy's own ``act`` under ``torch.inference_mode``: the tick's overhead
+is what it costs beyond that. ``--profile`` prints the top functions of a cProfile of
+the ticks (cumulative time), to see which stage the overhead is in.
+
+Usage: ``.venv/bin/python bench/bench_tick.py [--sizes 5,200] [--ticks 500]
+[--policy brnn] [--profile]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import cProfile
+import io
+import pstats
+import socket
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from policy.registry import resolve_policy
+from swarmcore.clock import ScaledClock
+from swarmcore.scenario import Scenario, load_scenario
+from swarmctl.autopilots import Px4
+from swarmctl.bridge import Bridge
+from swarmctl.registry import Vehicle
+
+
+def _scenario(n: int, tmp: Path) -> Scenario:
+    base = load_scenario("5v2")
+    if n == base.n_pursuers:
+        return base
+    text = base.to_toml().replace("pursuers = 5", f"pursuers = {n}", 1)
+    text = text.replace('name = "5v2"', f'name = "5v2-x{n}"', 1)
+    path = tmp / f"5v2-x{n}.toml"
+    path.write_text(text, encoding="utf-8")
+    return load_scenario(path)
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q))
+
+
+async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) -> dict[str, Any]:
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    port = sink.getsockname()[1]
+    n_p, n_e = sc.n_pursuers, sc.n_evaders
+    policy = resolve_policy(policy_name, sc)
+    bridge = Bridge(
+        sc,
+        [f"udpout:127.0.0.1:{port}"],
+        policy,
+        clock=ScaledClock(1.0),
+        pursuer_ids=list(range(1, n_p + 1)),
+        target_ids=list(range(n_p + 1, n_p + 1 + n_e)) if n_p > 100 else None,
+    )
+    rng = np.random.default_rng(0)
+    out: dict[str, Any] = {"n": n_p, "policy": policy.name}
+    async with bridge:
+        bridge.controller.stop()  # the loop stays idle: this script ticks by hand
+        link = bridge.links[0]
+        tel, reg, ctl = bridge.telemetry, bridge.registry, bridge.controller
+        for s in bridge.pursuer_ids:
+            reg.vehicles[s] = Vehicle(s, 1, "pursuer", link, ("127.0.0.1", port), Px4(), 12)
+        ctl.streaming = set(bridge.pursuer_ids)
+        ctl.team_mask[:] = True
+        ctl.engage()
+
+        def fresh_state() -> None:
+            # A plausible spread of pursuers and targets, different every tick.
+            tel.pos_enu_m[0][:] = rng.uniform((-600, -600, 60), (600, 600, 240), (n_p, 3))
+            tel.vel_enu_m_s[0][:] = rng.uniform(-15, 15, (n_p, 3))
+            tel.pos_enu_m[1][:] = rng.uniform((-300, -300, 80), (300, 300, 200), (n_e, 3))
+            tel.vel_enu_m_s[1][:] = rng.uniform(-10, 10, (n_e, 3))
+            now = bridge.clock.now()
+            tel.t_pos_s[0][:] = now
+            tel.t_pos_s[1][:] = now
+
+        for _ in range(20):  # warm-up: torch's first calls of each op are slow
+            fresh_state()
+            ctl.tick()
+        tick_ms: list[float] = []
+        act_ms: list[float] = []
+        tick_cpu_ms: list[float] = []
+        act_cpu_ms: list[float] = []
+        prof = cProfile.Profile() if profile else None
+        for _ in range(ticks):
+            fresh_state()
+            state = tel.team_state(ctl.team_mask, ctl.e_active, 1.0)
+            t0, c0 = time.perf_counter(), time.thread_time()
+            with torch.inference_mode():
+                policy.act(state)
+            act_ms.append((time.perf_counter() - t0) * 1e3)
+            act_cpu_ms.append((time.thread_time() - c0) * 1e3)
+            if prof is not None:
+                prof.enable()
+            t0, c0 = time.perf_counter(), time.thread_time()
+            ctl.tick()
+            tick_ms.append((time.perf_counter() - t0) * 1e3)
+            tick_cpu_ms.append((time.thread_time() - c0) * 1e3)
+            if prof is not None:
+                prof.disable()
+            sink.setblocking(False)
+            try:
+                while True:
+                    sink.recv(4096)
+            except BlockingIOError:
+                pass
+        out.update(
+            tick_p50=_pct(tick_ms, 50),
+            tick_p99=_pct(tick_ms, 99),
+            act_p50=_pct(act_ms, 50),
+            overhead_p50=statistics.median(t - a for t, a in zip(tick_ms, act_ms, strict=True)),
+            tick_cpu_p50=_pct(tick_cpu_ms, 50),
+            act_cpu_p50=_pct(act_cpu_ms, 50),
+            sent=ctl.stats.setpoints_sent,
+        )
+        if prof is not None:
+            buf = io.StringIO()
+            pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(25)
+            out["profile"] = buf.getvalue()
+    sink.close()
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="5,200")
+    ap.add_argument("--ticks", type=int, default=500)
+    ap.add_argument("--policy", default="brnn", help="5 pursuers: brnn; larger: heuristic")
+    ap.add_argument("--profile", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(
+        f"{args.ticks} ticks per row, synthetic fresh telemetry, sends to a loopback sink; "
+        "wall ms"
+    )
+    print(
+        f"{'fleet':>5} {'policy':<18} {'tick p50':>9} {'tick p99':>9} {'act p50':>8} "
+        f"{'overhead p50':>12} {'cpu: tick p50':>13} {'act p50':>8}"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(x) for x in args.sizes.split(",")):
+            sc = _scenario(n, Path(tmp))
+            name = args.policy if n == 5 or args.policy == "heuristic" else "heuristic"
+            r = asyncio.run(_measure(sc, name, args.ticks, args.profile))
+            print(
+                f"{r['n']:>5} {r['policy'][:18]:<18} {r['tick_p50']:>9.3f} {r['tick_p99']:>9.3f} "
+                f"{r['act_p50']:>8.3f} {r['overhead_p50']:>12.3f} {r['tick_cpu_p50']:>13.3f} "
+                f"{r['act_cpu_p50']:>8.3f}",
+                flush=True,
+            )
+            if args.profile:
+                print(r["profile"])
+
+
+if __name__ == "__main__":
+    main()
