@@ -75,8 +75,9 @@ async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) ->
         tel, reg, ctl = bridge.telemetry, bridge.registry, bridge.controller
         for s in bridge.pursuer_ids:
             reg.vehicles[s] = Vehicle(s, 1, "pursuer", link, ("127.0.0.1", port), Px4(), 12)
-        ctl.streaming = set(bridge.pursuer_ids)
-        ctl.team_mask[:] = True
+        ctl.start_streaming(*bridge.pursuer_ids)
+        for s in bridge.pursuer_ids:
+            ctl.include(s)
         ctl.engage()
 
         def fresh_state() -> None:

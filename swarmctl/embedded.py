@@ -23,6 +23,7 @@ from swarmctl.adsb import mock_icao
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, EngagementResult, Event, run_engagement
 from swarmctl.link import FrameRecorder
+from swarmctl.record import TlogWriter
 from swarmctl.safety import SafetyConfig
 
 __all__ = ["fly_embedded"]
@@ -73,6 +74,8 @@ async def fly_embedded(
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
     clock: Clock = VirtualClock() if speedup == "max" else ScaledClock(float(speedup))
+    if isinstance(clock, VirtualClock) and isinstance(recorder, TlogWriter):
+        recorder.use_clock(clock.now)  # the same seed, the same file
     bridge = Bridge(
         scenario,
         ["udpin:127.0.0.1:0"],

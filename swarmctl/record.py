@@ -2,7 +2,9 @@
 
 The ``.tlog`` is the format MAVProxy and QGroundControl write and pymavlink's
 ``mavlogdump.py`` reads: each frame, received or sent, preceded by its wall-clock time
-as an 8-byte big-endian count of microseconds since the Unix epoch.
+as an 8-byte big-endian count of microseconds since the Unix epoch. On the lockstep
+clock (``--speedup max``) the stamps are simulated time since a fixed epoch
+(:data:`LOCKSTEP_EPOCH_UNIX_S`), so the same seed writes the same file, byte for byte.
 """
 
 from __future__ import annotations
@@ -10,14 +12,17 @@ from __future__ import annotations
 import json
 import struct
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["TlogWriter", "write_record", "write_trajectory_png"]
+__all__ = ["LOCKSTEP_EPOCH_UNIX_S", "TlogWriter", "write_record", "write_trajectory_png"]
 
 _STAMP = struct.Struct(">Q")
+#: 2026-01-01T00:00:00Z: where a lockstep record's simulated time starts
+LOCKSTEP_EPOCH_UNIX_S = 1_767_225_600.0
 
 
 class TlogWriter:
@@ -28,11 +33,16 @@ class TlogWriter:
         self.path = path
         self._file: IO[bytes] = path.open("wb")
         self.frames = 0
+        self._unix_s: Callable[[], float] = time.time
+
+    def use_clock(self, now_s: Callable[[], float]) -> None:
+        """Stamp with ``LOCKSTEP_EPOCH_UNIX_S + now_s()`` (a lockstep clock's ``now``)."""
+        self._unix_s = lambda: LOCKSTEP_EPOCH_UNIX_S + now_s()
 
     def __call__(self, frame: bytes) -> None:
         if self._file.closed:
             return
-        self._file.write(_STAMP.pack(int(time.time() * 1e6)) + frame)
+        self._file.write(_STAMP.pack(round(self._unix_s() * 1e6)) + frame)
         self.frames += 1
 
     def close(self) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from pathlib import Path
 
 import pytest
 from conftest import LOCKSTEP
@@ -14,6 +15,7 @@ from swarmcore.clock import ScaledClock, VirtualClock
 from swarmcore.scenario import load_scenario
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
+from swarmctl.record import TlogWriter
 
 
 async def test_sleepers_wake_in_deadline_then_registration_order() -> None:
@@ -121,15 +123,24 @@ def _short(name: str, max_time_s: float) -> object:
     return sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": max_time_s})})
 
 
-async def test_the_same_seed_flies_the_same_engagement() -> None:
-    """Lockstep: outcome, capture times, events and tick count repeat exactly."""
+async def test_the_same_seed_flies_the_same_engagement(tmp_path: Path) -> None:
+    """Lockstep: outcome, capture times, events, tick count and the tlog repeat exactly."""
     sc = load_scenario("3v1-fan")
     sc = sc.model_copy(update={"capture": sc.capture.model_copy(update={"radius_m": 150.0})})
     cfg = EngagementConfig(discover_timeout_s=3.0, position_timeout_s=3.0)
     runs = []
-    for _ in range(2):
-        r = await fly_embedded(sc, resolve_policy("brnn", sc), seed=3, speedup=LOCKSTEP, config=cfg)
+    for i in range(2):
+        tlog = TlogWriter(tmp_path / f"{i}.tlog")
+        try:
+            r = await fly_embedded(
+                sc, resolve_policy("brnn", sc), seed=3, speedup=LOCKSTEP, config=cfg, recorder=tlog
+            )
+        finally:
+            tlog.close()
         runs.append(r)
+    first, second = (tmp_path / f"{i}.tlog" for i in range(2))
+    assert first.stat().st_size > 10_000
+    assert first.read_bytes() == second.read_bytes()
     a, b = (r.as_dict() for r in runs)
     assert a["outcome"] == "captured", a["reason"]
     for key in ("outcome", "reason", "evaders", "duration_s", "held"):

@@ -151,7 +151,9 @@ async def test_random_datagrams_never_hurt(fleet: tuple[MockSitl, Gcs, socket.so
         sent += 1
         if sent % 50 == 0:
             await asyncio.sleep(0.01)
-    await asyncio.sleep(0.2)
+    async with asyncio.timeout(30):  # a condition, not a sleep: a slow host only waits
+        while sitl.counters()["datagrams_rx"] - before < sent:
+            await asyncio.sleep(0.01)
     c = sitl.counters()
     assert c["datagrams_rx"] - before == sent
     assert c["handler_errors"] == 0 and c["dispatch_errors"] == 0 and c["step_errors"] == 0
