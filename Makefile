@@ -41,7 +41,7 @@ test: install mosquitto chromium lint
 	$(VENV)/bin/pytest -q
 
 # The suite without the tests marked slow (long end-to-end runs): a quick check.
-test-fast: install mosquitto lint
+test-fast: install mosquitto chromium lint
 	$(VENV)/bin/pytest -q -m "not slow"
 
 # The calibration table of docs/calibration.md (1000 episodes per scenario, seed 0).
