@@ -2,7 +2,12 @@
 (MAVSDK, pymavlink's mavutil, MAVProxy, QGroundControl) accept.
 
 - ``sitl``: :class:`MockSitl`, the runner (links, world stepping, telemetry schedule);
-- ``vehicle``: one system's protocol behaviour (PX4 / ArduPilot multicopter, evader);
+- ``vehicle``: the protocol every simulated system shares (commands, parameters, PING,
+  TIMESYNC), and the evader;
+- ``pursuer``: the autopilot's state machine (modes, arming, take-off, setpoints,
+  failsafes) of a PX4 / ArduPilot multicopter;
+- ``physics``: the autopilot's controllers, from its demands to the world's actions;
+- ``streams``: which messages a vehicle streams at what rate (SET_MESSAGE_INTERVAL);
 - ``autopilots``: the per-autopilot tables (modes, parameters, refusals);
 - ``telemetry``: messages built from the world, frames converted at this boundary;
 - ``endpoints``: asyncio UDP sockets that count and drop bad input;
@@ -15,13 +20,14 @@ Signing lives in ``swarmcore.signing`` (shared with the bridge).
 from sitl_mock.mavlink.autopilots import ARDUPILOT, PX4, AutopilotProfile, FlightMode, ModeKind
 from sitl_mock.mavlink.errors import SitlConfigError, SitlError
 from sitl_mock.mavlink.faults import FaultConfig, GpsGlitch, KillWindow
+from sitl_mock.mavlink.pursuer import PursuerVehicle
 from sitl_mock.mavlink.sitl import (
     DEFAULT_EVADER_RATES_HZ,
     DEFAULT_PURSUER_RATES_HZ,
     EVADER_SYSID_BASE,
     MockSitl,
 )
-from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle
+from sitl_mock.mavlink.vehicle import EvaderVehicle
 
 __all__ = [
     "ARDUPILOT",

@@ -9,11 +9,23 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Iterable, Mapping
+from typing import Any
 
+import pydantic
+
+from sitl_mock.mavlink.errors import SitlConfigError
 from swarmcore.clock import Clock
 from swarmcore.faults import FaultConfig, GpsGlitch, KillWindow
 
-__all__ = ["FaultConfig", "FaultCounters", "FaultInjector", "GpsGlitch", "KillWindow"]
+__all__ = [
+    "FaultConfig",
+    "FaultCounters",
+    "FaultInjector",
+    "GpsGlitch",
+    "KillWindow",
+    "checked_fault_config",
+]
 
 
 class FaultCounters:
@@ -101,3 +113,28 @@ class FaultInjector:
     def rate_factor(self, t_s: float) -> float:
         c = self.config
         return c.telemetry_rate_factor if t_s >= c.telemetry_rate_from_s else 1.0
+
+
+def checked_fault_config(
+    faults: FaultConfig | Mapping[str, Any] | None,
+    pursuer_ids: Iterable[int],
+    evader_ids: Iterable[int],
+) -> FaultConfig:
+    """``faults`` validated against the fleet: every system id named must exist, and only
+    pursuers can refuse modes."""
+    if faults is None:
+        return FaultConfig()
+    if not isinstance(faults, FaultConfig):
+        try:
+            faults = FaultConfig.model_validate(dict(faults))
+        except (pydantic.ValidationError, TypeError, ValueError) as exc:
+            raise SitlConfigError("faults", faults, str(exc)) from None
+    pursuers = set(pursuer_ids)
+    known = pursuers | set(evader_ids)
+    unknown = sorted(faults.system_ids() - known)
+    if unknown:
+        raise SitlConfigError("faults", unknown, "no vehicle has these system ids")
+    not_pursuers = sorted(set(faults.refuse_modes) - pursuers)
+    if not_pursuers:
+        raise SitlConfigError("faults.refuse_modes", not_pursuers, "only pursuers take modes")
+    return faults

@@ -25,15 +25,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import math
 from collections.abc import Callable, Mapping
 from typing import Any, Literal, TypeVar
 
-import numpy as np
-import pydantic
-import pymap3d
 import torch
 
 from sitl_mock.mavlink.adsb import DEFAULT_ADSB_RATE_HZ, AdsbEvader
@@ -41,16 +37,13 @@ from sitl_mock.mavlink.autopilots import profile_named
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
-from sitl_mock.mavlink.faults import FaultConfig, FaultInjector
-from sitl_mock.mavlink.telemetry import Snapshot
-from sitl_mock.mavlink.vehicle import EvaderVehicle, PursuerVehicle, Reply, SimVehicle
+from sitl_mock.mavlink.faults import FaultConfig, FaultInjector, checked_fault_config
+from sitl_mock.mavlink.physics import autopilot_actions, free_flight
+from sitl_mock.mavlink.pursuer import PursuerVehicle
+from sitl_mock.mavlink.streams import rates_by_id
+from sitl_mock.mavlink.telemetry import shifted, world_snapshots
+from sitl_mock.mavlink.vehicle import EvaderVehicle, Reply, SimVehicle
 from swarmcore.clock import Clock, ScaledClock
-from swarmcore.frames import (
-    euler_ned_from_q,
-    q_ned_from_thrust_dir,
-    thrust_dir_yaw_from_q_ned,
-)
-from swarmcore.kinematics import GRAVITY_M_S2, step_point_mass, velocity_to_action
 from swarmcore.scenario import Scenario
 from swarmcore.signing import Signer, SigningConfig, SigningError, Verifier
 from swarmcore.world import BatchedWorld, Outcome, TeamState
@@ -75,25 +68,8 @@ DEFAULT_EVADER_RATES_HZ: dict[str, float] = {
     "GLOBAL_POSITION_INT": 10.0,
     "ATTITUDE": 10.0,
 }
-# The hold (AUTO.LOITER / LOITER / BRAKE) position loop of the mock autopilot.
-HOLD_POS_GAIN_1_S = 0.8
-HOLD_VEL_GAIN_1_S = 2.0
-HOLD_SPEED_MAX_M_S = 8.0
-CLIMB_GAIN_1_S = 2.0
 MAX_CATCHUP_STEPS = 50
 STREAM_CATCHUP_S = 0.5  # simulated  # after a stall, run at most this many world steps back to back
-
-
-def _rates_by_id(names: Mapping[str, float], option: str) -> dict[int, float]:
-    out: dict[int, float] = {}
-    for name, hz in names.items():
-        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
-        if msg_id is None:
-            raise SitlConfigError(option, name, "not a MAVLink message name")
-        if not (math.isfinite(hz) and 0 <= hz <= 100):
-            raise SitlConfigError(option, {name: hz}, "a rate must be between 0 and 100 Hz")
-        out[msg_id] = float(hz)
-    return out
 
 
 class MockSitl:
@@ -172,10 +148,10 @@ class MockSitl:
             )
         if not 0 <= gcs_bind_port <= 65535:
             raise SitlConfigError("gcs_bind_port", gcs_bind_port, "not a UDP port")
-        p_rates = _rates_by_id(
+        p_rates = rates_by_id(
             {**DEFAULT_PURSUER_RATES_HZ, **(pursuer_rates_hz or {})}, "pursuer_rates_hz"
         )
-        e_rates = _rates_by_id(
+        e_rates = rates_by_id(
             {**DEFAULT_EVADER_RATES_HZ, **(evader_rates_hz or {})}, "evader_rates_hz"
         )
         signing = None
@@ -184,7 +160,11 @@ class MockSitl:
                 signing = SigningConfig(signing_key, signing_link_id)
             except SigningError as exc:
                 raise SitlConfigError("signing_key", "<secret>", str(exc)) from None
-        fault_cfg = _fault_config(faults, n_p, scenario.n_evaders)
+        fault_cfg = checked_fault_config(
+            faults,
+            range(1, n_p + 1),
+            range(EVADER_SYSID_BASE, EVADER_SYSID_BASE + scenario.n_evaders),
+        )
         if adsb and not (math.isfinite(adsb_rate_hz) and 0 < adsb_rate_hz <= 100):
             raise SitlConfigError("adsb_rate_hz", adsb_rate_hz, "must be in (0, 100] Hz")
 
@@ -578,157 +558,34 @@ class MockSitl:
         self._snapshot()
 
     def _actions(self, now_s: float) -> torch.Tensor:
-        """``(Np, 3)`` world actions from every pursuer's autopilot demand.
-
-        Each controller runs batched over all pursuers, and only when some pursuer needs
-        it: the world step, not this, should bound the mock's speedup.
-        """
+        """``(Np, 3)`` world actions from every pursuer's autopilot demand (``physics``)."""
         world = self.world
-        limits = world.p_limits
         demands = [p.demand(now_s) for p in self.pursuers]
-        kinds = [d.kind for d in demands]
-        self._last_kinds = kinds
-        pos, vel, yaw = world.p_pos[0], world.p_vel[0], world.p_yaw[0]
-        dtype = pos.dtype
-        out = torch.empty(len(demands), 3, dtype=dtype)
-
-        loop_idx = [i for i, k in enumerate(kinds) if k in ("hold", "level")]
-        if loop_idx:
-            targets = torch.tensor([d.target_enu_m for d in demands], dtype=dtype)
-            holding = torch.tensor([k == "hold" for k in kinds]).unsqueeze(-1)
-            err = (targets - pos) * HOLD_POS_GAIN_1_S
-            vmax_all = min(HOLD_SPEED_MAX_M_S, limits.v_max_m_s)
-            caps = [d.speed_m_s for d in demands]
-            vmax: torch.Tensor | float = vmax_all
-            if any(c is not None for c in caps):  # a take-off climbs at its own rate
-                vmax = torch.tensor(
-                    [vmax_all if c is None else min(vmax_all, c) for c in caps], dtype=dtype
-                ).unsqueeze(-1)
-            speed = err.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            vel_des = torch.where(holding, err * (vmax / speed).clamp(max=1.0), 0.0)
-            # Limit the demanded acceleration so the tilt never saturates: a saturated
-            # tilt with the attitude lag would trade altitude for braking.
-            acc = HOLD_VEL_GAIN_1_S * (vel_des - vel)
-            acc_h_max = 0.6 * GRAVITY_M_S2 * math.tan(limits.tilt_max_rad)
-            acc_h = acc[:, :2].norm(dim=-1, keepdim=True).clamp_min(1e-9)
-            acc_xy = acc[:, :2] * (acc_h_max / acc_h).clamp(max=1.0)
-            acc_z = acc[:, 2:].clamp(-0.5 * GRAVITY_M_S2, 0.5 * GRAVITY_M_S2)
-            vel_cmd = vel + torch.cat((acc_xy, acc_z), dim=-1) / HOLD_VEL_GAIN_1_S
-            out[loop_idx] = velocity_to_action(vel, vel_cmd, HOLD_VEL_GAIN_1_S, limits)[loop_idx]
-
-        att_idx = [i for i, k in enumerate(kinds) if k in ("attitude", "attitude_climb")]
-        if att_idx:
-            q = torch.tensor([d.q_ned for d in demands], dtype=dtype)
-            thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned(q)
-            theta = torch.asin(thrust_dir[:, 2].clamp(-1.0, 1.0))
-            horiz = thrust_dir[:, :2].norm(dim=-1)
-            # A level setpoint has no thrust azimuth; the world's azimuth is the heading.
-            psi = torch.where(horiz > 1e-6, torch.atan2(thrust_dir[:, 1], thrust_dir[:, 0]), sp_yaw)
-            n_att = torch.tensor([d.load_factor for d in demands], dtype=dtype)
-            climb = torch.tensor([d.climb_m_s for d in demands], dtype=dtype)
-            n_climb = (1.0 + CLIMB_GAIN_1_S * (climb - vel[:, 2]) / GRAVITY_M_S2) / torch.sin(
-                theta
-            ).clamp_min(0.1)
-            is_climb = torch.tensor([k == "attitude_climb" for k in kinds])
-            n = torch.where(is_climb, n_climb, n_att)
-            out[att_idx] = torch.stack((theta, psi, n), dim=-1)[att_idx]
-
-        off_idx = [i for i, k in enumerate(kinds) if k == "off"]
-        if off_idx:
-            out[off_idx, 0] = math.pi / 2
-            out[off_idx, 1] = yaw[off_idx]
-            out[off_idx, 2] = 0.0
-        return out
+        self._last_kinds = [d.kind for d in demands]
+        return autopilot_actions(
+            demands, world.p_pos[0], world.p_vel[0], world.p_yaw[0], world.p_limits
+        )
 
     def _free_flight(self, action: torch.Tensor) -> None:
-        w = self.world
-        band = (self.scenario.arena.alt_min_m, self.scenario.arena.alt_max_m)
-        w.p_pos, w.p_vel, w.p_dir, w.p_yaw = step_point_mass(
-            w.p_pos, w.p_vel, w.p_dir, w.p_yaw, action, w.p_limits, w.dt_s, band, None
+        free_flight(
+            self.world, action, (self.scenario.arena.alt_min_m, self.scenario.arena.alt_max_m)
         )
 
     def _snapshot(self) -> None:
-        w = self.world
         origin = self.scenario.origin
-        dirs = torch.cat((w.p_dir[0], w.e_dir[0]))
-        yaws = torch.cat((w.p_yaw[0], w.e_yaw[0]))
-        q = q_ned_from_thrust_dir(dirs, yaws)
-        rpy = euler_ned_from_q(q)
-        if self._prev_rpy is None:
-            rates = torch.zeros_like(rpy)
-        else:
-            d = rpy - self._prev_rpy
-            rates = (torch.remainder(d + math.pi, 2 * math.pi) - math.pi) / w.dt_s
-        self._prev_rpy = rpy
-        pos_t = torch.cat((w.p_pos[0], w.e_pos[0])).double().numpy()
-        # pymap3d on arrays: one vectorised WGS-84 conversion per step, not one per vehicle.
-        lat_a, lon_a, alt_a = pymap3d.enu2geodetic(
-            pos_t[:, 0], pos_t[:, 1], pos_t[:, 2], origin.lat_deg, origin.lon_deg, origin.alt_m
-        )
-        geo = np.stack((lat_a, lon_a, alt_a), axis=-1).tolist()
-        pos = pos_t.tolist()
-        vel = torch.cat((w.p_vel[0], w.e_vel[0])).tolist()
-        q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
+        vehicles = self.vehicles
+
+        def landed(k: int, up_m: float, speed_m_s: float) -> bool:
+            v = vehicles[k]  # an evader never lands
+            return v.update_landed(up_m, speed_m_s) if isinstance(v, PursuerVehicle) else False
+
+        snaps, self._prev_rpy = world_snapshots(self.world, origin, self._prev_rpy, landed)
         faults = self.faults
         t_s = self.sim_time_s
-        for k, v in enumerate(self.vehicles):
-            e, n, u = pos[k]
-            landed = False  # an evader never lands
-            if isinstance(v, PursuerVehicle):
-                landed = v.update_landed(u, math.sqrt(sum(c * c for c in vel[k])))
-            lat, lon, alt = geo[k]
-            v.snapshot = Snapshot(
-                pos_enu_m=(e, n, u),
-                vel_enu_m_s=tuple(vel[k]),  # type: ignore[arg-type]
-                rpy_ned_rad=tuple(rpy_l[k]),  # type: ignore[arg-type]
-                rates_frd_rad_s=tuple(rates_l[k]),  # type: ignore[arg-type]
-                q_ned=tuple(q_l[k]),  # type: ignore[arg-type]
-                lat_deg=lat,
-                lon_deg=lon,
-                alt_m=alt,
-                home_lat_deg=origin.lat_deg,
-                home_lon_deg=origin.lon_deg,
-                home_alt_m=origin.alt_m,
-                on_ground=landed,
-            )
+        for v, snap in zip(vehicles, snaps, strict=True):
+            v.snapshot = snap
             glitch = faults.glitch_enu_m(v.system_id, t_s) if faults is not None else None
-            v.reported = None if glitch is None else _shifted(v.snapshot, *glitch, origin)
-
-
-def _shifted(snap: Snapshot, de_m: float, dn_m: float, origin: Any) -> Snapshot:
-    """The snapshot a glitched GPS reports: moved horizontally, geodetic recomputed."""
-    e, n, u = snap.pos_enu_m
-    lat, lon, alt = pymap3d.enu2geodetic(
-        e + de_m, n + dn_m, u, origin.lat_deg, origin.lon_deg, origin.alt_m
-    )
-    return dataclasses.replace(
-        snap,
-        pos_enu_m=(e + de_m, n + dn_m, u),
-        lat_deg=float(lat),
-        lon_deg=float(lon),
-        alt_m=float(alt),
-    )
-
-
-def _fault_config(
-    faults: FaultConfig | Mapping[str, Any] | None, n_pursuers: int, n_evaders: int
-) -> FaultConfig:
-    if faults is None:
-        return FaultConfig()
-    if not isinstance(faults, FaultConfig):
-        try:
-            faults = FaultConfig.model_validate(dict(faults))
-        except (pydantic.ValidationError, TypeError, ValueError) as exc:
-            raise SitlConfigError("faults", faults, str(exc)) from None
-    pursuers = set(range(1, n_pursuers + 1))
-    known = pursuers | set(range(EVADER_SYSID_BASE, EVADER_SYSID_BASE + n_evaders))
-    unknown = sorted(faults.system_ids() - known)
-    if unknown:
-        raise SitlConfigError("faults", unknown, "no vehicle has these system ids")
-    not_pursuers = sorted(set(faults.refuse_modes) - pursuers)
-    if not_pursuers:
-        raise SitlConfigError("faults.refuse_modes", not_pursuers, "only pursuers take modes")
-    return faults
+            v.reported = None if glitch is None else shifted(snap, *glitch, origin)
 
 
 def _replier(link: UdpLink, vehicle: SimVehicle, addr: Address) -> Reply:

@@ -5,16 +5,27 @@ via ``frames.enu_to_geodetic``), ENU -> NED (LOCAL_POSITION_NED, velocities) and
 world's attitude -> NED/FRD Euler angles and quaternion. The local NED origin and home
 of every vehicle is the scenario's geodetic origin (the arena centre on the ground), so
 all vehicles share one local frame, as a fleet with a common EKF origin does.
+:func:`world_snapshots` takes every vehicle's :class:`Snapshot` from the world after a
+step (one vectorised geodetic conversion for the fleet).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from sitl_mock.mavlink.dialect import mavlink
+import numpy as np
+import pymap3d
+import torch
 
-__all__ = ["STREAMABLE", "Snapshot", "build_stream_message"]
+from sitl_mock.mavlink.dialect import mavlink
+from swarmcore.frames import euler_ned_from_q, q_ned_from_thrust_dir
+from swarmcore.scenario import OriginConfig
+from swarmcore.world import BatchedWorld
+
+__all__ = ["STREAMABLE", "Snapshot", "build_stream_message", "shifted", "world_snapshots"]
 
 
 @dataclass(frozen=True)
@@ -133,3 +144,71 @@ STREAMABLE = {
 
 def build_stream_message(msg_id: int, s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
     return STREAMABLE[msg_id](s, t_s)
+
+
+def world_snapshots(
+    w: BatchedWorld,
+    origin: OriginConfig,
+    prev_rpy: torch.Tensor | None,
+    landed: Callable[[int, float, float], bool],
+) -> tuple[list[Snapshot], torch.Tensor]:
+    """Every vehicle's snapshot (pursuers, then evaders) of episode 0 of ``w``, and the
+    Euler angles to pass back next step (body rates are their differences).
+
+    ``landed(k, up_m, speed_m_s)``: the land detector of vehicle ``k`` (it may keep
+    state: it is called once per vehicle per step).
+    """
+    dirs = torch.cat((w.p_dir[0], w.e_dir[0]))
+    yaws = torch.cat((w.p_yaw[0], w.e_yaw[0]))
+    q = q_ned_from_thrust_dir(dirs, yaws)
+    rpy = euler_ned_from_q(q)
+    if prev_rpy is None:
+        rates = torch.zeros_like(rpy)
+    else:
+        d = rpy - prev_rpy
+        rates = (torch.remainder(d + math.pi, 2 * math.pi) - math.pi) / w.dt_s
+    pos_t = torch.cat((w.p_pos[0], w.e_pos[0])).double().numpy()
+    # pymap3d on arrays: one vectorised WGS-84 conversion per step, not one per vehicle.
+    lat_a, lon_a, alt_a = pymap3d.enu2geodetic(
+        pos_t[:, 0], pos_t[:, 1], pos_t[:, 2], origin.lat_deg, origin.lon_deg, origin.alt_m
+    )
+    geo = np.stack((lat_a, lon_a, alt_a), axis=-1).tolist()
+    pos = pos_t.tolist()
+    vel = torch.cat((w.p_vel[0], w.e_vel[0])).tolist()
+    q_l, rpy_l, rates_l = q.tolist(), rpy.tolist(), rates.tolist()
+    out = []
+    for k in range(len(pos)):
+        e, n, u = pos[k]
+        lat, lon, alt = geo[k]
+        out.append(
+            Snapshot(
+                pos_enu_m=(e, n, u),
+                vel_enu_m_s=tuple(vel[k]),  # type: ignore[arg-type]
+                rpy_ned_rad=tuple(rpy_l[k]),  # type: ignore[arg-type]
+                rates_frd_rad_s=tuple(rates_l[k]),  # type: ignore[arg-type]
+                q_ned=tuple(q_l[k]),  # type: ignore[arg-type]
+                lat_deg=lat,
+                lon_deg=lon,
+                alt_m=alt,
+                home_lat_deg=origin.lat_deg,
+                home_lon_deg=origin.lon_deg,
+                home_alt_m=origin.alt_m,
+                on_ground=landed(k, u, math.sqrt(sum(c * c for c in vel[k]))),
+            )
+        )
+    return out, rpy
+
+
+def shifted(snap: Snapshot, de_m: float, dn_m: float, origin: OriginConfig) -> Snapshot:
+    """The snapshot a glitched GPS reports: moved horizontally, geodetic recomputed."""
+    e, n, u = snap.pos_enu_m
+    lat, lon, alt = pymap3d.enu2geodetic(
+        e + de_m, n + dn_m, u, origin.lat_deg, origin.lon_deg, origin.alt_m
+    )
+    return dataclasses.replace(
+        snap,
+        pos_enu_m=(e + de_m, n + dn_m, u),
+        lat_deg=float(lat),
+        lon_deg=float(lon),
+        alt_m=float(alt),
+    )
