@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.mavlink.params import INT32, ParamSpec
+from sitl_mock.mavlink.params import INT16, INT32, ParamSpec
 
 __all__ = ["ARDUPILOT", "PX4", "AutopilotProfile", "FlightMode", "ModeKind", "profile_named"]
 
@@ -66,6 +66,14 @@ class AutopilotProfile:
     takeoff_in_external: bool
     climb_speed_param: str  # the take-off climb rate
     climb_speed_scale: float  # parameter units to m/s
+    # Simulated seconds from power-on until the EKF reports a position (and home), on a
+    # cold start (``MockSitl(streams="on-request")``, a stock vehicle). ArduCopter: about
+    # 40 s, measured on ArduCopter SITL (master, July 2025) in the report of issue 14
+    # ("positions appear only when the EKF has an origin, about 40 s of simulated time").
+    # PX4 (SIH) booted and streamed from a cold start in the same report; its default
+    # profile streams at once and reports a position from boot (0 s).
+    cold_boot_ekf_s: float
+    tilt_param: str  # the tilt limit a ground station reads (ANGLE_MAX, MPC_TILTMAX_AIR)
 
     def mode_named(self, name: str) -> FlightMode:
         for m in self.modes:
@@ -85,24 +93,45 @@ class AutopilotProfile:
                 return m
         return None
 
-    def params(self, system_id: int, hover_thrust: float) -> list[ParamSpec]:
+    def params(
+        self, system_id: int, hover_thrust: float, tilt_max_deg: float = 45.0
+    ) -> list[ParamSpec]:
+        """The parameters a vehicle of this autopilot answers (names as of 2025)."""
         if self.name == "px4":
             return [
                 ParamSpec("MPC_THR_HOVER", hover_thrust, 0.1, 0.8),
+                # Tilt limit in flight (deg, default 45) and thrust curve (0: linear).
+                ParamSpec("MPC_TILTMAX_AIR", tilt_max_deg, 20.0, 89.0),
+                ParamSpec("THR_MDL_FAC", 0.0, 0.0, 1.0),
                 ParamSpec("COM_OF_LOSS_T", 1.0, 0.0, 60.0),
                 ParamSpec("MPC_TKO_SPEED", 1.5, 1.0, 5.0),
                 ParamSpec("MIS_TAKEOFF_ALT", 2.5, -1.0, 80.0),
                 ParamSpec("MAV_SYS_ID", system_id, 1, 255, INT32, read_only=True),
                 ParamSpec("MAV_TYPE", mavlink.MAV_TYPE_QUADROTOR, 0, 255, INT32, read_only=True),
             ]
+        # ArduPilot 4.7 (master since May 2025) renamed SYSID_THISMAV to MAV_SYSID and
+        # the SRn_* stream rates to MAVn_* (libraries/GCS_MAVLink/GCS.cpp,
+        # GCS_MAVLink_Parameters.cpp); Copter's default rate of every group is 0 Hz.
+        # A set takes effect at the next boot (@RebootRequired), so it changes no stream.
+        groups = ("RAW_SENS", "EXT_STAT", "RC_CHAN", "RAW_CTRL", "POSITION", "EXTRA1")
+        streams = [
+            ParamSpec(f"MAV1_{suffix}", 0, 0, 50, INT16)
+            for suffix in (*groups, "EXTRA2", "EXTRA3", "PARAMS", "ADSB")
+        ]
         return [
             ParamSpec("MOT_THST_HOVER", hover_thrust, 0.125, 0.6875),
+            # Thrust curve expo (AP_MotorsMulticopter, default 0.65) and the lean angle
+            # limit in centidegrees (ArduCopter's ANGLE_MAX, 1000-8000, default 3000).
+            ParamSpec("MOT_THST_EXPO", 0.65, -1.0, 1.0),
+            ParamSpec("ANGLE_MAX", round(tilt_max_deg * 100.0), 1000, 8000, INT16),
             ParamSpec("GUID_TIMEOUT", 3.0, 0.1, 5.0),
             # Bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
             ParamSpec("GUID_OPTIONS", 0, 0, 4095, INT32),
             ParamSpec("WPNAV_SPEED_UP", 250.0, 10.0, 1000.0),
             ParamSpec("WPNAV_SPEED_DN", 150.0, 10.0, 500.0),
-            ParamSpec("SYSID_THISMAV", system_id, 1, 255, INT32, read_only=True),
+            ParamSpec("MAV_SYSID", system_id, 1, 255, INT16, read_only=True),
+            ParamSpec("MAV_GCS_SYSID", 255, 1, 255, INT16),
+            *streams,
         ]
 
 
@@ -139,6 +168,8 @@ PX4 = AutopilotProfile(
     takeoff_in_external=False,
     climb_speed_param="MPC_TKO_SPEED",
     climb_speed_scale=1.0,
+    cold_boot_ekf_s=0.0,
+    tilt_param="MPC_TILTMAX_AIR",
 )
 
 ARDUPILOT = AutopilotProfile(
@@ -175,6 +206,8 @@ ARDUPILOT = AutopilotProfile(
     takeoff_in_external=True,
     climb_speed_param="WPNAV_SPEED_UP",
     climb_speed_scale=0.01,
+    cold_boot_ekf_s=40.0,
+    tilt_param="ANGLE_MAX",
 )
 
 

@@ -1,7 +1,8 @@
 """A vehicle's parameters and the MAVLink parameter protocol's value encoding.
 
-Only the parameters the mock's behaviour depends on exist (hover thrust, offboard /
-guided setpoint-loss timeouts, the system id); a set of an unknown name is ignored, as
+Only the parameters the mock's behaviour depends on, or a ground station reads, exist
+(hover thrust, thrust curve, tilt limit, offboard / guided setpoint-loss timeouts, the
+system id, ArduPilot's stream rates); a set of an unknown name is ignored, as
 both autopilots do, and a rejected value is answered with the unchanged one so a GCS
 sees the set did not take.
 """
@@ -14,10 +15,12 @@ from dataclasses import dataclass
 
 from sitl_mock.mavlink.dialect import mavlink
 
-__all__ = ["ParamSpec", "ParamStore"]
+__all__ = ["INT16", "INT32", "REAL32", "ParamSpec", "ParamStore"]
 
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+INT16 = mavlink.MAV_PARAM_TYPE_INT16
 INT32 = mavlink.MAV_PARAM_TYPE_INT32
+_INTEGER_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_INT8, INT16, INT32})
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,11 @@ class ParamStore:
             return struct.unpack("<f", struct.pack("<i", int(value)))[0], INT32
         return value, spec.param_type
 
+    def put(self, name: str, value: float) -> None:
+        """Set ``name`` from the vehicle itself (read-only ones too, e.g. a stream rate
+        a REQUEST_DATA_STREAM changed)."""
+        self._values[name] = float(value)
+
     def set(self, name: str, value: float) -> bool:
         """Set ``name`` if the value is finite and inside its range; True when it took."""
         spec = self._specs.get(name)
@@ -94,7 +102,7 @@ class ParamStore:
             return False
         if not spec.min_value <= value <= spec.max_value:
             return False
-        if spec.param_type == INT32 and value != int(value):
+        if spec.param_type in _INTEGER_TYPES and value != int(value):
             return False
         self._values[name] = float(value)
         return True

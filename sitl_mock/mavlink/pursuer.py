@@ -25,13 +25,16 @@ from collections.abc import Mapping
 
 from sitl_mock.mavlink.autopilots import AutopilotProfile, FlightMode, ModeKind
 from sitl_mock.mavlink.dialect import mavlink
+from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.params import ParamStore
 from sitl_mock.mavlink.physics import Demand
+from sitl_mock.mavlink.streams import StreamPolicy, request_data_stream
+from sitl_mock.mavlink.telemetry import EKF_FLAGS_ALIGNING, POSITION_MESSAGES, ekf_status_report
 from sitl_mock.mavlink.vehicle import CommandResult, Reply, SimVehicle
 from swarmcore.frames import geodetic_to_enu
 from swarmcore.scenario import OriginConfig
 
-__all__ = ["PursuerVehicle"]
+__all__ = ["PursuerVehicle", "boot_options"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +48,8 @@ LANDED_SPEED_M_S = 0.5
 TAKEOFF_DONE_M = 1.0
 # A take-off must climb at least this much (a lower altitude is refused).
 TAKEOFF_MIN_CLIMB_M = 1.0
+# A cold-booting EKF reports itself uninitialised for this long (IMU alignment).
+EKF_ALIGN_S = 5.0
 # A position setpoint farther than this from the origin is refused as absurd.
 POSITION_SETPOINT_MAX_M = 100_000.0
 _POS_IGNORE = (
@@ -58,6 +63,25 @@ _GLOBAL_RELATIVE_FRAMES = (
     mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
     mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
 )
+
+
+def boot_options(
+    profile: AutopilotProfile, streams: str | None, ekf_boot_s: float | None
+) -> tuple[StreamPolicy, float]:
+    """``MockSitl``'s ``streams`` and ``ekf_boot_s``, checked, with their defaults.
+
+    ``streams`` None: ``"always"`` (every profile, for now: the ground station does not
+    request streams yet). ``ekf_boot_s`` None: the profile's cold boot when the vehicle
+    waits to be asked for streams (a stock vehicle just powered up), else 0 (booted).
+    """
+    policy = "always" if streams is None else streams
+    if policy not in ("always", "on-request"):
+        raise SitlConfigError("streams", streams, "must be 'on-request' or 'always'")
+    if ekf_boot_s is None:
+        ekf_boot_s = profile.cold_boot_ekf_s if policy == "on-request" else 0.0
+    if not (isinstance(ekf_boot_s, int | float) and 0.0 <= ekf_boot_s < 3600.0):
+        raise SitlConfigError("ekf_boot_s", ekf_boot_s, "must be seconds in [0, 3600)")
+    return policy, float(ekf_boot_s)  # type: ignore[return-value]
 
 
 class PursuerVehicle(SimVehicle):
@@ -76,12 +100,19 @@ class PursuerVehicle(SimVehicle):
         *,
         ceiling_m: float = math.inf,
         origin: OriginConfig | None = None,
+        streams: StreamPolicy = "always",
+        ekf_boot_s: float = 0.0,
+        tilt_max_deg: float = 45.0,
     ) -> None:
-        super().__init__(system_id, index, stream_rates_hz)
+        super().__init__(system_id, index, stream_rates_hz, streams)
         self.profile = profile
         self.params = ParamStore(
-            profile.params(system_id, hover_thrust), bytewise_ints=profile.bytewise_int_params
+            profile.params(system_id, hover_thrust, tilt_max_deg),
+            bytewise_ints=profile.bytewise_int_params,
         )
+        # Seconds after boot until the EKF has a position: no position, home, arming or
+        # position-hold modes before (a cold start; 0: booted).
+        self.ekf_boot_s = ekf_boot_s
         self.armed = True  # pursuers start in flight, and a flying vehicle is armed
         self.landed = False
         self.mode: FlightMode = profile.mode_named(profile.initial_mode)
@@ -118,8 +149,32 @@ class PursuerVehicle(SimVehicle):
                 "SET_POSITION_TARGET_GLOBAL_INT": self._on_set_position_target_global_int,
             }
         )
+        if profile.name == "ardupilot":  # PX4 ignores the legacy stream request
+            self._dispatch["REQUEST_DATA_STREAM"] = self._on_request_data_stream
 
     # ------------------------------------------------------------ state
+    def ekf_ready(self, boot_s: float) -> bool:
+        """Whether the EKF has a position ``boot_s`` simulated seconds after boot."""
+        return boot_s >= self.ekf_boot_s
+
+    def _needs_position(self, mode: FlightMode, now_s: float) -> bool:
+        """A mode that needs a position (all but LAND), asked for before the EKF has one."""
+        return mode.kind is not ModeKind.LAND and not self.ekf_ready(now_s - self.t0_s)
+
+    def stream_message(self, msg_id: int, t_s: float) -> mavlink.MAVLink_message | None:
+        """As every vehicle's, but nothing positional before the EKF is ready, and an
+        EKF_STATUS_REPORT that says how far it has got."""
+        if self.ekf_ready(t_s):
+            return super().stream_message(msg_id, t_s)
+        if msg_id in POSITION_MESSAGES:
+            return None
+        if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+            # Uninitialised for the first few seconds (IMU alignment), then attitude and
+            # height only, without GPS aiding, until the position is ready.
+            aligning = t_s >= min(EKF_ALIGN_S, 0.5 * self.ekf_boot_s)
+            return ekf_status_report(EKF_FLAGS_ALIGNING if aligning else mavlink.EKF_UNINITIALIZED)
+        return super().stream_message(msg_id, t_s)
+
     @property
     def hover_thrust(self) -> float:
         return self.params.get(self.profile.hover_param)
@@ -311,6 +366,10 @@ class PursuerVehicle(SimVehicle):
         arm = p[0] == 1.0
         if arm == self.armed:
             return mavlink.MAV_RESULT_ACCEPTED, []
+        if arm and not self.ekf_ready(now_s - self.t0_s):
+            # Pre-arm checks: no arming without a position estimate.
+            log.info("system %d refuses to arm: EKF has no position yet", self.system_id)
+            return self.profile.mode_refused_result, []
         if arm:
             landed = self.on_ground()
             self.armed = True
@@ -343,6 +402,8 @@ class PursuerVehicle(SimVehicle):
             return self.profile.mode_refused_result, []
         if self.refuse_modes and mode != self.mode:
             self.counters.fault_refusals += 1
+            return self.profile.mode_refused_result, []
+        if mode != self.mode and self._needs_position(mode, now_s):
             return self.profile.mode_refused_result, []
         if (
             mode.kind is ModeKind.EXTERNAL
@@ -419,6 +480,8 @@ class PursuerVehicle(SimVehicle):
         if self.refuse_modes and mode != self.mode:
             self.counters.fault_refusals += 1
             return self.profile.mode_refused_result, []
+        if mode != self.mode and self._needs_position(mode, now_s):
+            return self.profile.mode_refused_result, []
         if mode != self.mode:
             self.set_mode(mode, now_s)
         return mavlink.MAV_RESULT_ACCEPTED, []
@@ -489,3 +552,20 @@ class PursuerVehicle(SimVehicle):
         self.position_sp_enu_m = (e, n, min(max(u, self._floor_m), self._ceiling_m))
         self.position_sp_t_s = now_s
         self.counters.position_setpoints += 1
+
+    # ------------------------------------------------------------ streams
+    def _on_request_data_stream(
+        self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float
+    ) -> None:
+        """ArduPilot's legacy stream request (no ack); the group's MAVn_* rate follows."""
+        changed = request_data_stream(
+            self.streams,
+            int(msg.req_stream_id),
+            int(msg.req_message_rate),
+            int(msg.start_stop),
+            now_s,
+        )
+        if not changed:
+            self.counters.unhandled["REQUEST_DATA_STREAM(ignored)"] += 1
+        for suffix, hz in changed:
+            self.params.put(f"MAV1_{suffix}", hz)

@@ -39,10 +39,10 @@ from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.faults import FaultConfig, FaultInjector, checked_fault_config
 from sitl_mock.mavlink.physics import autopilot_actions, free_flight
-from sitl_mock.mavlink.pursuer import PursuerVehicle
+from sitl_mock.mavlink.pursuer import PursuerVehicle, boot_options
 from sitl_mock.mavlink.streams import rates_by_id
 from sitl_mock.mavlink.telemetry import shifted, world_snapshots
-from sitl_mock.mavlink.vehicle import EvaderVehicle, Reply, SimVehicle
+from sitl_mock.mavlink.vehicle import EvaderVehicle, Reply, SimVehicle, vehicle_totals
 from swarmcore.clock import Clock, ScaledClock
 from swarmcore.scenario import Scenario
 from swarmcore.signing import Signer, SigningConfig, SigningError, Verifier
@@ -97,6 +97,8 @@ class MockSitl:
         adsb_rate_hz: float = DEFAULT_ADSB_RATE_HZ,
         start_on_engage: bool = False,
         grounded: bool = False,
+        streams: Literal["on-request", "always"] | None = None,
+        ekf_boot_s: float | None = None,
     ) -> None:
         """
         ``gcs``: where the shared link sends (None: only to peers that wrote to it).
@@ -121,6 +123,12 @@ class MockSitl:
         so an engagement starts from the scenario's deployment exactly as the batched
         world starts an episode, and the evaders get no head start while a ground
         station discovers the fleet and switches modes.
+        ``streams``: ``"always"`` (the default for now) streams the rates from boot;
+        ``"on-request"`` sends only HEARTBEAT until a ground station asks
+        (SET_MESSAGE_INTERVAL, or ArduPilot's REQUEST_DATA_STREAM), as stock ArduCopter.
+        ``ekf_boot_s``: simulated seconds after boot until a pursuer's EKF has a
+        position: no position, home, arming or position modes before. None: the
+        profile's cold boot with ``"on-request"`` (ArduCopter 40 s), else 0.
         ``grounded``: pursuers start landed, disarmed, on the floor below their
         deployment positions (``deployment_enu_m``); a ground station arms them, takes
         them off (MAV_CMD_NAV_TAKEOFF) and flies them up with position setpoints. It
@@ -148,6 +156,7 @@ class MockSitl:
             )
         if not 0 <= gcs_bind_port <= 65535:
             raise SitlConfigError("gcs_bind_port", gcs_bind_port, "not a UDP port")
+        policy, boot_s = boot_options(self.profile, streams, ekf_boot_s)
         p_rates = rates_by_id(
             {**DEFAULT_PURSUER_RATES_HZ, **(pursuer_rates_hz or {})}, "pursuer_rates_hz"
         )
@@ -203,6 +212,9 @@ class MockSitl:
                 floor,
                 ceiling_m=scenario.arena.alt_max_m,
                 origin=scenario.origin,
+                streams=policy,
+                ekf_boot_s=boot_s,
+                tilt_max_deg=scenario.pursuer.tilt_max_deg,
             )
             for i in range(n_p)
         ]
@@ -304,25 +316,14 @@ class MockSitl:
         for c in self.link_counters().values():
             total.add(c)
         out: dict[str, Any] = total.as_dict()
-        unhandled: dict[str, int] = {}
-        for v in self.vehicles:
-            for k, n in v.counters.unhandled.items():
-                unhandled[k] = unhandled.get(k, 0) + n
+        out.update(vehicle_totals(self.vehicles))
         out.update(
-            unhandled=unhandled,
-            handler_errors=sum(v.counters.handler_errors for v in self.vehicles),
-            commands=sum(v.counters.commands for v in self.vehicles),
-            commands_rejected=sum(v.counters.commands_rejected for v in self.vehicles),
-            setpoints=sum(v.counters.setpoints for v in self.vehicles),
-            setpoints_invalid=sum(v.counters.setpoints_invalid for v in self.vehicles),
-            failsafes=sum(v.counters.failsafes for v in self.vehicles),
             step_errors=self.step_errors,
             late_steps=self.late_steps,
             skipped_steps=self.skipped_steps,
             missed_stream_slots=self.missed_stream_slots,
             echo_dropped=self.echo_dropped,
             not_for_us=self.not_for_us,
-            fault_refusals=sum(p.counters.fault_refusals for p in self.pursuers),
         )
         # Per-verdict totals of the signature checks (None: signing off).
         out["signing"] = self.verifier.counters.as_dict() if self.verifier is not None else None
@@ -390,6 +391,8 @@ class MockSitl:
                 link.tally = tally
                 tally.add_endpoint(link.local_address)
         self._t0_s = self.clock.now()
+        for v in self.vehicles:
+            v.t0_s = self._t0_s  # power-on: time_boot_ms and the EKF's boot count from here
         self._start_episode()
         self._task = asyncio.create_task(self._run(), name=f"mock-sitl-{self.scenario.name}")
         return self

@@ -25,7 +25,17 @@ from swarmcore.frames import euler_ned_from_q, q_ned_from_thrust_dir
 from swarmcore.scenario import OriginConfig
 from swarmcore.world import BatchedWorld
 
-__all__ = ["STREAMABLE", "Snapshot", "build_stream_message", "shifted", "world_snapshots"]
+__all__ = [
+    "EKF_FLAGS_ALIGNING",
+    "EKF_FLAGS_READY",
+    "POSITION_MESSAGES",
+    "STREAMABLE",
+    "Snapshot",
+    "build_stream_message",
+    "ekf_status_report",
+    "shifted",
+    "world_snapshots",
+]
 
 
 @dataclass(frozen=True)
@@ -130,6 +140,43 @@ def home_position(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
     )
 
 
+# EKF_STATUS_REPORT flags of a healthy, GPS-aided EKF (attitude, horizontal and vertical
+# velocity, relative and absolute horizontal position, absolute vertical position, and
+# the predicted horizontal positions ArduPilot's pre-arm checks look for).
+EKF_FLAGS_READY = (
+    mavlink.EKF_ATTITUDE
+    | mavlink.EKF_VELOCITY_HORIZ
+    | mavlink.EKF_VELOCITY_VERT
+    | mavlink.EKF_POS_HORIZ_REL
+    | mavlink.EKF_POS_HORIZ_ABS
+    | mavlink.EKF_POS_VERT_ABS
+    | mavlink.EKF_PRED_POS_HORIZ_REL
+    | mavlink.EKF_PRED_POS_HORIZ_ABS
+)
+# Before GPS aiding: attitude and height only, in constant-position mode.
+EKF_FLAGS_ALIGNING = (
+    mavlink.EKF_ATTITUDE
+    | mavlink.EKF_VELOCITY_VERT
+    | mavlink.EKF_POS_VERT_ABS
+    | mavlink.EKF_CONST_POS_MODE
+)
+
+
+def ekf_status_report(flags: int) -> mavlink.MAVLink_message:
+    """EKF_STATUS_REPORT with ``flags`` (small variances: a healthy filter)."""
+    return mavlink.MAVLink_ekf_status_report_message(flags, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0)
+
+
+def ekf_ready_report(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
+    del s, t_s
+    return ekf_status_report(EKF_FLAGS_READY)
+
+
+def system_time(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
+    del s
+    return mavlink.MAVLink_system_time_message(0, _ms(t_s))  # no GPS time: unix time 0
+
+
 # Message id -> builder: the messages SET_MESSAGE_INTERVAL and REQUEST_MESSAGE may name.
 STREAMABLE = {
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: global_position_int,
@@ -139,7 +186,17 @@ STREAMABLE = {
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: sys_status,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: home_position,
+    mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: ekf_ready_report,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: system_time,
 }
+#: What a vehicle reports only once its EKF has a position (and home).
+POSITION_MESSAGES = frozenset(
+    {
+        mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    }
+)
 
 
 def build_stream_message(msg_id: int, s: Snapshot, t_s: float) -> mavlink.MAVLink_message:

@@ -20,19 +20,28 @@ import math
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from sitl_mock.mavlink.dialect import Encoder, mavlink
 from sitl_mock.mavlink.params import ParamStore
 from sitl_mock.mavlink.streams import (
     Stream,
+    StreamPolicy,
     get_message_interval,
     set_message_interval,
     streams_from_rates,
 )
 from sitl_mock.mavlink.telemetry import STREAMABLE, Snapshot, build_stream_message
 
-__all__ = ["CommandResult", "EvaderVehicle", "Reply", "SimVehicle", "Stream", "VehicleCounters"]
+__all__ = [
+    "CommandResult",
+    "EvaderVehicle",
+    "Reply",
+    "SimVehicle",
+    "Stream",
+    "VehicleCounters",
+    "vehicle_totals",
+]
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +88,13 @@ class SimVehicle:
 
     kind: Literal["pursuer", "evader"]
 
-    def __init__(self, system_id: int, index: int, stream_rates_hz: Mapping[int, float]) -> None:
+    def __init__(
+        self,
+        system_id: int,
+        index: int,
+        stream_rates_hz: Mapping[int, float],
+        policy: StreamPolicy = "always",
+    ) -> None:
         self.system_id = system_id
         self.index = index  # position in the world's pursuer or evader tensors
         self.encoder = Encoder(system_id)
@@ -88,7 +103,8 @@ class SimVehicle:
         self.snapshot: Snapshot | None = None
         # What telemetry reports when it differs from the truth (a GPS glitch fault).
         self.reported: Snapshot | None = None
-        self.streams: dict[int, Stream] = streams_from_rates(stream_rates_hz)
+        self.streams: dict[int, Stream] = streams_from_rates(stream_rates_hz, policy)
+        self.t0_s = 0.0  # the clock's time at boot (time_boot_ms counts from here)
         self.params = ParamStore([], bytewise_ints=False)
         self._warned: set[str] = set()
         self._commands: dict[int, Callable[[list[float], float], CommandResult]] = {
@@ -205,7 +221,7 @@ class SimVehicle:
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self.autopilot_version()
         if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT or msg_id in STREAMABLE:
-            return self.stream_message(msg_id, now_s)
+            return self.stream_message(msg_id, now_s - self.t0_s)
         return None
 
     def _cmd_request_message(self, p: list[float], now_s: float) -> CommandResult:
@@ -333,6 +349,18 @@ class EvaderVehicle(SimVehicle):
             mavlink.MAV_STATE_ACTIVE,
             3,
         )
+
+
+def vehicle_totals(vehicles: list[SimVehicle]) -> dict[str, Any]:
+    """Every vehicle's counters summed (``unhandled`` by message name)."""
+    unhandled: Counter[str] = Counter()
+    for v in vehicles:
+        unhandled.update(v.counters.unhandled)
+    names = ("handler_errors", "commands", "commands_rejected", "setpoints")
+    out: dict[str, Any] = {"unhandled": dict(unhandled)}
+    for name in (*names, "setpoints_invalid", "failsafes", "fault_refusals"):
+        out[name] = sum(getattr(v.counters, name) for v in vehicles)
+    return out
 
 
 def _param_name(raw: bytes | str) -> str:
