@@ -9,8 +9,6 @@ sends every message on its slot (at speedup 5 a starved process sends late ones)
 
 from __future__ import annotations
 
-import itertools
-import statistics
 import time
 from typing import Any
 
@@ -41,9 +39,11 @@ async def gather(gcs: Gcs, sysid: int, kind: str, n: int, timeout_s: float = 30.
     return out
 
 
-def median_gap_ms(msgs: list[Any], kind: str) -> float:
+def mean_gap_ms(msgs: list[Any], kind: str) -> float:
+    """The mean interval over the whole run, in simulated ms: a message the loaded host
+    sent late, then caught up on, does not move it (per-gap medians would)."""
     stamps = [m.time_boot_ms for m in msgs if m.get_type() == kind]
-    return statistics.median(b - a for a, b in itertools.pairwise(stamps))
+    return (stamps[-1] - stamps[0]) / (len(stamps) - 1)
 
 
 async def read_param(gcs: Gcs, sysid: int, name: str) -> Any:
@@ -60,8 +60,8 @@ async def test_ardupilot_sends_only_heartbeats_until_asked_then_the_requested_ra
         quiet = await gather(gcs, 2, "HEARTBEAT", 3)  # two seconds of simulated time
         assert {m.get_type() for m in quiet} == {"HEARTBEAT"}
         assert await gcs.command(2, INTERVAL, ATT, 50_000) == mavlink.MAV_RESULT_ACCEPTED
-        got = await gather(gcs, 2, "ATTITUDE", 21)
-        assert median_gap_ms(got, "ATTITUDE") == pytest.approx(50, abs=5)  # 20 Hz simulated
+        got = await gather(gcs, 2, "ATTITUDE", 41)
+        assert mean_gap_ms(got[1:], "ATTITUDE") == pytest.approx(50, rel=0.1)  # 20 Hz simulated
         assert "GLOBAL_POSITION_INT" not in {m.get_type() for m in got}  # not asked for
         # -1 stops it; 0 is the default rate, and a stock Copter streams nothing by default.
         assert await gcs.command(2, INTERVAL, ATT, -1) == mavlink.MAV_RESULT_ACCEPTED
@@ -80,8 +80,8 @@ async def test_request_data_stream_sets_a_group_and_its_mavn_rate() -> None:
     async with open_fleet(speedup=RATE_SPEEDUP, **STOCK) as (sitl, gcs):
         gcs.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 1)
         got = await gather(gcs, 1, "GLOBAL_POSITION_INT", 9)
-        assert median_gap_ms(got, "GLOBAL_POSITION_INT") == pytest.approx(250, abs=20)
-        assert median_gap_ms(got, "LOCAL_POSITION_NED") == pytest.approx(250, abs=20)
+        assert mean_gap_ms(got, "GLOBAL_POSITION_INT") == pytest.approx(250, rel=0.1)
+        assert mean_gap_ms(got, "LOCAL_POSITION_NED") == pytest.approx(250, rel=0.1)
         assert (await read_param(gcs, 1, "MAV1_POSITION")).param_value == 4.0
         assert (await read_param(gcs, 1, "MAV1_EXTRA1")).param_value == 0.0
         gcs.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 0)  # stop
@@ -94,8 +94,8 @@ async def test_px4_streams_unasked_and_honours_set_message_interval() -> None:
         got = await gather(gcs, 1, "GLOBAL_POSITION_INT", 12)
         assert {"ATTITUDE", "GLOBAL_POSITION_INT", "SYS_STATUS"} <= {m.get_type() for m in got}
         assert await gcs.command(1, INTERVAL, ATT, 40_000) == mavlink.MAV_RESULT_ACCEPTED
-        got = await gather(gcs, 1, "ATTITUDE", 21)
-        assert median_gap_ms(got[10:], "ATTITUDE") == pytest.approx(40, abs=5)
+        got = await gather(gcs, 1, "ATTITUDE", 61)
+        assert mean_gap_ms(got[20:], "ATTITUDE") == pytest.approx(40, rel=0.1)
 
 
 async def test_no_position_before_the_ekf_is_ready_and_no_arming() -> None:
