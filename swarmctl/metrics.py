@@ -18,14 +18,14 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector
 
 if TYPE_CHECKING:
-    from swarmctl.api.plane import ControlPlane
+    from swarmctl.api.host import PlaneState
     from swarmctl.bridge import Bridge
 
 __all__ = ["PlaneCollector", "make_registry"]
 
 
 class PlaneCollector(Collector):
-    def __init__(self, plane: ControlPlane) -> None:
+    def __init__(self, plane: PlaneState) -> None:
         self.plane = plane
 
     def collect(self) -> Iterator[Metric]:
@@ -163,7 +163,7 @@ def _link_metrics(bridge: Bridge) -> Iterator[Metric]:
         yield modes
 
 
-def make_registry(plane: ControlPlane) -> CollectorRegistry:
+def make_registry(plane: PlaneState) -> CollectorRegistry:
     registry = CollectorRegistry(auto_describe=False)
     registry.register(PlaneCollector(plane))
     return registry

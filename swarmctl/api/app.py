@@ -22,12 +22,12 @@ from swarmctl.api.host import HostError
 from swarmctl.hotswap import HotSwapError
 
 if TYPE_CHECKING:
-    from swarmctl.api.plane import ControlPlane
+    from swarmctl.api.host import PlaneState
 
 __all__ = ["create_app"]
 
 
-def create_app(plane: ControlPlane, *, web_rate_hz: float = web.DEFAULT_RATE_HZ) -> FastAPI:
+def create_app(plane: PlaneState, *, web_rate_hz: float = web.DEFAULT_RATE_HZ) -> FastAPI:
     """``web_rate_hz``: frames per second of the live web view's stream."""
     from swarmctl.api.models import service_version
 

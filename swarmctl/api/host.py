@@ -22,7 +22,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -38,11 +38,15 @@ from swarmctl.errors import SwarmctlError
 from swarmctl.hotswap import HotSwapError, PolicyManager
 from swarmctl.spec import Engagement
 
+if TYPE_CHECKING:
+    from swarmctl.mqtt import MqttPublisher
+
 __all__ = [
     "EngagementHost",
     "HostError",
     "Launcher",
     "NoEngagement",
+    "PlaneState",
     "StartRefused",
     "TickSink",
 ]
@@ -68,6 +72,17 @@ class Launcher(Protocol):
         on_event: Callable[[Event], None],
         on_start: Callable[..., None],
     ) -> Coroutine[Any, Any, EngagementResult]: ...
+
+
+class PlaneState(Protocol):
+    """What the app, its routes and the metrics read of the control plane
+    (:class:`~swarmctl.api.plane.ControlPlane` is one): the plane builds the app, so the
+    app knows it only by this, and no module of the API imports the plane back."""
+
+    host: EngagementHost
+    policies: PolicyManager
+    publisher: MqttPublisher | None
+    started_unix_s: float
 
 
 class TickSink(Protocol):
