@@ -1,7 +1,7 @@
 """The mock's faults in engagements started by ``swarmctl serve``: its ``[faults]``
 section and the REST start request's ``faults`` (over it) reach the embedded mock (its
 counters show what it lost, delayed, refused), validated as ``engage``'s flags are
-(swarmctl.faults_cli), and refused against real vehicles."""
+(swarmctl.spec), and refused against real vehicles."""
 
 from __future__ import annotations
 

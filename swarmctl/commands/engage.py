@@ -22,7 +22,22 @@ from rich.live import Live
 from rich.table import Table
 
 from swarmctl.commands._common import SCENARIO_HELP, fail
-from swarmctl.faults_cli import ENGAGE_FAULT_FLAGS, ENGAGE_SAFETY_FLAGS
+from swarmctl.commands._options import (
+    FAULT_FLAGS,
+    SAFETY_FLAGS,
+    FaultSeed,
+    GpsGlitch,
+    JitterMs,
+    KillVehicle,
+    LatencyMs,
+    Loss,
+    RefuseModes,
+    Reorder,
+    SigningKey,
+    TelemetryRateFactor,
+    TelemetryRateFromS,
+    fault_values,
+)
 
 log = logging.getLogger(__name__)
 
@@ -140,8 +155,8 @@ FLAGS = {
     "vehicles.autopilot": "--autopilot",
     "vehicles.signing_key_file": "--signing-key",
     "vehicles.forward": "--forward",
-    **{f"safety.{k}": v for k, v in ENGAGE_SAFETY_FLAGS.items()},
-    **{f"faults.{k}": v for k, v in ENGAGE_FAULT_FLAGS.items()},
+    **{f"safety.{k}": v for k, v in SAFETY_FLAGS.items()},
+    **{f"faults.{k}": v for k, v in FAULT_FLAGS.items()},
 }
 
 
@@ -222,40 +237,17 @@ def engage(
     api: str = typer.Option(None, "--api", help="Serve the REST API on HOST:PORT (hot swap)."),
     token: str = typer.Option(None, "--token", help="API bearer token (or SWARMCTL_TOKEN)."),
     mqtt: str = typer.Option(None, "--mqtt", help="Publish telemetry to mqtt://HOST:PORT."),
-    signing_key: Annotated[
-        Path | None,
-        typer.Option(
-            "--signing-key",
-            help="MAVLink 2 signing key file (32 raw bytes or 64 hex): sign everything sent, "
-            "drop unsigned, MAVLink 1, wrongly signed and replayed input (the mock too).",
-        ),
-    ] = None,
-    loss: float = typer.Option(0.0, "--loss", help="Mock fault: datagram loss %, each way."),
-    latency_ms: float = typer.Option(0.0, "--latency-ms", help="Mock fault: one-way delay ms."),
-    jitter_ms: float = typer.Option(0.0, "--jitter-ms", help="Mock fault: ± jitter on the delay."),
-    kill_vehicle: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--kill-vehicle",
-            help="Mock fault: SYSID@S[-S]: the vehicle's link dead from S (until S); repeatable.",
-        ),
-    ] = None,
-    reorder: bool = typer.Option(False, "--reorder", help="Mock fault: jitter may reorder."),
-    telemetry_rate_factor: float = typer.Option(
-        1.0, "--telemetry-rate-factor", help="Mock fault: streams at this fraction of rate."
-    ),
-    telemetry_rate_from_s: float = typer.Option(
-        0.0, "--telemetry-rate-from-s", help="Mock fault: when the rate drop starts (sim s)."
-    ),
-    refuse_modes: Annotated[
-        list[int] | None,
-        typer.Option("--refuse-modes", help="Mock fault: this pursuer refuses mode changes."),
-    ] = None,
-    gps_glitch: Annotated[
-        list[str] | None,
-        typer.Option("--gps-glitch", help="Mock fault: SYSID@S[-S]:M: reported position jump."),
-    ] = None,
-    fault_seed: int = typer.Option(None, "--fault-seed", help="Seed of the mock's faults."),
+    signing_key: SigningKey = None,
+    loss: Loss = 0.0,
+    latency_ms: LatencyMs = 0.0,
+    jitter_ms: JitterMs = 0.0,
+    kill_vehicle: KillVehicle = None,
+    reorder: Reorder = False,
+    telemetry_rate_factor: TelemetryRateFactor = 1.0,
+    telemetry_rate_from_s: TelemetryRateFromS = 0.0,
+    refuse_modes: RefuseModes = None,
+    gps_glitch: GpsGlitch = None,
+    fault_seed: FaultSeed = None,
     fence_margin_m: float = typer.Option(
         None, "--fence-margin-m", help="Safety: geofence this far inside the arena wall (20)."
     ),
@@ -320,18 +312,18 @@ def engage(
             "vertical_margin_m": vertical_margin_m,
             "min_separation_m": separation_m,
         },
-        "faults": {
-            "loss_pct": loss,
-            "latency_ms": latency_ms,
-            "jitter_ms": jitter_ms,
-            "reorder": reorder,
-            "telemetry_rate_factor": telemetry_rate_factor,
-            "telemetry_rate_from_s": telemetry_rate_from_s,
-            "kill": kill_vehicle or [],
-            "refuse_modes": refuse_modes or [],
-            "gps_glitch": gps_glitch or [],
-            "seed": fault_seed,
-        },
+        "faults": fault_values(
+            loss=loss,
+            latency_ms=latency_ms,
+            jitter_ms=jitter_ms,
+            reorder=reorder,
+            telemetry_rate_factor=telemetry_rate_factor,
+            telemetry_rate_from_s=telemetry_rate_from_s,
+            kill_vehicle=kill_vehicle,
+            refuse_modes=refuse_modes,
+            gps_glitch=gps_glitch,
+            fault_seed=fault_seed,
+        ),
     }
     try:
         plan = EngagementSpec.build(_given(given)).resolve()

@@ -12,12 +12,26 @@ import contextlib
 import math
 import signal
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from swarmctl.commands._common import SCENARIO_HELP, fail, scenario_or_exit
+from swarmctl.commands._options import (
+    FAULT_FLAGS,
+    FaultSeed,
+    GpsGlitch,
+    JitterMs,
+    KillVehicle,
+    LatencyMs,
+    Loss,
+    RefuseModes,
+    Reorder,
+    SigningKey,
+    TelemetryRateFactor,
+    TelemetryRateFromS,
+    fault_values,
+)
 
 if TYPE_CHECKING:
     from sitl_mock.mavlink import MockSitl
@@ -84,52 +98,17 @@ def sitl(
     duration_s: Annotated[
         float, typer.Option(help="Stop after this many simulated seconds (0: until Ctrl-C).")
     ] = 0.0,
-    signing_key: Annotated[
-        Path | None,
-        typer.Option(
-            help="MAVLink 2 signing key file (32 raw bytes or 64 hex characters): sign "
-            "everything sent, drop unsigned, MAVLink 1, wrongly signed and replayed input."
-        ),
-    ] = None,
-    loss: Annotated[
-        float, typer.Option(help="Fault: datagram loss in percent, each direction.")
-    ] = 0.0,
-    latency_ms: Annotated[
-        float, typer.Option(help="Fault: one-way delay, simulated ms, each direction.")
-    ] = 0.0,
-    jitter_ms: Annotated[
-        float, typer.Option(help="Fault: uniform jitter (±) on the delay, simulated ms.")
-    ] = 0.0,
-    reorder: Annotated[
-        bool, typer.Option("--reorder", help="Fault: let the jitter reorder datagrams.")
-    ] = False,
-    telemetry_rate_factor: Annotated[
-        float, typer.Option(help="Fault: streams (not HEARTBEAT) at this fraction of rate.")
-    ] = 1.0,
-    telemetry_rate_from_s: Annotated[
-        float, typer.Option(help="Fault: when the telemetry rate drop starts (sim s).")
-    ] = 0.0,
-    kill_vehicle: Annotated[
-        list[str] | None,
-        typer.Option(
-            help="Fault: SYSID@SECONDS[-SECONDS]: the vehicle's link dead from then "
-            "(until then); repeatable."
-        ),
-    ] = None,
-    refuse_modes: Annotated[
-        list[int] | None,
-        typer.Option(help="Fault: this pursuer refuses every mode change; repeatable."),
-    ] = None,
-    gps_glitch: Annotated[
-        list[str] | None,
-        typer.Option(
-            help="Fault: SYSID@SECONDS[-SECONDS]:METERS: the vehicle reports a position "
-            "shifted by METERS horizontally; repeatable."
-        ),
-    ] = None,
-    fault_seed: Annotated[
-        int | None, typer.Option(help="Seed of the faults' generator (default: from --seed).")
-    ] = None,
+    signing_key: SigningKey = None,
+    loss: Loss = 0.0,
+    latency_ms: LatencyMs = 0.0,
+    jitter_ms: JitterMs = 0.0,
+    reorder: Reorder = False,
+    telemetry_rate_factor: TelemetryRateFactor = 1.0,
+    telemetry_rate_from_s: TelemetryRateFromS = 0.0,
+    kill_vehicle: KillVehicle = None,
+    refuse_modes: RefuseModes = None,
+    gps_glitch: GpsGlitch = None,
+    fault_seed: FaultSeed = None,
     adsb: Annotated[
         bool,
         typer.Option(
@@ -158,6 +137,7 @@ def sitl(
     from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, MockSitl, SitlConfigError
     from swarmcore.faults import FaultConfig
     from swarmcore.signing import SigningKeyError, load_key
+    from swarmctl.spec import SpecError, problems_of
 
     # Batch-1 world steps are tiny: worker threads would only add wake-up latency.
     torch.set_num_threads(1)
@@ -183,21 +163,22 @@ def sitl(
             key = load_key(signing_key)
         except SigningKeyError as exc:
             fail(f"--signing-key: {exc}")
+    values = fault_values(
+        loss=loss,
+        latency_ms=latency_ms,
+        jitter_ms=jitter_ms,
+        reorder=reorder,
+        telemetry_rate_factor=telemetry_rate_factor,
+        telemetry_rate_from_s=telemetry_rate_from_s,
+        kill_vehicle=kill_vehicle,
+        refuse_modes=refuse_modes,
+        gps_glitch=gps_glitch,
+        fault_seed=fault_seed,
+    )
     try:
-        faults = FaultConfig(
-            loss_pct=loss,
-            latency_ms=latency_ms,
-            jitter_ms=jitter_ms,
-            reorder=reorder,
-            telemetry_rate_factor=telemetry_rate_factor,
-            telemetry_rate_from_s=telemetry_rate_from_s,
-            kill=kill_vehicle or [],  # type: ignore[arg-type]  # text, parsed by the model
-            refuse_modes=tuple(refuse_modes or ()),
-            gps_glitch=gps_glitch or [],  # type: ignore[arg-type]
-            seed=fault_seed,
-        )
+        faults = FaultConfig.model_validate(values)
     except pydantic.ValidationError as exc:
-        fail(f"fault options: {_fault_problems(exc)}")
+        fail(SpecError(problems_of(exc)).render(FAULT_FLAGS))
     try:
         mock = MockSitl(
             sc,
@@ -220,31 +201,6 @@ def sitl(
         asyncio.run(_serve(mock, duration_s))
     except SitlConfigError as exc:
         fail(str(exc))
-
-
-_FAULT_FLAGS = {
-    "loss_pct": "--loss",
-    "latency_ms": "--latency-ms",
-    "jitter_ms": "--jitter-ms",
-    "telemetry_rate_factor": "--telemetry-rate-factor",
-    "telemetry_rate_from_s": "--telemetry-rate-from-s",
-    "kill": "--kill-vehicle",
-    "refuse_modes": "--refuse-modes",
-    "gps_glitch": "--gps-glitch",
-}
-
-
-def _fault_problems(exc: Exception) -> str:
-    """Pydantic's errors, each named by the flag the user typed."""
-    errors = getattr(exc, "errors", None)
-    if errors is None:
-        return str(exc)
-    out = []
-    for e in errors():
-        loc = e.get("loc") or ("?",)
-        flag = _FAULT_FLAGS.get(str(loc[0]), str(loc[0]))
-        out.append(f"{flag}: {e.get('msg')}")
-    return "; ".join(out)
 
 
 async def _serve(mock: MockSitl, duration_s: float) -> None:
