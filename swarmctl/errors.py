@@ -41,7 +41,7 @@ class ForwardUrlError(SwarmctlError, ValueError):
     def __init__(self, url: str, reason: str) -> None:
         self.url = url
         self.reason = reason
-        super().__init__(f"--forward {url!r}: {reason}")
+        super().__init__(f"forward target {url!r}: {reason}")
 
 
 class CommandError(SwarmctlError):

@@ -5,7 +5,8 @@ the compose file mounts or builds from exists; the ports and names the files ref
 agree with each other (Prometheus scrapes where swarmctl serves, Grafana's datasource is
 the Prometheus service, the dashboard's datasource uid is the provisioned one); and every
 metric and label the dashboard queries is in the ``/metrics`` of a real running
-``swarmctl serve`` (real uvicorn, real mosquitto, an engagement flying against the mock).
+``swarmctl serve`` (real uvicorn, real mosquitto, a forward target, an engagement flying
+against the mock).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
 import subprocess
 import sys
 import time
@@ -170,10 +172,13 @@ def test_every_metric_the_dashboard_queries_is_served(tmp_path: Path) -> None:
     scenario.write_text(sc.to_toml())
     port = free_tcp_port()
     url = f"http://127.0.0.1:{port}"
-    with running_broker() as broker:
+    other_gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a forward target
+    other_gcs.bind(("127.0.0.1", 0))
+    with running_broker() as broker, other_gcs:
         cfg = tmp_path / "swarmctl.toml"
         cfg.write_text(
             f'[api]\nport = {port}\n[mqtt]\nurl = "{broker.url}"\n'
+            f'[vehicles]\nforward = ["udp:127.0.0.1:{other_gcs.getsockname()[1]}"]\n'
             f'[engagement]\nscenario = "{scenario}"\nspeedup = 1.0\nautostart = true\n'
         )
         env = {k: v for k, v in os.environ.items() if not k.startswith("SWARMCTL_")}
@@ -215,8 +220,6 @@ def test_every_metric_the_dashboard_queries_is_served(tmp_path: Path) -> None:
     for expr, legend in _queries():
         labels = _labels_used(expr, legend)
         for name in _metric_names(expr):
-            if name.startswith("swarmctl_forward_"):
-                continue  # served only with a forward target: test_forward_metrics_are_served
             got = samples.get(name)
             if not got:
                 missing.append(f"{name} (in {expr})")
@@ -225,3 +228,5 @@ def test_every_metric_the_dashboard_queries_is_served(tmp_path: Path) -> None:
             if not labels <= have:
                 missing.append(f"{name}: labels {sorted(labels - have)} (in {expr})")
     assert not missing, "the dashboard queries what /metrics does not serve:\n" + "\n".join(missing)
+    relayed = {s.labels["direction"]: s.value for s in samples["swarmctl_forward_frames_total"]}
+    assert relayed["to_gcs"] > 0  # the counters move, not only exist

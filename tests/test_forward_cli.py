@@ -1,0 +1,90 @@
+"""``--forward`` as users give it: ``swarmctl engage --forward`` and ``serve``'s
+``[vehicles] forward``, in subprocesses; bad values refused before anything flies."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SWARMCTL_")}
+    return env | {"COLUMNS": "200"}
+
+
+@pytest.mark.parametrize(
+    ("value", "words"),
+    [
+        ("udpin:127.0.0.1:14550", "udpin: is not a forward target"),
+        ("udp:127.0.0.1", "expected udp:HOST:PORT"),
+        ("udp:127.0.0.1:0", "port 0 is out of range 1..65535"),
+    ],
+)
+def test_engage_refuses_a_bad_forward_naming_it(value: str, words: str) -> None:
+    r = subprocess.run(
+        [SWARMCTL, "engage", "--scenario", "3v1-fan", "--forward", value],
+        capture_output=True, text=True, timeout=120, env=_env(),
+    )
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    out = r.stdout + r.stderr
+    assert "--forward" in out and words in out and value in out, out
+
+
+def test_engage_refuses_the_same_target_twice() -> None:
+    r = subprocess.run(
+        [SWARMCTL, "engage", "--forward", "udp:127.0.0.1:14551", "--forward",
+         "udp:127.0.0.1:14551"],
+        capture_output=True, text=True, timeout=120, env=_env(),
+    )
+    assert r.returncode == 2 and "given twice" in r.stdout + r.stderr
+
+
+def test_serve_refuses_a_bad_forward_key(tmp_path: Path) -> None:
+    cfg = tmp_path / "swarmctl.toml"
+    cfg.write_text('[vehicles]\nforward = ["tcp:127.0.0.1:5760"]\n')
+    r = subprocess.run(
+        [SWARMCTL, "serve", "--config", str(cfg)],
+        capture_output=True, text=True, timeout=120, env=_env(),
+    )
+    out = r.stdout + r.stderr
+    assert r.returncode == 2 and "vehicles.forward" in out and "tcp:" in out, out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_engage_forwards_every_vehicle_to_the_other_gcs() -> None:
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # where QGroundControl listens
+    gcs.bind(("127.0.0.1", 0))
+    gcs.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    port = gcs.getsockname()[1]
+    try:
+        r = subprocess.run(
+            [SWARMCTL, "engage", "--scenario", "3v1-fan", "--policy", "heuristic",
+             "--speedup", "max", "--seed", "1", "--forward", f"udp:127.0.0.1:{port}", "--json"],
+            capture_output=True, text=True, timeout=240, env=_env(),
+        )
+        gcs.setblocking(False)
+        parser = mavlink2.MAVLink(None)
+        seen: set[tuple[int, str]] = set()
+        while True:
+            try:
+                data = gcs.recv(65536)
+            except BlockingIOError:
+                break
+            for m in parser.parse_buffer(data) or ():
+                seen.add((m.get_srcSystem(), m.get_type()))
+    finally:
+        gcs.close()
+    result = json.loads(r.stdout)
+    assert result["outcome"] in ("captured", "escaped", "timeout"), result["reason"]
+    for sysid in (1, 2, 3, 101):
+        assert (sysid, "HEARTBEAT") in seen and (sysid, "GLOBAL_POSITION_INT") in seen, sysid
