@@ -2,10 +2,13 @@
 bridge's "pursuer lost at t" figures are measured against.
 
 Every policy flies the same seeded batch of episodes twice: with the whole team, and with
-pursuer ``--lost`` (index from 0) out of the team from ``--at`` seconds on. Out of the team
-means what the bridge does with a stale pursuer and what PX4's offboard-loss failsafe does
-with the vehicle: the policy no longer sees it (``p_active`` false, the BRNN takes the
-smaller team), it stops where it is, and the capture rule no longer counts it.
+pursuer ``--lost`` (index from 0; ``random``: one random pursuer per episode, as
+``swarmctl eval --team-loss 1@S``) out of the team from ``--at`` seconds on. Out of the
+team means what the bridge does with a stale pursuer and what PX4's offboard-loss
+failsafe does with the vehicle: the policy no longer sees it (``p_active`` false, the
+BRNN takes the smaller team), it stops where it is, and the capture rule no longer
+counts it. The mechanism is the world's own (``swarmcore.team_loss.TeamLoss``), the one
+``eval --team-loss`` and training's dropout use.
 
     .venv/bin/python bench/bench_team_loss.py --scenario 5v2 --episodes 1000
 """
@@ -25,18 +28,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from policy.evaluate import wilson_interval
 from policy.registry import resolve_policy
 from swarmcore.scenario import load_scenario
+from swarmcore.team_loss import TeamLoss
 from swarmcore.world import BatchedWorld, Outcome
 
 
-def fly(scenario_name: str, spec: str, n: int, seed: int, lost: int | None, at_s: float) -> dict:
+def fly(
+    scenario_name: str, spec: str, n: int, seed: int, lost: int | str | None, at_s: float
+) -> dict:
     sc = load_scenario(scenario_name)
     pol = resolve_policy(spec, sc)
-    world = BatchedWorld(sc, n, seed=seed)
+    loss = None
+    if lost is not None:
+        who = None if lost == "random" else (int(lost),)
+        loss = TeamLoss(count=1, at_s=at_s, pursuers=who)
+    world = BatchedWorld(sc, n, seed=seed, team_loss=loss)
     with torch.inference_mode():
         while bool(world.running.any()):
-            if lost is not None:
-                world.p_active[:, lost] &= world.t_s < at_s
-            world.step(pol.act(world.team_state()))
+            world.step(pol.act(world.observed_state()))
     out = world.outcome
     k = int((out == Outcome.CAPTURED).sum())
     ct = world.capture_time_s()
@@ -55,11 +63,13 @@ def main() -> None:
     ap.add_argument("--policies", default="heuristic,intercept,brnn,maddpg")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--lost", default="0", help="pursuer index(es) lost, comma-separated")
+    ap.add_argument(
+        "--lost", default="0", help="pursuer index(es) lost, comma-separated, or random"
+    )
     ap.add_argument("--at", type=float, default=10.0, help="seconds into the episode")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    lost = [int(x) for x in args.lost.split(",") if x]
+    lost: list[int | str] = [x if x == "random" else int(x) for x in args.lost.split(",") if x]
     print(
         f"{args.scenario}, {args.episodes} episodes from seed {args.seed}, pursuer lost at "
         f"{args.at:g} s (index from 0)"
@@ -72,7 +82,7 @@ def main() -> None:
         for who in [None, *lost]:
             r = fly(args.scenario, spec, args.episodes, args.seed, who, args.at)
             lo, hi = wilson_interval(r["captured"], r["n"])
-            team = "whole" if who is None else f"p{who} lost"
+            team = "whole" if who is None else f"p{who} lost" if who != "random" else "1 random"
             print(
                 f"{spec:10} {team:>12} {100 * r['captured'] / r['n']:7.1f}% "
                 f"{f'{100 * lo:.0f}-{100 * hi:.0f}':>12} {r['escaped']:8d} {r['capture_s']:9.1f}",
