@@ -19,7 +19,9 @@ import torch
 from policy.action_head import ActionHead, unit_to_action
 from policy.obs import ObsSpec, build_observations
 from policy.reward import RewardConfig, compute_reward
+from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
+from swarmcore.team_loss import TeamDropout, TeamLoss
 from swarmcore.world import BatchedWorld, Outcome, limits_of
 
 __all__ = ["EpisodeStats", "PursuitEnv", "Transition"]
@@ -68,9 +70,20 @@ class PursuitEnv:
         reward: RewardConfig | None = None,
         head: ActionHead = "thrust",
         device: str | torch.device = "cpu",
+        randomization: RandomizationConfig | None = None,
+        team_loss: TeamLoss | TeamDropout | None = None,
     ) -> None:
+        """``randomization`` / ``team_loss``: the world's options (``swarmcore.world``);
+        the policy observes ``observed_state()``, the reward is paid on the true state."""
         self.scenario = scenario
-        self.world = BatchedWorld(scenario, batch, seed=seed, device=device)
+        self.world = BatchedWorld(
+            scenario,
+            batch,
+            seed=seed,
+            device=device,
+            randomization=randomization,
+            team_loss=team_loss,
+        )
         self.spec = ObsSpec.from_scenario(scenario)
         self.reward_cfg = reward or RewardConfig()
         self.head: ActionHead = head
@@ -87,7 +100,7 @@ class PursuitEnv:
         return self.scenario.n_pursuers
 
     def observe(self) -> torch.Tensor:
-        return build_observations(self.world.team_state(), self.spec)
+        return build_observations(self.world.observed_state(), self.spec)
 
     def step(self, unit_action: torch.Tensor) -> Transition:
         """Apply network outputs ``(B, Np, 3)``, reset finished episodes, return the step."""
@@ -97,7 +110,7 @@ class PursuitEnv:
         result = world.step(unit_to_action(unit_action, self.limits, self.head))
         after = world.team_state()
         reward = compute_reward(before, after, result, self.scenario, self.reward_cfg)
-        next_obs = build_observations(after, self.spec)
+        next_obs = build_observations(world.observed_state(), self.spec)
         done = result.done
         terminal = done & ~result.truncated
         self._return += reward.mean(dim=1)

@@ -56,8 +56,10 @@ from policy.executor import Executor, LocalExecutor, cached, content_key, split
 from policy.learned import LearnedPolicy, load_policy
 from policy.networks import BRNNActor
 from policy.obs import build_observations
-from policy.train import _probe_key, probe
+from policy.probe import _probe_key, probe
+from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
+from swarmcore.team_loss import TeamDropout
 from swarmcore.world import BatchedWorld, Outcome
 
 __all__ = ["ESConfig", "ESProgress", "brnn_actor_forward", "es_finetune", "es_gradient"]
@@ -82,6 +84,12 @@ class ESConfig(BaseModel):
     probe_episodes: int = Field(200, ge=1)
     min_success: float | None = Field(
         0.97, ge=0, le=1, description="best actor: the fastest probe at or above this success"
+    )
+    randomization: RandomizationConfig | None = Field(
+        None, description="[randomization] of the candidates' episodes and the probes"
+    )
+    dropout: TeamDropout | None = Field(
+        None, description="[dropout]: random pursuers leave the episodes at random times"
     )
 
     @model_validator(mode="after")
@@ -199,6 +207,8 @@ def fly_candidates(
     episodes: int,
     seed: int,
     fail_cost_s: float,
+    randomization: RandomizationConfig | None = None,
+    dropout: TeamDropout | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Fly each of ``flats`` ``(C, D)`` on the same ``episodes`` deployments.
 
@@ -206,12 +216,19 @@ def fly_candidates(
     mean capture time of the captured episodes ``(C,)`` (NaN if none).
     """
     c = flats.shape[0]
-    world = BatchedWorld(scenario, c * episodes, seed=seed, copies=c)
+    world = BatchedWorld(
+        scenario,
+        c * episodes,
+        seed=seed,
+        copies=c,
+        randomization=randomization,
+        team_loss=dropout,
+    )
     with torch.inference_mode():
         for _ in range(world.max_steps):
             if not bool(world.running.any()):
                 break
-            obs = build_observations(world.team_state(), lp.spec)
+            obs = build_observations(world.observed_state(), lp.spec)
             unit = flat.forward_many(flats, obs.view(c, episodes, *obs.shape[1:]))
             world.step(unit_to_action(unit.reshape(obs.shape[0], -1, 3), lp.limits, lp.head))
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
@@ -232,6 +249,8 @@ class _Flight:
     scenario_json: str
     episodes: int
     fail_cost_s: float
+    randomization: RandomizationConfig | None = None
+    dropout: TeamDropout | None = None
 
 
 @dataclass(frozen=True)
@@ -252,7 +271,17 @@ def _fly_slice(flight: _Flight, part: _Slice) -> tuple[np.ndarray, ...]:
 
     flat, lp, sc = cached(flight.key, build)
     flats = torch.tensor(part.flats)
-    out = fly_candidates(flat, lp, sc, flats, flight.episodes, part.seed, flight.fail_cost_s)
+    out = fly_candidates(
+        flat,
+        lp,
+        sc,
+        flats,
+        flight.episodes,
+        part.seed,
+        flight.fail_cost_s,
+        flight.randomization,
+        flight.dropout,
+    )
     return tuple(t.numpy() for t in out)
 
 
@@ -321,7 +350,13 @@ def es_finetune(
     init_bytes = Path(cfg.init).read_bytes()
     scenario_json = scenario.model_dump_json()
     flight = _Flight(
-        content_key(init_bytes, scenario_json), init_bytes, scenario_json, cfg.episodes, fail_cost
+        content_key(init_bytes, scenario_json),
+        init_bytes,
+        scenario_json,
+        cfg.episodes,
+        fail_cost,
+        cfg.randomization,
+        cfg.dropout,
     )
 
     def fraction(g: int) -> float:
@@ -360,6 +395,8 @@ def es_finetune(
             cfg.probe_episodes,
             seed=10_000_000 + cfg.seed,
             device=torch.device("cpu"),
+            randomization=cfg.randomization,
+            dropout=cfg.dropout,
         )
         probe_last = (sr, ct)
         key = _probe_key(sr, ct, cfg.min_success)

@@ -43,19 +43,20 @@ from typing import Any, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-from torch import nn
 
-from policy.action_head import ActionHead, action_to_unit, unit_to_action
+from policy.action_head import ActionHead, action_to_unit
 from policy.checkpoint import git_commit, read_checkpoint, write_checkpoint
 from policy.ddpg import DDPGLearner, make_networks
 from policy.env import PursuitEnv, Transition
 from policy.errors import CheckpointError, TrainingError
 from policy.learned import action_meta
-from policy.obs import ObsSpec, build_observations
+from policy.probe import _probe_key, probe
 from policy.replay import NStep, ReplayBuffer
 from policy.reward import RewardConfig
+from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
-from swarmcore.world import BatchedWorld, Outcome, limits_of
+from swarmcore.team_loss import TeamDropout
+from swarmcore.world import limits_of
 
 __all__ = ["Progress", "TrainConfig", "train"]
 
@@ -118,6 +119,15 @@ class TrainConfig(BaseModel):
     )
     checkpoint_every_s: float = Field(120.0, gt=0)
     reward: RewardConfig = RewardConfig()
+    randomization: RandomizationConfig | None = Field(
+        None,
+        description="[randomization]: per-episode dynamics, latency, observation noise and "
+        "stale telemetry of the training episodes and probes; None: the frozen world",
+    )
+    dropout: TeamDropout | None = Field(
+        None,
+        description="[dropout]: random pursuers leave training episodes at random times",
+    )
 
     @model_validator(mode="after")
     def _budget(self) -> TrainConfig:
@@ -189,30 +199,6 @@ def _load_opt(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], grou
     opt.load_state_dict({"state": state, "param_groups": groups})
 
 
-def probe(
-    actor: nn.Module,
-    scenario: Scenario,
-    spec: ObsSpec,
-    head: ActionHead,
-    n: int,
-    seed: int,
-    device: torch.device,
-) -> tuple[float, float]:
-    """Greedy success rate and mean capture time on ``n`` fresh episodes (a training probe;
-    reported figures come from ``policy.evaluate``)."""
-    world = BatchedWorld(scenario, n, seed=seed, device=device)
-    limits = limits_of(scenario.pursuer)
-    with torch.inference_mode():
-        for _ in range(world.max_steps):
-            if not bool(world.running.any()):
-                break
-            obs = build_observations(world.team_state(), spec)
-            world.step(unit_to_action(actor(obs), limits, head))
-    ok = world.outcome == int(Outcome.CAPTURED)
-    t = world.capture_time_s()[ok]
-    return float(ok.float().mean()), float(t.mean()) if t.numel() else math.nan
-
-
 class _Run:
     """State of one training run (kept in one object so checkpoints see all of it)."""
 
@@ -227,6 +213,8 @@ class _Run:
             reward=cfg.reward,
             head=cfg.head,
             device=self.device,
+            randomization=cfg.randomization,
+            team_loss=cfg.dropout,
         )
         self.spec = self.env.spec
         n_p, n_f = scenario.n_pursuers, self.spec.n_features
@@ -333,6 +321,8 @@ class _Run:
             reward=self.cfg.reward,
             head=self.cfg.head,
             device=self.device,
+            randomization=self.cfg.randomization,
+            team_loss=self.cfg.dropout,
         )
 
 
@@ -450,6 +440,8 @@ def train(
             cfg.probe_episodes,
             seed=10_000_000 + cfg.seed,
             device=run.device,
+            randomization=cfg.randomization,
+            dropout=cfg.dropout,
         )
         run.probe_last = (sr, ct)
         if _probe_key(sr, ct, cfg.probe_min_success) > _probe_key(*run.best, cfg.probe_min_success):
@@ -583,19 +575,6 @@ def train(
             tb.close()
     best = out / "best.safetensors"
     return best if best.exists() else out / "final.safetensors"
-
-
-def _probe_key(
-    success: float, capture_time_s: float, min_success: float | None
-) -> tuple[float, ...]:
-    """Rank of a probe for ``best.safetensors`` (higher is better; see
-    ``TrainConfig.probe_min_success``)."""
-    fast = -capture_time_s if not math.isnan(capture_time_s) else -math.inf
-    if min_success is None:
-        return (success, fast)
-    if success >= min_success:
-        return (1.0, fast, success)
-    return (0.0, success, fast)
 
 
 def _mean(xs: deque[float]) -> float:

@@ -80,6 +80,13 @@ def finetune_cmd(
         cfg = ESConfig(init=str(init), **overrides)  # type: ignore[arg-type]
     except ValidationError as exc:
         invalid_options("fine-tuning", exc)
+    if cfg.dropout is not None:
+        from swarmcore.team_loss import check_team_loss
+
+        try:
+            check_team_loss(cfg.dropout, sc.n_pursuers, sc.capture.count, sc.name)
+        except ValueError as exc:
+            fail(f"[dropout]: {exc}")
     executor = executor_or_exit(ray, workers, threads=cfg.threads)
 
     console = Console(stderr=True)

@@ -82,6 +82,13 @@ def train_cmd(
         )
     except ValidationError as exc:
         invalid_options("training", exc)
+    if cfg.dropout is not None:
+        from swarmcore.team_loss import check_team_loss
+
+        try:
+            check_team_loss(cfg.dropout, sc.n_pursuers, sc.capture.count, sc.name)
+        except ValueError as exc:
+            fail(f"[dropout]: {exc}")
 
     console = Console(stderr=True)
     bar = Progress(
