@@ -100,3 +100,23 @@ def test_finetune_with_randomization_and_dropout(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     meta = read_checkpoint(out / "final.safetensors").meta["training"]["config"]
     assert meta["dropout"]["prob"] == 1.0 and meta["randomization"]["thrust_scale"] == [0.8, 1.2]
+
+
+def test_finetune_refuses_bad_blocks_by_name(tmp_path: Path) -> None:
+    sc = load_scenario("5v2")
+    init = tmp_path / "init.safetensors"
+    init.write_bytes(checkpoint_bytes(sc, hidden=8))
+    base = ["finetune", "--scenario", "5v2", "--init", str(init), "--out", str(tmp_path / "x")]
+    for text, needle in (
+        ("[randomization]\nyaw_lag = [1, 2]\n", "randomization.yaw_lag"),
+        ("[randomization]\nlatency_s = [0.2, 0.1]\n", "latency_s: low (0.2) is above"),
+        ("[dropout]\nmax_count = 4\n", "max_count of 4 leaves 1"),
+        ("[dropout]\nat_s = [5.0, 1.0]\n", "dropout: Value error, at_s: [5.0, 1.0]"),
+        ("[dropout]\nprob = -0.5\n", "dropout.prob"),
+    ):
+        cfg = tmp_path / "bad.toml"
+        cfg.write_text(text)
+        r = runner.invoke(app, [*base, "--config", str(cfg), "--generations", "1", "--quiet"])
+        flat = " ".join(r.output.split())
+        assert r.exit_code != 0 and needle in flat, r.output
+        assert not (tmp_path / "x" / "final.safetensors").exists()
