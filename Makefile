@@ -34,8 +34,10 @@ chromium:
 	  echo "installing chromium (Debian) for the web view's browser test"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
 
+# ruff, then mypy over the four packages (its configuration is pyproject's [tool.mypy]).
 lint: install
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 test: install mosquitto chromium lint
 	$(VENV)/bin/pytest -q

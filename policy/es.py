@@ -391,7 +391,7 @@ def es_finetune(
             actor,
             scenario,
             lp.spec,
-            lp.head,  # type: ignore[arg-type]
+            lp.head,
             cfg.probe_episodes,
             seed=10_000_000 + cfg.seed,
             device=torch.device("cpu"),

@@ -256,7 +256,7 @@ def cached(key: str, build: Callable[[], R]) -> R:
     """``build()`` once per ``key`` in this process (a worker keeps its last few)."""
     if key in _CACHE:
         _CACHE.move_to_end(key)
-        return _CACHE[key]  # type: ignore[no-any-return]
+        return _CACHE[key]
     value = build()
     _CACHE[key] = value
     while len(_CACHE) > _CACHE_SIZE:

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
 
 from policy.action_head import unit_to_action
 from policy.checkpoint import Checkpoint, read_checkpoint
-from policy.ddpg import make_networks
+from policy.ddpg import Algo, make_networks
 from policy.errors import CheckpointIncompatible
 from policy.obs import ObsSpec, build_observations
 from swarmcore.scenario import Scenario
@@ -52,9 +52,11 @@ class LearnedPolicy:
             self.spec = ObsSpec.from_meta(meta["observation"])
             arch = meta["architecture"]
             n_agents = int(meta["teams"]["pursuers"])
+            if self.algo not in ("brnn", "maddpg"):
+                raise ValueError(f"unknown algo {self.algo!r}")
             actor, _ = make_networks(
-                self.algo, n_agents, int(arch["n_features"]), int(arch["hidden"])
-            )  # type: ignore[arg-type]
+                cast(Algo, self.algo), n_agents, int(arch["n_features"]), int(arch["hidden"])
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointIncompatible(
                 ckpt.source, f"metadata does not describe a known network ({exc})"

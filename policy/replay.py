@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, replace
+from typing import Any
 
 import torch
 
@@ -49,7 +50,7 @@ class ReplayBuffer:
             raise ValueError(f"capacity must be at least 1, got {capacity}")
         self.capacity = capacity
         self.device = torch.device(device)
-        z = dict(device=self.device)
+        z: dict[str, Any] = dict(device=self.device)
         self.obs = torch.zeros(capacity, n_agents, n_features, **z)
         self.next_obs = torch.zeros(capacity, n_agents, n_features, **z)
         self.action = torch.zeros(capacity, n_agents, 3, **z)

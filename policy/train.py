@@ -396,7 +396,7 @@ def train(
             return
         last_log = now
         run.elapsed_s = now - t0
-        row = {
+        row: dict[str, Any] = {
             "wall_s": round(run.elapsed_s, 2),
             "phase": run.phase,
             "env_steps": run.env_steps,
@@ -414,7 +414,7 @@ def train(
         csv_file.flush()
         if tb is not None:
             for key, value in row.items():
-                if key not in _TB_SKIP and not math.isnan(value):
+                if key not in _TB_SKIP and not math.isnan(float(value)):
                     tb.add_scalar(f"train/{key}", value, global_step=run.env_steps)
         if on_progress is not None:
             on_progress(

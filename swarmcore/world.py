@@ -28,6 +28,7 @@ import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -150,7 +151,7 @@ class BatchedWorld:
         self.max_steps = scenario.timing.max_steps
         self._alt_band = (scenario.arena.alt_min_m, scenario.arena.alt_max_m)
         b, n_p, n_e = batch, scenario.n_pursuers, scenario.n_evaders
-        z3 = dict(device=self.device, dtype=dtype)
+        z3: dict[str, Any] = dict(device=self.device, dtype=dtype)
         self.p_pos = torch.zeros(b, n_p, 3, **z3)
         self.p_vel = torch.zeros(b, n_p, 3, **z3)
         self.p_dir = torch.zeros(b, n_p, 3, **z3)

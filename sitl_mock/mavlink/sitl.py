@@ -428,13 +428,13 @@ class MockSitl:
         pos = w.p_pos[0].tolist()
         for p in self.pursuers:
             if self.grounded:
-                p.ground(tuple(pos[p.index]), now)  # type: ignore[arg-type]
+                p.ground(tuple(pos[p.index]), now)
                 continue
             p.armed = True
             p.landed = False
             p.mode = self.profile.mode_named(self.profile.initial_mode)
             p.mode_entered_s = now
-            p.target_enu_m = tuple(pos[p.index])  # type: ignore[assignment]
+            p.target_enu_m = tuple(pos[p.index])
             p.setpoint_t_s = None
         self._prev_rpy = None
         self._snapshot()

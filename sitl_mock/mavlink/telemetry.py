@@ -240,10 +240,10 @@ def world_snapshots(
         out.append(
             Snapshot(
                 pos_enu_m=(e, n, u),
-                vel_enu_m_s=tuple(vel[k]),  # type: ignore[arg-type]
-                rpy_ned_rad=tuple(rpy_l[k]),  # type: ignore[arg-type]
-                rates_frd_rad_s=tuple(rates_l[k]),  # type: ignore[arg-type]
-                q_ned=tuple(q_l[k]),  # type: ignore[arg-type]
+                vel_enu_m_s=tuple(vel[k]),
+                rpy_ned_rad=tuple(rpy_l[k]),
+                rates_frd_rad_s=tuple(rates_l[k]),
+                q_ned=tuple(q_l[k]),
                 lat_deg=lat,
                 lon_deg=lon,
                 alt_m=alt,

@@ -271,7 +271,7 @@ class EngagementHost:
                 out.append(
                     VehicleInfo(
                         sysid=sysid,
-                        role=role,  # type: ignore[arg-type]
+                        role=role,
                         seen=v is not None,
                         autopilot=v.autopilot.name if v is not None and v.autopilot else None,
                         mode=v.mode_name if v is not None else None,

@@ -75,12 +75,16 @@ REQUEST_VEHICLE_KEYS = (
 #: Keys only swarmctl.toml sets (a request naming one is refused, 422)
 SERVICE_ONLY_KEYS = ("connect", "live", "pursuers", "targets", "signing_key_file")
 
+def _optional(annotation: Any) -> Any:
+    return annotation | None
+
+
 VehiclesOverrides: type[BaseModel] = create_model(  # the same fields as VehiclesSpec's
     "VehiclesOverrides",
     __config__=ConfigDict(extra="forbid"),
     **{  # type: ignore[call-overload]
         k: (
-            VehiclesSpec.model_fields[k].annotation | None,
+            _optional(VehiclesSpec.model_fields[k].annotation),
             Field(default=None, description=VehiclesSpec.model_fields[k].description),
         )
         for k in REQUEST_VEHICLE_KEYS
@@ -103,7 +107,7 @@ class StartEngagement(_Model):
     seed: int | None = Field(default=None, ge=0, description="deployment seed (and the mock's)")
     speedup: float | None = _spec_field("speedup")
     rate_hz: float | None = _spec_field("rate_hz")
-    vehicles: VehiclesOverrides | None = Field(  # type: ignore[valid-type]
+    vehicles: VehiclesOverrides | None = Field(
         default=None,
         description="how this engagement starts: "
         + ", ".join(REQUEST_VEHICLE_KEYS)

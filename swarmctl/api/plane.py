@@ -93,6 +93,7 @@ class ControlPlane:
         )
         self.server: uvicorn.Server | None = None
         self._server_task: asyncio.Task[None] | None = None
+        self._app: Any = None
         self._stack: contextlib.AsyncExitStack | None = None
 
     # ------------------------------------------------------------ lifecycle
@@ -142,6 +143,7 @@ class ControlPlane:
 
         cfg = self.config
         app = create_app(self)
+        self._app = app
         ucfg = uvicorn.Config(
             app,
             host=cfg.api_host,
@@ -163,7 +165,7 @@ class ControlPlane:
         if self.server is None or self._server_task is None:
             return
         self.server.should_exit = True
-        feed = getattr(self.server.config.app.state, "web", None)
+        feed = getattr(self._app.state, "web", None)
         if feed is not None:
             feed.close()  # end the web view's streams: uvicorn waits for every response
         with contextlib.suppress(asyncio.CancelledError):
@@ -242,11 +244,11 @@ class ControlPlane:
                 pub.publish_state(
                     VehicleStateMsg(
                         sysid=sysid,
-                        role=role,  # type: ignore[arg-type]
+                        role=role,
                         t_unix_s=t_unix,
-                        pos_enu_m=tuple(pos[i].tolist()),  # type: ignore[arg-type]
-                        vel_enu_m_s=tuple(vel[i].tolist()),  # type: ignore[arg-type]
-                        rpy_rad=tuple(state.p_rpy[0, i].tolist()) if role == "pursuer" else None,  # type: ignore[arg-type]
+                        pos_enu_m=tuple(pos[i].tolist()),
+                        vel_enu_m_s=tuple(vel[i].tolist()),
+                        rpy_rad=tuple(state.p_rpy[0, i].tolist()) if role == "pursuer" else None,
                         mode=v.mode_name if v is not None else None,
                         armed=v.armed if v is not None else None,
                         active=bool(state.p_active[0, i]) if role == "pursuer" else bool(

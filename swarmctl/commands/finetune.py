@@ -77,7 +77,7 @@ def finetune_cmd(
         if value is not None:
             overrides[key] = value
     try:
-        cfg = ESConfig(init=str(init), **overrides)  # type: ignore[arg-type]
+        cfg = ESConfig(init=str(init), **overrides)
     except ValidationError as exc:
         invalid_options("fine-tuning", exc)
     if cfg.dropout is not None:

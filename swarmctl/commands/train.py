@@ -50,6 +50,7 @@ def train_cmd(
 
     from policy.errors import PolicyError
     from policy.registry import PolicySpecError
+    from policy.train import Progress as TrainProgress
     from policy.train import TrainConfig, train
 
     if algo not in ("brnn", "maddpg"):
@@ -76,9 +77,9 @@ def train_cmd(
             algo=algo,
             seed=seed,
             device=device,
-            budget_minutes=budget,  # type: ignore[arg-type]
+            budget_minutes=budget,
             episodes=episodes,
-            **overrides,  # type: ignore[arg-type]
+            **overrides,
         )
     except ValidationError as exc:
         invalid_options("training", exc)
@@ -114,16 +115,16 @@ def train_cmd(
             "train", total=1.0, phase="start", episodes=0, success="-", reward="-", probe="-"
         )
 
-        def on_progress(p: object) -> None:
+        def on_progress(p: TrainProgress) -> None:
             bar.update(
                 task,
                 completed=p.fraction,
                 phase=p.phase,
-                episodes=p.episodes,  # type: ignore[attr-defined]
+                episodes=p.episodes,
                 success=fmt(p.success_ma, True),
-                reward=fmt(p.return_ma),  # type: ignore[attr-defined]
+                reward=fmt(p.return_ma),
                 probe=fmt(p.probe_success, True),
-            )  # type: ignore[attr-defined]
+            )
 
         try:
             best = train(cfg, sc, out, resume=resume, on_progress=on_progress)

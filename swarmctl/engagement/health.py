@@ -17,15 +17,12 @@ from __future__ import annotations
 
 import asyncio
 import math
-from typing import TYPE_CHECKING
 
+from swarmctl.engagement.context import EngagementContext
 from swarmctl.errors import CommandError
 from swarmctl.membership import Status
 from swarmctl.protocol import set_mode
 from swarmctl.registry import Vehicle
-
-if TYPE_CHECKING:
-    from swarmctl.engagement.lifecycle import Engagement
 
 __all__ = ["STALE", "LinkHealth"]
 
@@ -36,7 +33,7 @@ FAILSAFE = "failsafe"
 class LinkHealth:
     """Watches the team's links for one engagement (``eng``)."""
 
-    def __init__(self, eng: Engagement) -> None:
+    def __init__(self, eng: EngagementContext) -> None:
         self.eng = eng
         self._back_at: dict[int, float] = {}  # sysid -> when it last rejoined
         self._undermanned_since: float | None = None

@@ -368,9 +368,10 @@ class Engagement:
         r.policy = self.ctl.policy.name
         r.links = self.b.link_stats()
         r.registry = self.reg.stats.as_dict()
-        r.telemetry = self.tel.stats.as_dict()
+        telemetry: dict[str, Any] = dict(self.tel.stats.as_dict())
         if self.reg.adsb is not None:
-            r.telemetry["adsb"] = self.reg.adsb.stats.as_dict()
+            telemetry["adsb"] = self.reg.adsb.stats.as_dict()
+        r.telemetry = telemetry
         return r
 
 

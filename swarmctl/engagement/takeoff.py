@@ -11,18 +11,15 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from swarmcore.frames import enu_to_geodetic
 from swarmcore.world import BatchedWorld
+from swarmctl.engagement.context import EngagementContext
 from swarmctl.errors import CommandError, DiscoveryTimeout, EngagementError
 from swarmctl.protocol import arm, send_command, send_position_target, set_mode
 from swarmctl.registry import Vehicle
-
-if TYPE_CHECKING:
-    from swarmctl.engagement.lifecycle import Engagement
 
 __all__ = ["AIRBORNE_MIN_UP_M", "TakeOff"]
 
@@ -35,7 +32,7 @@ POSITION_SETPOINT_HZ = 10.0  # simulated; PX4 leaves OFFBOARD below about 2 Hz
 class TakeOff:
     """The take-off phase of one engagement (``eng``)."""
 
-    def __init__(self, eng: Engagement) -> None:
+    def __init__(self, eng: EngagementContext) -> None:
         self.eng = eng
         self.taking_off: set[int] = set()  # grounded pursuers the take-off flies
         self._position_targets: dict[int, tuple[float, float, float]] = {}  # sysid -> lat/lon/alt
