@@ -34,6 +34,7 @@ import torch
 
 from swarmcore.evader import evader_actions
 from swarmcore.kinematics import VehicleLimits, attitude_rpy, step_point_mass
+from swarmcore.multirotor import AirframeConfig, Multirotor
 from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
 from swarmcore.team_loss import TeamDropout, TeamLoss, check_team_loss
@@ -41,7 +42,10 @@ from swarmcore.team_loss import TeamDropout, TeamLoss, check_team_loss
 #: Offsets of the option generators' seeds from the world's seed.
 _RZ_SEED, _LOSS_SEED = 0x5EED_0001, 0x5EED_0002
 
-__all__ = ["BatchedWorld", "Outcome", "StepResult", "TeamState", "judge", "limits_of"]
+__all__ = ["DYNAMICS", "BatchedWorld", "Outcome", "StepResult", "TeamState", "judge", "limits_of"]
+
+#: The pursuers' vehicle models (``BatchedWorld(dynamics=...)``).
+DYNAMICS = ("pointmass", "multirotor")
 
 
 class Outcome(enum.IntEnum):
@@ -127,13 +131,22 @@ class BatchedWorld:
         copies: int = 1,
         randomization: RandomizationConfig | None = None,
         team_loss: TeamLoss | TeamDropout | None = None,
+        dynamics: str = "pointmass",
+        airframe: AirframeConfig | None = None,
     ) -> None:
         """``copies > 1``: the batch is that many copies of ``batch // copies`` episodes,
         with the same deployments and the same noise stream in every copy (common random
         numbers, to compare several policies episode by episode); episode
         ``c * (batch // copies) + k`` of a copy ``c`` is episode ``k`` of a world of
         ``batch // copies`` with the same seed. ``randomization`` and ``team_loss``: see
-        the module's docstring (copies share their draws too)."""
+        the module's docstring (copies share their draws too). ``dynamics``: the pursuers'
+        model, ``"pointmass"`` (``kinematics.step_point_mass``) or ``"multirotor"``
+        (:attr:`multirotor`, a :class:`~swarmcore.multirotor.Multirotor` of
+        ``airframe``)."""
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics must be one of {', '.join(DYNAMICS)}, got {dynamics!r}")
+        if airframe is not None and dynamics != "multirotor":
+            raise ValueError(f"an airframe is the multirotor's; dynamics is {dynamics!r}")
         if batch < 1:
             raise ValueError(f"batch must be at least 1, got {batch}")
         if copies < 1 or batch % copies:
@@ -171,6 +184,14 @@ class BatchedWorld:
         self.outcome = torch.zeros(b, dtype=torch.long, device=self.device)
         self.randomization = randomization
         self.team_loss = team_loss
+        self.dynamics = dynamics
+        #: the pursuers' multirotor model (its body rates, motors, wind); None: point mass
+        self.multirotor = (
+            Multirotor((b, n_p), self.p_limits, airframe, dtype=dtype, device=self.device)
+            if dynamics == "multirotor"
+            else None
+        )
+        self.pursuer_step = self.multirotor.step if self.multirotor else step_point_mass
         if team_loss is not None:
             check_team_loss(team_loss, n_p, scenario.capture.count, scenario.name)
         #: (B, Np) time each pursuer leaves the team (inf: never).
@@ -295,6 +316,8 @@ class BatchedWorld:
         self.p_vel = torch.where(m3, torch.zeros_like(self.p_vel), self.p_vel)
         self.p_dir = torch.where(m3, up.expand(b, n_p, 3), self.p_dir)
         self.p_yaw = torch.where(m2, p_yaw, self.p_yaw)
+        if self.multirotor is not None:
+            self.multirotor.reset(mask)
         self.p_active = torch.where(m2, True, self.p_active)
         self.e_pos = torch.where(m3, e_pos, self.e_pos)
         self.e_vel = torch.where(m3, e_vel, self.e_vel)
@@ -483,7 +506,7 @@ class BatchedWorld:
                 n_max
             )
             rz_kw = {"v_max_m_s": self.rz_v_max_m_s, "attitude_tau_s": self.rz_tau_s}
-        p_new = step_point_mass(
+        p_new = self.pursuer_step(
             self.p_pos,
             self.p_vel,
             self.p_dir,

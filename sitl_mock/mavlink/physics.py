@@ -8,6 +8,11 @@ level-off velocity loop, attitude setpoints read as a thrust direction and a loa
 (or, ArduPilot's default, a climb rate), and no thrust when disarmed.
 :func:`free_flight` moves the pursuers alone while the world waits (a take-off before
 the engagement, or after the episode ended).
+
+The pursuers fly the point mass (``"pointmass"``, the default) or a multirotor
+(``"multirotor"``, :mod:`swarmcore.multirotor`: attitude and rate loops, motor lag, drag,
+gusts), which also follows the heading of the attitude setpoint (:func:`autopilot_actions`
+returns it beside the actions; holds keep the current heading).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from typing import Literal
 import torch
 
 from swarmcore.frames import thrust_dir_yaw_from_q_ned
-from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, step_point_mass, velocity_to_action
+from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, velocity_to_action
 from swarmcore.world import BatchedWorld
 
 __all__ = [
@@ -28,9 +33,13 @@ __all__ = [
     "HOLD_SPEED_MAX_M_S",
     "HOLD_VEL_GAIN_1_S",
     "Demand",
+    "Dynamics",
     "autopilot_actions",
     "free_flight",
 ]
+
+#: The pursuers' model (``swarmcore.world.DYNAMICS``).
+Dynamics = Literal["pointmass", "multirotor"]
 
 # The hold (AUTO.LOITER / LOITER / BRAKE) position loop of the mock autopilot.
 HOLD_POS_GAIN_1_S = 0.8
@@ -64,8 +73,9 @@ def autopilot_actions(
     vel: torch.Tensor,
     yaw: torch.Tensor,
     limits: VehicleLimits,
-) -> torch.Tensor:
-    """``(Np, 3)`` world actions from every pursuer's autopilot demand.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(Np, 3)`` world actions from every pursuer's autopilot demand, and the ``(Np,)``
+    heading setpoints (the attitude setpoint's yaw; the current heading otherwise).
 
     ``pos``, ``vel`` ``(Np, 3)`` ENU and ``yaw`` ``(Np,)``: the pursuers' state now.
     Each controller runs batched over all pursuers, and only when some pursuer needs
@@ -74,6 +84,7 @@ def autopilot_actions(
     kinds = [d.kind for d in demands]
     dtype = pos.dtype
     out = torch.empty(len(demands), 3, dtype=dtype)
+    yaw_sp = yaw.clone()
 
     loop_idx = [i for i, k in enumerate(kinds) if k in ("hold", "level")]
     if loop_idx:
@@ -115,19 +126,21 @@ def autopilot_actions(
         is_climb = torch.tensor([k == "attitude_climb" for k in kinds])
         n = torch.where(is_climb, n_climb, n_att)
         out[att_idx] = torch.stack((theta, psi, n), dim=-1)[att_idx]
+        yaw_sp[att_idx] = sp_yaw.to(dtype)[att_idx]
 
     off_idx = [i for i, k in enumerate(kinds) if k == "off"]
     if off_idx:
         out[off_idx, 0] = math.pi / 2
         out[off_idx, 1] = yaw[off_idx]
         out[off_idx, 2] = 0.0
-    return out
+    return out, yaw_sp
 
 
 def free_flight(world: BatchedWorld, action: torch.Tensor, band_m: tuple[float, float]) -> None:
     """Move the pursuers alone by one step under ``(1, Np, 3)`` actions (no noise); the
     world's evaders and episode time stay where they are."""
     w = world
-    w.p_pos, w.p_vel, w.p_dir, w.p_yaw = step_point_mass(
+    w.p_pos, w.p_vel, w.p_dir, w.p_yaw = w.pursuer_step(
         w.p_pos, w.p_vel, w.p_dir, w.p_yaw, action, w.p_limits, w.dt_s, band_m, None
     )
+

@@ -38,12 +38,13 @@ from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.endpoints import Address, LinkCounters, UdpLink
 from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.faults import FaultConfig, FaultInjector, checked_fault_config
-from sitl_mock.mavlink.physics import autopilot_actions, free_flight
+from sitl_mock.mavlink.physics import Dynamics, autopilot_actions, free_flight
 from sitl_mock.mavlink.pursuer import PursuerVehicle, boot_options
 from sitl_mock.mavlink.streams import rates_by_id
 from sitl_mock.mavlink.telemetry import shifted, world_snapshots
-from sitl_mock.mavlink.vehicle import EvaderVehicle, Reply, SimVehicle, vehicle_totals
+from sitl_mock.mavlink.vehicle import EvaderVehicle, SimVehicle, vehicle_totals
 from swarmcore.clock import Clock, ScaledClock
+from swarmcore.multirotor import AirframeConfig
 from swarmcore.scenario import Scenario
 from swarmcore.signing import Signer, SigningConfig, SigningError, Verifier
 from swarmcore.world import BatchedWorld, Outcome, TeamState
@@ -99,6 +100,8 @@ class MockSitl:
         grounded: bool = False,
         streams: Literal["on-request", "always"] | None = None,
         ekf_boot_s: float | None = None,
+        dynamics: Dynamics = "pointmass",
+        airframe: AirframeConfig | None = None,
     ) -> None:
         """
         ``gcs``: where the shared link sends (None: only to peers that wrote to it).
@@ -129,6 +132,8 @@ class MockSitl:
         ``ekf_boot_s``: simulated seconds after boot until a pursuer's EKF has a
         position: no position, home, arming or position modes before. None: the
         profile's cold boot with ``"on-request"`` (ArduCopter 40 s), else 0.
+        ``dynamics``: the pursuers fly the point mass or ``"multirotor"`` (its
+        ``airframe``: top speed, rate limits, ... of ``swarmcore.multirotor``).
         ``grounded``: pursuers start landed, disarmed, on the floor below their
         deployment positions (``deployment_enu_m``); a ground station arms them, takes
         them off (MAV_CMD_NAV_TAKEOFF) and flies them up with position setpoints. It
@@ -199,7 +204,11 @@ class MockSitl:
         self.faults = (
             FaultInjector(fault_cfg, seed + 7919, self.clock) if fault_cfg.active else None
         )
-        self.world = BatchedWorld(scenario, 1, seed=seed)
+        try:
+            self.world = BatchedWorld(scenario, 1, seed=seed, dynamics=dynamics, airframe=airframe)
+        except ValueError as exc:
+            raise SitlConfigError("dynamics", dynamics, str(exc)) from None
+        self.dynamics = self.world.multirotor  # None: the point mass
         floor = scenario.arena.alt_min_m
         hover = scenario.pursuer.hover_thrust
         self.pursuers = [
@@ -466,7 +475,7 @@ class MockSitl:
             if faults is not None and faults.dead(v.system_id, now - self._t0_s):
                 faults.counters.dead_rx += 1  # its radio is off: the message never arrives
                 continue
-            v.handle(msg, self._gated(v, _replier(link, v, addr)), now)
+            v.handle(msg, self._gated(v, v.replier(link.send_to, addr)), now)
 
     def _gated(self, v: SimVehicle, send: Callable[[T], None]) -> Callable[[T], None]:
         """A vehicle's output (to a link, or a reply), silent while its link is dead."""
@@ -565,9 +574,11 @@ class MockSitl:
         world = self.world
         demands = [p.demand(now_s) for p in self.pursuers]
         self._last_kinds = [d.kind for d in demands]
-        return autopilot_actions(
-            demands, world.p_pos[0], world.p_vel[0], world.p_yaw[0], world.p_limits
-        )
+        p = world.p_pos[0], world.p_vel[0], world.p_yaw[0]
+        action, yaw_sp = autopilot_actions(demands, *p, world.p_limits)
+        if self.dynamics is not None:
+            self.dynamics.yaw_sp_rad = yaw_sp.unsqueeze(0)
+        return action
 
     def _free_flight(self, action: torch.Tensor) -> None:
         free_flight(
@@ -577,11 +588,7 @@ class MockSitl:
     def _snapshot(self) -> None:
         origin = self.scenario.origin
         vehicles = self.vehicles
-
-        def landed(k: int, up_m: float, speed_m_s: float) -> bool:
-            v = vehicles[k]  # an evader never lands
-            return v.update_landed(up_m, speed_m_s) if isinstance(v, PursuerVehicle) else False
-
+        landed = lambda k, up_m, speed_m_s: vehicles[k].update_landed(up_m, speed_m_s)  # noqa: E731
         snaps, self._prev_rpy = world_snapshots(self.world, origin, self._prev_rpy, landed)
         faults = self.faults
         t_s = self.sim_time_s
@@ -589,12 +596,3 @@ class MockSitl:
             v.snapshot = snap
             glitch = faults.glitch_enu_m(v.system_id, t_s) if faults is not None else None
             v.reported = None if glitch is None else shifted(snap, *glitch, origin)
-
-
-def _replier(link: UdpLink, vehicle: SimVehicle, addr: Address) -> Reply:
-    """Replies go back on the link the request came in on, to the address it came from."""
-
-    def reply(msg: mavlink.MAVLink_message) -> None:
-        link.send_to(vehicle.encoder.pack(msg), addr)
-
-    return reply

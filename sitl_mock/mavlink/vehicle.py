@@ -146,6 +146,19 @@ class SimVehicle:
             return None
         return build_stream_message(msg_id, snap, t_s)
 
+    def replier(self, send_to: Callable[[bytes, Any], None], addr: Any) -> Reply:
+        """Replies go back on the link the request came in on, to the address it came
+        from (``send_to`` the link's)."""
+
+        def reply(msg: mavlink.MAVLink_message) -> None:
+            send_to(self.encoder.pack(msg), addr)
+
+        return reply
+
+    def update_landed(self, up_m: float, speed_m_s: float) -> bool:
+        """The land detector after a world step (a pursuer's; anything else never lands)."""
+        return False
+
     # ------------------------------------------------------------ incoming
     def handle(self, msg: mavlink.MAVLink_message, reply: Reply, now_s: float) -> None:
         """Dispatch one message addressed to this system; a failing handler is counted
