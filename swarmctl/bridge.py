@@ -24,6 +24,7 @@ from swarmctl.forward import Forwarder, ForwardUrl
 from swarmctl.link import FrameRecorder, MavLink, mavlink2
 from swarmctl.registry import Registry, default_roster
 from swarmctl.safety import SafetyConfig
+from swarmctl.streams import StreamManager
 from swarmctl.telemetry import TelemetryStore
 
 __all__ = ["Bridge"]
@@ -100,6 +101,8 @@ class Bridge:
             rate_hz=rate_hz,
             safety=safety,
         )
+        #: requests every vehicle's streams on its first heartbeat, re-requests short ones
+        self.streams = StreamManager(self.registry, self.clock, self.controller.rate_hz)
         # Another GCS watching: its mode requests go to the engagement's event log.
         self.forwarder = (
             Forwarder(forward, self.links, on_mode_request=self._on_mode_request)
@@ -133,6 +136,7 @@ class Bridge:
         self._tasks = [
             asyncio.create_task(self._heartbeats(), name="bridge-gcs-heartbeat"),
             asyncio.create_task(self.controller.run(), name="bridge-controller"),
+            asyncio.create_task(self.streams.run(), name="bridge-streams"),
         ]
         return self
 
@@ -143,6 +147,7 @@ class Bridge:
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
+        await self.streams.aclose()
         if self._stack is not None:
             await self._stack.aclose()
         self._stack = None

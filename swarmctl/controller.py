@@ -152,6 +152,8 @@ class Controller:
         self._stop = asyncio.Event()
         self._hover_default = scenario.pursuer.hover_thrust
         self._hover = np.full(n_p, self._hover_default)
+        self._min_elev_default = float(self.bounds.low()[0])
+        self._min_elev_rad = np.full(n_p, self._min_elev_default)
 
     # ------------------------------------------------------------------ control
     def swap_policy(self, policy: Policy) -> None:
@@ -160,6 +162,18 @@ class Controller:
 
     def set_hover_thrust(self, sysid: int, hover_thrust: float) -> None:
         self._hover[self.telemetry.pursuer_ids.index(sysid)] = hover_thrust
+
+    def set_tilt_limit(self, sysid: int, tilt_max_deg: float) -> None:
+        """The vehicle's own tilt limit: its commanded tilt is clipped to the smaller of
+        that and the scenario's (the thrust elevation to at least 90 deg minus it)."""
+        i = self.telemetry.pursuer_ids.index(sysid)
+        elev_rad = math.pi / 2 - math.radians(tilt_max_deg)
+        self._min_elev_rad[i] = max(self._min_elev_default, elev_rad)
+
+    def tilt_limit_deg(self, sysid: int) -> float:
+        """The tilt the controller commands ``sysid`` at most, degrees."""
+        i = self.telemetry.pursuer_ids.index(sysid)
+        return math.degrees(math.pi / 2 - float(self._min_elev_rad[i]))
 
     def warm_up(self) -> None:
         """Run the policy and the encoder once on a dummy state: the first call of a torch
@@ -335,6 +349,7 @@ class Controller:
             )
             self.stats.safety = self.safety.stats.as_dict()
             act = np.where(active[:, None], safe, level)
+            act[:, 0] = np.maximum(act[:, 0], self._min_elev_rad)
         else:
             act = level
         self._send(act)

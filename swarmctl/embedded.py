@@ -10,7 +10,7 @@ the CPU allows, and the same seed flies the same engagement.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 from policy.base import Policy
@@ -51,12 +51,14 @@ async def fly_embedded(
     grounded: bool = False,
     safety: SafetyConfig | None = None,
     forward: Sequence[str] = (),
+    mock_options: Mapping[str, Any] | None = None,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
     ``speedup``: simulated seconds per wall second, or ``"max"``: lockstep on a virtual
     clock (the clock starts once bridge and mock are up and ``on_start`` has run).
 
+    ``mock_options``: further ``MockSitl`` keywords (tests: stream rates, boot time...).
     ``on_start(bridge, sitl)`` runs once both are up (tests use it to inject faults).
     ``signing_key``: 32 bytes; the bridge and the mock both sign and verify.
     ``faults``: what the mock injects (loss, latency, dead links, ...).
@@ -104,6 +106,7 @@ async def fly_embedded(
             start_on_engage=start_on_engage,
             adsb=adsb,
             grounded=grounded,
+            **dict(mock_options or {}),
         ) as sitl:
             if on_start is not None:
                 res = on_start(bridge, sitl)

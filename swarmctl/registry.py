@@ -82,8 +82,17 @@ class Vehicle:
     system_status: int = 0
     t_heartbeat_s: float = 0.0
     hover_thrust: float | None = None
+    tilt_max_deg: float | None = None  # ANGLE_MAX / ATC_ANGLE_MAX / MPC_TILTMAX_AIR
     released: bool = False  # a pilot took over: the bridge never commands it again
     landed_state: int = 0  # EXTENDED_SYS_STATE (MAV_LANDED_STATE; 0: never reported)
+    #: messages received, by type (the stream manager measures rates from it)
+    counts: dict[str, int] = field(default_factory=dict)
+    #: EKF_STATUS_REPORT (ArduPilot) / ESTIMATOR_STATUS (PX4) flags; None: never reported
+    ekf_flags: int | None = None
+    #: SYS_STATUS (present, enabled, health) sensor bitmasks; None: never reported
+    sensors: tuple[int, int, int] | None = None
+    #: HOME_POSITION (lat, lon deg, alt m AMSL); None: not reported yet
+    home: tuple[float, float, float] | None = None
 
     def send(self, msg: Any) -> None:
         self.link.send(msg, self.addr)
@@ -117,6 +126,8 @@ class RegistryStats:
 
 #: ``on_mode(vehicle, old_custom_mode, new_custom_mode)`` after a heartbeat changed the mode.
 ModeListener = Callable[[Vehicle, int, int], None]
+#: ``on_bind(vehicle)`` on a vehicle's first heartbeat (stream requests start there).
+BindListener = Callable[[Vehicle], None]
 
 
 class Registry:
@@ -146,6 +157,7 @@ class Registry:
         self.vehicles: dict[int, Vehicle] = {}
         self.stats = RegistryStats()
         self.mode_listeners: list[ModeListener] = []
+        self.bind_listeners: list[BindListener] = []
         self.changed = asyncio.Event()  # pulsed on every heartbeat, for waiters
         # Replies the command layer registered before sending.
         self.ack_waiters: dict[tuple[int, int], asyncio.Future[Any]] = {}
@@ -159,6 +171,10 @@ class Registry:
             "STATUSTEXT": self._on_statustext,
             "ADSB_VEHICLE": self._on_adsb,
             "EXTENDED_SYS_STATE": self._on_extended_sys_state,
+            "EKF_STATUS_REPORT": self._on_estimator,
+            "ESTIMATOR_STATUS": self._on_estimator,
+            "SYS_STATUS": self._on_sys_status,
+            "HOME_POSITION": self._on_home,
         }
 
     # ------------------------------------------------------------------ inbound
@@ -188,12 +204,15 @@ class Registry:
             vehicle = self._bind(msg, role, link, addr)
             if vehicle is None:
                 return
+            for bound in self.bind_listeners:
+                bound(vehicle)
         elif vehicle.link is not link or vehicle.addr != addr:
             self.stats.wrong_address += 1
             link.stats.dropped += 1
             return
         if msg.get_srcComponent() != vehicle.compid and mtype == "HEARTBEAT":
             return  # a camera or gimbal of the same system: not the autopilot's mode
+        vehicle.counts[mtype] = vehicle.counts.get(mtype, 0) + 1
         handler = self._dispatch.get(mtype)
         if handler is not None:
             handler(vehicle, msg)
@@ -260,6 +279,19 @@ class Registry:
 
     def _on_extended_sys_state(self, v: Vehicle, msg: Any) -> None:
         v.landed_state = int(msg.landed_state)
+
+    def _on_estimator(self, v: Vehicle, msg: Any) -> None:
+        v.ekf_flags = int(msg.flags)
+
+    def _on_sys_status(self, v: Vehicle, msg: Any) -> None:
+        v.sensors = (
+            int(msg.onboard_control_sensors_present),
+            int(msg.onboard_control_sensors_enabled),
+            int(msg.onboard_control_sensors_health),
+        )
+
+    def _on_home(self, v: Vehicle, msg: Any) -> None:
+        v.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
 
     def _on_adsb(self, v: Vehicle, msg: Any) -> None:
         if self.adsb is not None and v.role == "pursuer":

@@ -152,6 +152,28 @@ async def test_out_of_bounds_actions_hand_the_tick_to_the_fallback() -> None:
         await link.__aexit__(None, None, None)
 
 
+async def test_the_vehicles_tilt_limit_clips_the_commanded_tilt() -> None:
+    """The policy asks for the scenario's full tilt; pursuer 1 reported 25 degrees."""
+    theta = math.pi / 2 - math.radians(SC.pursuer.tilt_max_deg)
+    ctl, link, sock, _ = await _rig(Fixed([theta, 0.3, 1.0]), ScaledClock(1.0))
+    try:
+        ctl.set_tilt_limit(1, 25.0)
+        assert ctl.tilt_limit_deg(1) == pytest.approx(25.0)
+        assert ctl.tilt_limit_deg(2) == pytest.approx(SC.pursuer.tilt_max_deg)
+        ctl.start_streaming(1, 2)
+        for s in (1, 2, 3):
+            ctl.include(s)
+        ctl.engage()
+        ctl.tick()
+        by_id = {m.target_system: m for m in await _recv_setpoints(sock, 2)}
+        for sysid, want in ((1, 25.0), (2, SC.pursuer.tilt_max_deg)):
+            d, _ = thrust_dir_yaw_from_q_ned(torch.tensor(by_id[sysid].q))
+            assert math.degrees(math.acos(float(d[2]))) == pytest.approx(want, abs=0.05)
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
+
+
 async def test_swap_at_tick_boundary_and_fallback_on_failure() -> None:
     first, second = Fixed([1.5, 0.0, 1.0], "first"), Fixed([1.5, 0.0, 1.0], "second")
     ctl, link, sock, _ = await _rig(first, ScaledClock(1.0))

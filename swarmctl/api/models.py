@@ -51,6 +51,7 @@ class Health(_Model):
 
 class EventInfo(_Model):
     t_s: float = Field(description="engagement time of the event, s")
+    t_run_s: float = Field(default=0.0, description="vehicle time since the start-up, s")
     kind: str
     sysid: int | None
     text: str

@@ -3,7 +3,8 @@
 Copter reads SET_ATTITUDE_TARGET ``thrust`` as a climb rate unless GUID_OPTIONS bit 3
 (value 8) is set, so the bridge sets and verifies that bit before engaging, or refuses.
 GUID_TIMEOUT (3 s by default) is its setpoint-loss timeout. Hold is LOITER (BRAKE is
-the alternative without a position estimate). Hover thrust: MOT_THST_HOVER. Take-off:
+the alternative without a position estimate). Hover thrust: MOT_THST_HOVER; tilt limit:
+ATC_ANGLE_MAX (degrees, 4.7 and later), else ANGLE_MAX (centi-degrees). Take-off:
 GUIDED, arm, MAV_CMD_NAV_TAKEOFF with param7 in metres above home; position setpoints
 (SET_POSITION_TARGET_GLOBAL_INT) are flown in GUIDED.
 """
@@ -41,6 +42,12 @@ GUID_OPTIONS_THRUST_AS_THRUST = 8
 class ArduPilotCopter(Autopilot):
     name: ClassVar[str] = "ardupilot"
     hover_param: ClassVar[str] = "MOT_THST_HOVER"
+    hover_params: ClassVar[tuple[str, ...]] = ("MOT_THST_HOVER",)
+    # Copter 4.7 (2025) renamed ANGLE_MAX (centi-degrees) to ATC_ANGLE_MAX (degrees).
+    tilt_params: ClassVar[tuple[tuple[str, float], ...]] = (
+        ("ATC_ANGLE_MAX", 1.0),
+        ("ANGLE_MAX", 0.01),
+    )
     options_param: ClassVar[str] = "GUID_OPTIONS"
 
     def _mode(self, number: int) -> ModeCommand:

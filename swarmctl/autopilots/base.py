@@ -33,6 +33,10 @@ class Autopilot:
     name: ClassVar[str] = "generic"
     #: Parameter holding the normalised collective thrust that hovers.
     hover_param: ClassVar[str] = ""
+    #: Its names, newest first (names change between releases).
+    hover_params: ClassVar[tuple[str, ...]] = ()
+    #: The tilt limit's names, newest first, each with its factor to degrees.
+    tilt_params: ClassVar[tuple[tuple[str, float], ...]] = ()
 
     def offboard_mode(self) -> ModeCommand:
         raise NotImplementedError

@@ -2,7 +2,8 @@
 
 OFFBOARD (main 6) is entered only while a setpoint stream is alive (PX4 wants > 2 Hz
 before the switch and falls back when it stops), which is why the bridge streams first.
-Hold is AUTO.LOITER (main 4, sub 3). Hover thrust: MPC_THR_HOVER. MAV_CMD_NAV_TAKEOFF
+Hold is AUTO.LOITER (main 4, sub 3). Hover thrust: MPC_THR_HOVER; tilt limit:
+MPC_TILTMAX_AIR (degrees). MAV_CMD_NAV_TAKEOFF
 (armed, landed) enters AUTO.TAKEOFF and climbs to param7, an AMSL altitude, then holds
 in AUTO.LOITER; position setpoints are flown in OFFBOARD.
 """
@@ -49,6 +50,8 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
 class Px4(Autopilot):
     name: ClassVar[str] = "px4"
     hover_param: ClassVar[str] = "MPC_THR_HOVER"
+    hover_params: ClassVar[tuple[str, ...]] = ("MPC_THR_HOVER",)
+    tilt_params: ClassVar[tuple[tuple[str, float], ...]] = (("MPC_TILTMAX_AIR", 1.0),)
 
     def _mode(self, name: str, main: int, sub: int = 0) -> ModeCommand:
         return ModeCommand(

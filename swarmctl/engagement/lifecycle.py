@@ -30,13 +30,13 @@ from swarmctl.autopilots.ardupilot import GUID_OPTIONS_THRUST_AS_THRUST
 from swarmctl.bridge import Bridge
 from swarmctl.engagement.health import LinkHealth
 from swarmctl.engagement.result import EngagementConfig, EngagementResult, Event, Outcome
+from swarmctl.engagement.startup import Startup
 from swarmctl.engagement.takeoff import TakeOff
 from swarmctl.errors import (
     CommandError,
     CommandRejected,
     DiscoveryTimeout,
     EngagementError,
-    ParamError,
     SwarmctlError,
 )
 from swarmctl.link import LinkEvent
@@ -76,6 +76,8 @@ class Engagement:
         self.outcome: Outcome | None = None
         self.takeoff = TakeOff(self)
         self.health = LinkHealth(self)
+        self.startup = Startup(self)
+        self.t_start_s = bridge.clock.now()
 
     @property
     def team(self) -> set[int]:
@@ -84,7 +86,9 @@ class Engagement:
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, sysid: int | None, text: str) -> None:
-        ev = Event(self.ctl.t_engagement_s, kind, sysid, text)
+        ev = Event(
+            self.ctl.t_engagement_s, kind, sysid, text, t_run_s=self.b.clock.now() - self.t_start_s
+        )
         self.result.events.append(ev)
         log.info("%s %s: %s", kind, sysid if sysid is not None else "-", text)
         if self.on_event is not None:
@@ -135,12 +139,7 @@ class Engagement:
                     f"pursuer {v.sysid} runs autopilot type {v.mav_autopilot}: "
                     "only PX4 and ArduPilot can be flown"
                 )
-        now = self.b.clock.now
-        await self.wait_for(
-            lambda: [s for s in self.reg.tracked_ids() if not self.tel.fresh_one(s, now())],
-            self.cfg.position_timeout_s,
-            "usable position (GLOBAL_POSITION_INT)",
-        )
+        await self.startup.wait_ready()
 
     async def set_mode_retrying(self, v: Vehicle, mode: Any) -> None:
         """``set_mode``, retried after TEMPORARILY_REJECTED (PX4: no fresh setpoints yet)."""
@@ -152,24 +151,6 @@ class Engagement:
                 if exc.result != MAV_RESULT_TEMPORARILY_REJECTED or retry == self.cfg.mode_retries:
                     raise
                 await self.b.clock.sleep(max(self.cfg.stream_before_s, 0.5))
-
-    async def hover_thrusts(self) -> None:
-        async def one(v: Vehicle) -> None:
-            assert v.autopilot is not None  # checked in discover()
-            try:
-                h = await read_param(self.reg, v, v.autopilot.hover_param, policy=self.cfg.commands)
-            except ParamError as exc:
-                h = self.sc.pursuer.hover_thrust
-                self.event("param", v.sysid, f"{exc}; using the scenario's {h:.3f}")
-            if not 0.05 <= h <= 0.95:
-                raise EngagementError(
-                    f"pursuer {v.sysid}: {v.autopilot.hover_param} = {h} is "
-                    "not a plausible hover thrust (0.05..0.95)"
-                )
-            v.hover_thrust = h
-            self.ctl.set_hover_thrust(v.sysid, h)
-
-        await asyncio.gather(*(one(v) for v in self.reg.pursuers()))
 
     async def prepare_ardupilot(self, v: Vehicle) -> None:
         name = ArduPilotCopter.options_param
@@ -337,7 +318,7 @@ class Engagement:
         try:
             await self.discover()
             await self.takeoff.airborne()
-            await self.hover_thrusts()
+            await self.startup.read_parameters()
             await self.switch_in()
             self.ctl.engage()
             await self.done.wait()
@@ -367,6 +348,8 @@ class Engagement:
         r.loop = self.ctl.stats.summary()
         r.policy = self.ctl.policy.name
         r.links = self.b.link_stats()
+        self.b.streams.measure()
+        r.streams = self.b.streams.summary()
         r.registry = self.reg.stats.as_dict()
         telemetry: dict[str, Any] = dict(self.tel.stats.as_dict())
         if self.reg.adsb is not None:

@@ -19,7 +19,9 @@ Outcome = Literal["captured", "escaped", "timeout", "aborted"]
 @dataclass(frozen=True)
 class EngagementConfig:
     discover_timeout_s: float = 15.0
-    position_timeout_s: float = 10.0
+    # The boot wait (EKF, position, home), in the vehicles' time: ArduPilot needs about
+    # 40 s from power-up to an EKF origin, so the default covers a cold boot.
+    position_timeout_s: float = 90.0
     airborne_timeout_s: float = 60.0
     stream_before_s: float = 1.0  # PX4 wants a live setpoint stream before OFFBOARD
     heartbeat_timeout_s: float = 3.0
@@ -43,14 +45,19 @@ class EngagementConfig:
 
 @dataclass(frozen=True)
 class Event:
+    """``t_s``: the engagement's own clock (0 until it engages); ``t_run_s``: simulated
+    (vehicle) seconds since the start-up began, so take-off events are told apart."""
+
     t_s: float
     kind: str
     sysid: int | None
     text: str
+    t_run_s: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "t_s": round(self.t_s, 3),
+            "t_run_s": round(self.t_run_s, 3),
             "kind": self.kind,
             "sysid": self.sysid,
             "text": self.text,
@@ -72,6 +79,8 @@ class EngagementResult:
     links: dict[str, Any] = field(default_factory=dict)
     registry: dict[str, Any] = field(default_factory=dict)
     telemetry: dict[str, Any] = field(default_factory=dict)
+    #: per vehicle, per message: requested and measured rate (swarmctl.streams)
+    streams: dict[str, Any] = field(default_factory=dict)
     # (t_s, pursuer ENU (Np, 3), evader ENU (Ne, 3)) per tick of the engagement
     trajectory: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
 
@@ -90,4 +99,5 @@ class EngagementResult:
             "links": self.links,
             "registry": self.registry,
             "telemetry": self.telemetry,
+            "streams": self.streams,
         }
