@@ -146,6 +146,21 @@ class StreamManager:
         )
 
     async def _request(self, v: Vehicle, vs: _VehicleStreams, names: list[str], home: bool) -> None:
+        # Home first: the boot wait needs it, the streams may already flow.
+        if home:
+            try:
+                await send_command(
+                    self.registry,
+                    v,
+                    MAV_CMD_REQUEST_MESSAGE,
+                    (float(MSG_ID_HOME_POSITION),),
+                    policy=self.policy,
+                )
+                vs.home_result = "accepted"
+            except CommandRejected as exc:
+                vs.home_result = exc.result_name.removeprefix("MAV_RESULT_")
+            except CommandTimeout:
+                vs.home_result = "no ack"
         fallback: set[int] = set()
         for name in names:
             st = vs.streams[name]
@@ -172,21 +187,6 @@ class StreamManager:
                 st.need.rate_hz for st in vs.streams.values() if st.need.data_stream == group
             )
             v.send(v.link.mav.request_data_stream_encode(v.sysid, v.compid, group, round(hz), 1))
-        if home:
-            try:
-                await send_command(
-                    self.registry,
-                    v,
-                    MAV_CMD_REQUEST_MESSAGE,
-                    (float(MSG_ID_HOME_POSITION),),
-                    policy=self.policy,
-                )
-                vs.home_result = "accepted"
-            except CommandRejected as exc:
-                vs.home_result = exc.result_name.removeprefix("MAV_RESULT_")
-            except CommandTimeout:
-                vs.home_result = "no ack"
-
     # ------------------------------------------------------------------ watching
     @staticmethod
     def _short(st: _StreamState) -> bool:

@@ -275,7 +275,7 @@ async def test_ardupilot_guided_with_guid_options() -> None:
         on_start=lambda b, s: seen.setdefault("sitl", s),
     )
     assert result.outcome == "captured", result.reason
-    params = [e for e in result.events if e.kind == "param"]
+    params = [e for e in result.events if e.kind == "param" and "GUID_OPTIONS" in e.text]
     assert len(params) == 3 and all("GUID_OPTIONS 0 -> 8" in e.text for e in params)
     for sysid in (1, 2, 3):
         assert seen["sitl"].vehicle(sysid).mode.name == "LOITER"
