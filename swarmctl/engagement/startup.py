@@ -5,7 +5,8 @@ first heartbeat): a fresh position (GLOBAL_POSITION_INT); an estimator that says
 one (EKF_STATUS_REPORT on ArduPilot, ESTIMATOR_STATUS on PX4: attitude, horizontal
 velocity, absolute horizontal and vertical position, not in constant-position mode, not
 uninitialised or glitching; where neither is reported, SYS_STATUS's AHRS health bit);
-and, for a pursuer whose HOME_POSITION request was accepted, a home. The wait runs on the
+and, for a pursuer whose HOME_POSITION request (MAV_CMD_REQUEST_MESSAGE) was accepted,
+a home. The wait runs on the
 vehicles' clock for ``position_timeout_s`` (90 s by default: ArduPilot needs about 40 s
 of its time from power-up to an EKF origin), with a progress event every
 ``PROGRESS_EVERY_S`` naming the laggards and what each lacks; a timeout ends the start-up
@@ -95,10 +96,9 @@ class Startup:
             if present & MAV_SYS_STATUS_AHRS and not health & MAV_SYS_STATUS_AHRS:
                 out.append("a healthy AHRS (SYS_STATUS)")
         vs = eng.b.streams.vehicles.get(sysid)
-        # Home: awaited unless the vehicle refused to send it (pending counts as asked).
-        home_asked = v.role == "pursuer" and (
-            vs is None or vs.home_result in ("not asked", "accepted")
-        )
+        # Home: awaited once the vehicle accepted to send it (the request goes out first
+        # on its first heartbeat; one that refuses or never answers has none to give).
+        home_asked = v.role == "pursuer" and vs is not None and vs.home_result == "accepted"
         if home_asked and v.home is None:
             out.append("a home (HOME_POSITION)")
         return out
