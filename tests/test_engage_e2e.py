@@ -170,6 +170,9 @@ async def test_lost_vehicle_leaves_the_team_and_the_rest_fly_on() -> None:
     async def silence(bridge: Any, sitl: Any) -> None:
         pilot = PilotGcs(sitl.gcs_local_port)
         pilots.append(pilot)
+        # The bridge would ask for the stream again (test_startup checks that it does);
+        # here it does not, so the stream stays off as a dead radio's would.
+        bridge.streams.retry_s = float("inf")
 
         async def later() -> None:
             await _when_engaged(bridge)

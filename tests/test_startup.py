@@ -272,3 +272,34 @@ async def test_renamed_parameters_resolve_and_the_tilt_limit_is_respected() -> N
     assert "MOT_THST_HOVER 0.350" in shown and "ANGLE_MAX 3000 (tilt limit 30.0 deg)" in shown
     assert SC.pursuer.tilt_max_deg > 30.0
     assert eng.ctl.tilt_limit_deg(1) == pytest.approx(30.0)
+
+
+async def test_a_stream_that_stops_is_asked_for_again() -> None:
+    """Another ground station turns pursuer 2's positions off mid-engagement: the
+    stream manager measures it short and asks again; the pursuer rejoins the team."""
+    sc = _short(max_time_s=14.0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = mavlink2.MAVLink(None, srcSystem=250, srcComponent=190)
+
+    async def start(bridge: Any, sitl: Any) -> None:
+        async def later() -> None:
+            while not bridge.controller.engaged:
+                await bridge.clock.sleep(0.1)
+            await bridge.clock.sleep(1.0)
+            msg = enc.command_long_encode(2, 1, 511, 0, 33.0, -1.0, 0, 0, 0, 0, 0)
+            sock.sendto(bytes(msg.pack(enc)), ("127.0.0.1", sitl.gcs_local_port))
+
+        asyncio.get_running_loop().create_task(later())
+
+    try:
+        result = await fly_embedded(
+            sc, resolve_policy("heuristic", sc), seed=2, speedup=LOCKSTEP, on_start=start
+        )
+    finally:
+        sock.close()
+    kinds = [(e.kind, e.sysid) for e in result.events]
+    assert ("stale", 2) in kinds and ("rejoined", 2) in kinds, kinds
+    assert kinds.index(("stale", 2)) < kinds.index(("rejoined", 2))
+    st = result.streams["2"]["GLOBAL_POSITION_INT"]
+    assert st["requests"] == 2 and st["met"], st
+    assert result.streams["1"]["GLOBAL_POSITION_INT"]["requests"] == 1

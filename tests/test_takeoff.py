@@ -306,7 +306,11 @@ async def test_takeoff_of_real_vehicles_needs_live() -> None:
     )
     assert result.outcome == "aborted" and "--live" in result.reason, result.reason
     assert not any(v.armed for v in seen["sitl"].pursuers)
-    assert all(v.counters.commands == 0 for v in seen["sitl"].pursuers)
+    for v in seen["sitl"].pursuers:
+        # No command but the stream requests (one per stream asked, one for home).
+        st = result.streams[str(v.system_id)]
+        asked = 1 + sum(s["requests"] for k, s in st.items() if k != "home_position")
+        assert v.counters.commands == asked and v.counters.takeoffs == 0
 
 
 def test_takeoff_settings_are_checked() -> None:
