@@ -36,6 +36,7 @@ from swarmcore.frames import geodetic_to_enu
 from swarmcore.ids import ADSB_ICAO_BASE as ADSB_MOCK_ICAO_BASE
 from swarmcore.scenario import OriginConfig
 from swarmctl.link import mavlink2
+from swarmctl.mavtypes import AdsbVehicle
 from swarmctl.telemetry import TelemetryStore
 
 __all__ = [
@@ -115,7 +116,7 @@ def _text(raw: Any) -> str:
     return str(raw).rstrip("\x00").strip()
 
 
-def decode_adsb_vehicle(msg: Any, origin: OriginConfig) -> AdsbFix:
+def decode_adsb_vehicle(msg: AdsbVehicle, origin: OriginConfig) -> AdsbFix:
     """ADSB_VEHICLE -> :class:`AdsbFix` in ``origin``'s ENU frame (AdsbDecodeError if absurd)."""
     flags = int(msg.flags)
     pos: tuple[float, float, float] | None = None
@@ -215,7 +216,7 @@ class AdsbTracker:
             )
         return False
 
-    def handle(self, msg: Any, now_s: float) -> bool:
+    def handle(self, msg: AdsbVehicle, now_s: float) -> bool:
         """Store one ADSB_VEHICLE; False when it was not used (and why is counted)."""
         st = self.stats
         st.reports += 1

@@ -35,10 +35,11 @@ import logging
 import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from swarmctl.errors import ForwardUrlError, LinkError
 from swarmctl.link import GCS_COMPID, GCS_SYSID, Address, MavLink, mavlink2, new_parser
+from swarmctl.mavtypes import CommandLong, MavMessage, SetMode
 
 __all__ = [
     "ForwardStats",
@@ -154,7 +155,7 @@ class ForwardStats:
         }
 
 
-def _target(msg: Any) -> tuple[int, int]:
+def _target(msg: MavMessage) -> tuple[int, int]:
     """(target system, target component) of a message; 0 where it has none (broadcast)."""
     return int(getattr(msg, "target_system", 0) or 0), int(getattr(msg, "target_component", 0) or 0)
 
@@ -299,7 +300,7 @@ class Forwarder:
             log.warning(text, *args)
 
     # ------------------------------------------------------------------ vehicles -> targets
-    def _from_vehicle(self, msg: Any, link: MavLink, addr: Address) -> None:
+    def _from_vehicle(self, msg: MavMessage, link: MavLink, addr: Address) -> None:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         self._routes[src[0]] = (link, addr)
         target = _target(msg)
@@ -357,14 +358,17 @@ class Forwarder:
         link.send_bytes(buf, addr)
         st.to_vehicles += 1
 
-    def _note_mode_request(self, origin: _Target, msg: Any, sysid: int) -> None:
+    def _note_mode_request(self, origin: _Target, msg: MavMessage, sysid: int) -> None:
         mtype = msg.get_type()
         if mtype == "SET_MODE":
-            what = f"SET_MODE custom mode {msg.custom_mode}"
-        elif mtype in ("COMMAND_LONG", "COMMAND_INT") and msg.command in MODE_COMMANDS:
-            what = MODE_COMMANDS[msg.command]
-            if msg.command == mavlink2.MAV_CMD_DO_SET_MODE:
-                what += f" ({msg.param1:g}, {msg.param2:g}, {msg.param3:g})"
+            what = f"SET_MODE custom mode {cast(SetMode, msg).custom_mode}"
+        elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            cmd = cast(CommandLong, msg)
+            if cmd.command not in MODE_COMMANDS:
+                return
+            what = MODE_COMMANDS[cmd.command]
+            if cmd.command == mavlink2.MAV_CMD_DO_SET_MODE:
+                what += f" ({cmd.param1:g}, {cmd.param2:g}, {cmd.param3:g})"
         else:
             return
         origin.stats.mode_requests += 1

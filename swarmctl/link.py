@@ -41,6 +41,7 @@ from swarmcore.clock import DatagramTally
 from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError
 from swarmctl.link_url import DEFAULT_RECONNECT, LinkUrl, Reconnect, parse_link_url
+from swarmctl.mavtypes import MavMessage
 
 __all__ = [
     "DEFAULT_RECONNECT",
@@ -60,11 +61,11 @@ log = logging.getLogger(__name__)
 
 Address = tuple[str, int]
 #: ``handler(msg, link, addr)``: called on the event loop for every decoded message.
-MessageHandler = Callable[[Any, "MavLink", Address], None]
+MessageHandler = Callable[[MavMessage, "MavLink", Address], None]
 #: ``recorder(raw_frame)``: every frame received or sent, for the .tlog.
 FrameRecorder = Callable[[bytes], None]
 #: ``listener(msg, link, addr)``: each accepted frame; ``msg.get_msgbuf()`` is it as received.
-FrameListener = Callable[[Any, "MavLink", Address], None]
+FrameListener = Callable[[MavMessage, "MavLink", Address], None]
 
 GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
@@ -425,7 +426,7 @@ class MavLink:
                     st.handler_errors += 1
                     log.exception("%s: handler failed on %s", self.url, msg.get_type())
 
-    def _signed_ok(self, msg: Any) -> bool:
+    def _signed_ok(self, msg: MavMessage) -> bool:
         """Signing on: the frame as received must verify; a refusal is counted by kind."""
         assert self.verifier is not None  # only called with signing on
         verdict = self.verifier.check(msg.get_msgbuf())
@@ -450,14 +451,14 @@ class MavLink:
             return [self._default_peer]
         return list(self._peers)
 
-    def encode(self, msg: Any) -> bytes:
+    def encode(self, msg: MavMessage) -> bytes:
         """Pack ``msg`` with the ground station's identity and the next sequence number."""
         enc = self._encoder
         buf: bytes = self.signer.pack(msg, enc) if self.signer is not None else msg.pack(enc)
         enc.seq = (enc.seq + 1) % 256
         return buf
 
-    def send(self, msg: Any, addr: Address | None = None) -> None:
+    def send(self, msg: MavMessage, addr: Address | None = None) -> None:
         """Encode and send ``msg`` to ``addr`` (default: every peer); never blocks."""
         self.send_bytes(self.encode(msg), addr)
 

@@ -236,8 +236,8 @@ class VehiclesSpec(_Model):
             if self.adsb and self.adsb_icao is None:
                 problems.append((
                     "adsb",
-                    "with real links the targets' ICAO addresses are needed (adsb_icao): "
-                    "only the embedded mock's are known",
+                    "with real links the targets' ICAO addresses must be given: only the "
+                    "embedded mock's are known",
                 ))
         elif self.pursuers is not None or self.targets is not None:
             problems.append((

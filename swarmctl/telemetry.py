@@ -17,7 +17,7 @@ import logging
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import cast
 
 import numpy as np
 import torch
@@ -25,6 +25,7 @@ import torch
 from swarmcore.frames import geodetic_to_enu
 from swarmcore.scenario import OriginConfig
 from swarmcore.world import TeamState
+from swarmctl.mavtypes import Attitude, GlobalPositionInt, MavMessage
 
 __all__ = ["TelemetryStats", "TelemetryStore", "rpy_enu_from_ned"]
 
@@ -95,16 +96,16 @@ class TelemetryStore:
         if slot is not None:
             self.t_hb_s[slot[0]][slot[1]] = now_s
 
-    def handle(self, sysid: int, msg: Any, now_s: float) -> bool:
+    def handle(self, sysid: int, msg: MavMessage, now_s: float) -> bool:
         """Store a GLOBAL_POSITION_INT or ATTITUDE; False when it was rejected."""
         slot = self._slot.get(sysid)
         if slot is None:
             return False
         mtype = msg.get_type()
         if mtype == "GLOBAL_POSITION_INT":
-            return self._position(sysid, slot, msg, now_s)
+            return self._position(sysid, slot, cast(GlobalPositionInt, msg), now_s)
         if mtype == "ATTITUDE":
-            return self._attitude(sysid, slot, msg, now_s)
+            return self._attitude(sysid, slot, cast(Attitude, msg), now_s)
         return False
 
     def _reject(self, sysid: int, why: str) -> bool:
@@ -118,7 +119,9 @@ class TelemetryStore:
             )
         return False
 
-    def _position(self, sysid: int, slot: tuple[int, int], msg: Any, now_s: float) -> bool:
+    def _position(
+        self, sysid: int, slot: tuple[int, int], msg: GlobalPositionInt, now_s: float
+    ) -> bool:
         lat_deg, lon_deg = msg.lat * 1e-7, msg.lon * 1e-7
         alt_m = msg.alt * 1e-3
         if not (-90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0):
@@ -154,7 +157,9 @@ class TelemetryStore:
         self.stats.positions += 1
         return None
 
-    def _attitude(self, sysid: int, slot: tuple[int, int], msg: Any, now_s: float) -> bool:
+    def _attitude(
+        self, sysid: int, slot: tuple[int, int], msg: Attitude, now_s: float
+    ) -> bool:
         r, p, y = msg.roll, msg.pitch, msg.yaw
         if not all(math.isfinite(a) and abs(a) <= 2 * math.pi for a in (r, p, y)):
             return self._reject(sysid, f"attitude {r}, {p}, {y} rad")

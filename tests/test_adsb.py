@@ -308,8 +308,14 @@ async def test_engage_targets_adsb_flies_to_an_outcome(tmp_path: Path) -> None:
     ("argv", "words"),
     [
         (["--targets", "adsb:XYZ"], "'XYZ' is not a hexadecimal ICAO address"),
-        (["--targets", "adsb:F00000,F00001"], "flies 1 target(s); --targets adsb: names 2"),
-        (["--targets", "adsb", "--connect", "udpin:127.0.0.1:0"], "needs the targets' ICAO"),
+        (
+            ["--targets", "adsb:F00000,F00001"],
+            "--targets adsb: scenario 3v1-fan flies 1 target(s); got 2 ICAO",
+        ),
+        (
+            ["--targets", "adsb", "--connect", "udpin:127.0.0.1:0"],
+            "targets' ICAO addresses must be given",
+        ),
         (["--targets", "adsbx"], "'adsbx' is not a system id"),
     ],
 )

@@ -148,7 +148,7 @@ FLAGS = {
     "vehicles.pursuers": "--pursuers",
     "vehicles.targets": "--targets",
     "vehicles.adsb": "--targets adsb",
-    "vehicles.adsb_icao": "--targets adsb:",
+    "vehicles.adsb_icao": "--targets adsb",
     "vehicles.takeoff": "--takeoff",
     "vehicles.grounded": "--grounded",
     "vehicles.deploy_tolerance_m": "--deploy-tolerance",
