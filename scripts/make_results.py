@@ -7,6 +7,8 @@ One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
 - Training curves (paper Figs. 7, 9, 11): from ``docs/training/<algo>-<scenario>.csv``
   (and ``<algo>-<scenario>-es.csv`` for an evolution-strategies stage), the metrics of
   the runs that produced the shipped checkpoints.
+- The robustness matrix and the team-size transfer table: ``docs/results/robustness.md``,
+  written by ``scripts/robustness.py`` (``make robustness``), put in as it is.
 - 3D trajectories (paper Figs. 8, 10, 12): episode 0 of the evaluation seeds flown by
   the shipped BRNN checkpoint, in 3D and the XY, XZ and YZ projections.
 """
@@ -321,7 +323,9 @@ def main() -> None:
         "per policy and scenario, evaluation seed 0, every policy on the same episodes "
         "through `policy.evaluate`; one scenario: `--scenario NAME`). The paper's figures "
         "are beside ours; `t / heuristic` is the mean capture time over the rule-based "
-        "pursuer's; `intercept` is the scripted lead-pursuit reference.",
+        "pursuer's; `intercept` is the scripted lead-pursuit reference. The robustness "
+        "matrix and the team-size transfer table are flown by `make robustness` "
+        "(`scripts/robustness.py`, its own target: it is long) and put in here by either.",
         "",
     ]
     for name in names:
@@ -331,6 +335,12 @@ def main() -> None:
             if sec.exists()
             else f"## {name}\n\nNot evaluated yet.\n"
         )
+    robust = SECTIONS / "robustness.md"  # scripts/robustness.py (make robustness)
+    lines.append(
+        robust.read_text(encoding="utf-8")
+        if robust.exists()
+        else "## Robustness: evaders, dynamics, team loss\n\nNot flown yet: `make robustness`.\n"
+    )
     lines.append(METHOD)
     sens = ROOT / "docs" / "sensitivity.md"
     lines += [

@@ -1,0 +1,275 @@
+"""The robustness matrix and the team-size transfer table of RESULTS.md.
+
+``make robustness`` (``.venv/bin/python scripts/robustness.py``) flies them from the shipped
+checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_results.py``
+(``make results``) puts into RESULTS.md. Each part's figures are kept in
+``docs/results/robustness/<part>.json``, so one part can be re-run alone
+(``--part 5v2``) and the page re-rendered without flying (``--assemble``).
+
+- Matrix, per built-in scenario: every policy (rule-based, intercept, MADDPG, BRNN) x
+  evader (threat, straight, hover, zigzag) x dynamics (point mass, randomized) x team
+  loss (whole team; one random pursuer out from 10 s, against the threat evader), every
+  policy on the same seeded episodes (``policy.evaluate``).
+- Transfer: the 3v1-fan BRNN on a 4v1 variant, the 5v2 BRNN on 6v2 and 7v3 variants
+  (``docs/results/scenarios/``), beside the scripted pursuers on the same episodes.
+  MADDPG cannot fly them: one network per agent, for the team size it was trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from policy.evaluate import evaluate
+from policy.learned import load_policy, shipped_checkpoint
+from policy.registry import PolicySpecError, resolve_policy
+from swarmcore import builtin_scenarios, load_scenario
+from swarmcore.evader import EVADER_STRATEGIES, with_evader
+from swarmcore.randomization import RandomizationConfig
+from swarmcore.team_loss import TeamLoss
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "docs" / "results" / "robustness.md"
+PARTS = ROOT / "docs" / "results" / "robustness"
+VARIANTS = ROOT / "docs" / "results" / "scenarios"
+POLICIES = ("heuristic", "intercept", "maddpg", "brnn")
+LOSS = TeamLoss(count=1, at_s=10.0)
+#: Issue 12's targets.
+TARGET_SCRIPTED = 0.95
+TARGET_LOSS_5V2 = 0.80
+#: (variant file, the built-in whose BRNN flies it)
+TRANSFER = (("4v1-fan", "3v1-fan"), ("6v2", "5v2"), ("7v3", "5v2"))
+#: The matrix's columns: (label, evader, randomized dynamics, team loss).
+CELLS: list[tuple[str, str, bool, TeamLoss | None]] = [
+    *[(ev, ev, False, None) for ev in EVADER_STRATEGIES],
+    ("threat, 1 lost at 10 s", "threat", False, LOSS),
+    *[(ev, ev, True, None) for ev in EVADER_STRATEGIES],
+    ("threat, 1 lost at 10 s", "threat", True, LOSS),
+]
+
+Row = dict[str, Any]
+
+
+def _cell(args: tuple[str, int, int, int]) -> tuple[float, list[Row]]:
+    """One scenario and column, every policy on the same episodes (a worker's job)."""
+    name, idx, episodes, seed = args
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    label, evader, randomized, loss = CELLS[idx]
+    sc = with_evader(load_scenario(name), evader)
+    pols = []
+    for spec in POLICIES:
+        try:
+            pols.append(resolve_policy(spec, sc))
+        except PolicySpecError as exc:  # a checkpoint not shipped: the row stays empty
+            print(f"{name}: skipping {spec}: {exc}", flush=True)
+    rz = RandomizationConfig() if randomized else None
+    res = evaluate(sc, pols, episodes=episodes, seed=seed, randomization=rz, team_loss=loss)
+    rows = [{**r.to_json(), "cell": idx, "label": label} for r in res]
+    return time.perf_counter() - t0, rows
+
+
+def _transfer(args: tuple[str, str, int, int]) -> tuple[float, list[Row]]:
+    variant, source, episodes, seed = args
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    sc = load_scenario(VARIANTS / f"{variant}.toml")
+    pols = [resolve_policy("heuristic", sc), resolve_policy("intercept", sc)]
+    ckpt = shipped_checkpoint("brnn", source)
+    if ckpt is not None:
+        pols.append(load_policy(ckpt, sc, name=f"brnn ({source})"))
+    rows = [r.to_json() for r in evaluate(sc, pols, episodes=episodes, seed=seed)]
+    return time.perf_counter() - t0, rows
+
+
+def fly(parts: list[str], episodes: int, seed: int, jobs: int) -> None:
+    """Fly ``parts`` (scenario names and/or ``transfer``) and save each one's figures."""
+    PARTS.mkdir(parents=True, exist_ok=True)
+    jobs_of: dict[str, list[Any]] = {}
+    for part in parts:
+        if part == "transfer":
+            jobs_of[part] = [("t", (v, s, episodes, seed)) for v, s in TRANSFER]
+        else:
+            jobs_of[part] = [("m", (part, i, episodes, seed)) for i in range(len(CELLS))]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futs = {
+            part: [pool.submit(_transfer if k == "t" else _cell, a) for k, a in js]
+            for part, js in jobs_of.items()
+        }
+        for part, fs in futs.items():
+            done = [f.result() for f in fs]
+            out = {
+                "part": part,
+                "episodes": episodes,
+                "seed": seed,
+                "jobs": jobs,
+                "cpu_s": round(sum(w for w, _ in done), 1),
+                "rows": [r for _, rows in done for r in rows],
+            }
+            path = PARTS / f"{part}.json"
+            path.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
+            print(f"{part}: {out['cpu_s']:.0f} s of worker time, wrote {path}", flush=True)
+    print(f"flown in {time.perf_counter() - t0:.0f} s wall with {jobs} workers", flush=True)
+
+
+def _fmt(r: Row) -> str:
+    lo, hi = r["success_ci95"]
+    t = r["capture_time_s_mean"]
+    ts = "—" if t is None else f"{t:.1f} s"
+    return f"{100 * r['success_rate']:.1f} % ({100 * lo:.0f}–{100 * hi:.0f}), {ts}"
+
+
+def _load(part: str) -> dict[str, Any] | None:
+    path = PARTS / f"{part}.json"
+    return json.loads(path.read_text(encoding="utf-8")) if path.exists() else None
+
+
+def _missing() -> str:
+    """What the matrix lacks, said from what the code base has."""
+    out = []
+    if importlib.util.find_spec("swarmcore.multirotor") is None:
+        out.append(
+            "No multirotor column: the real-autopilot issue's multirotor model "
+            "(`eval --dynamics multirotor`) is not in the code base yet."
+        )
+    else:
+        out.append("No multirotor column: the multirotor model is not wired in here yet.")
+    if "learned" not in EVADER_STRATEGIES:
+        out.append("No learned-evader column: no learned evader is shipped yet.")
+    return " ".join(out)
+
+
+def render() -> str:
+    names = builtin_scenarios()
+    data = {n: _load(n) for n in [*names, "transfer"]}
+    flown = [d for d in data.values() if d is not None]
+    cpu = sum(d["cpu_s"] for d in flown)
+    eps = sorted({d["episodes"] for d in flown})
+    lines = [
+        "## Robustness: evaders, dynamics, team loss",
+        "",
+        f"{' / '.join(map(str, eps)) or 'No'} episodes per cell (each table says its own), "
+        "evaluation seed 0, every policy on the same episodes (deployments, process noise, "
+        "randomised dynamics and lost pursuers); each cell: success (95 % Wilson interval), "
+        "mean capture time of the captured. Evaders (`swarmcore/evader.py`): `threat` is the "
+        "calibrated default, `straight` cruises to its exit and hovers just inside it, "
+        "`hover` holds its spawn point, `zigzag` flies full-speed legs 45° either side of "
+        "its exit course. Randomized (`swarmcore/randomization.py`, its defaults): per "
+        "episode the pursuers' top speed x 0.85-1.15, attitude lag x 0.5-2, thrust mapping "
+        "x 0.8-1.2, control latency 0-0.2 s, observation noise up to 3 m / 0.5 m/s, stale "
+        "telemetry up to 20 % of steps. Team loss: one random pursuer (the same for every "
+        "policy) out of the team from 10 s: not observed, not moving, not counted.",
+        "",
+        _missing(),
+        "",
+        "Regenerate: `make robustness` (`.venv/bin/python scripts/robustness.py`; one part: "
+        "`--part 5v2`), then `make results` puts this page into RESULTS.md. It is its own "
+        f"target because it is long: {cpu / 60:.0f} minutes of worker time in all on this "
+        "2-core machine (shared with other jobs).",
+        "",
+    ]
+    verdicts = []
+    for name in names:
+        d = data[name]
+        if d is None:
+            lines += [
+                f"### {name}",
+                "",
+                f"Not flown yet: `scripts/robustness.py --part {name}`.",
+                "",
+            ]
+            continue
+        by = {(r["cell"], r["policy"]): r for r in d["rows"]}
+        for randomized, title in ((False, "point mass"), (True, "randomized dynamics")):
+            idx = [i for i, c in enumerate(CELLS) if c[2] == randomized]
+            lines += [
+                f"### {name}, {title}",
+                "",
+                f"{d['episodes']} episodes per cell, seed {d['seed']}.",
+                "",
+                "| policy | " + " | ".join(CELLS[i][0] for i in idx) + " |",
+                "|---|" + "---|" * len(idx),
+            ]
+            for pol in POLICIES:
+                row = [by.get((i, pol)) for i in idx]
+                if all(r is None for r in row):
+                    continue
+                cells = ["—" if r is None else _fmt(r) for r in row]
+                lines.append(f"| {pol} | " + " | ".join(cells) + " |")
+            lines.append("")
+            for i in idx:
+                brnn = by.get((i, "brnn"))
+                if brnn is None:
+                    continue
+                sr = brnn["success_rate"]
+                if CELLS[i][3] is None:
+                    verdicts.append(
+                        f"- {name}, {title}, {CELLS[i][0]}: BRNN {100 * sr:.1f} % (target >= "
+                        f"{100 * TARGET_SCRIPTED:.0f} %): "
+                        f"{'met' if sr >= TARGET_SCRIPTED else '**not met**'}"
+                    )
+                elif name == "5v2":
+                    verdicts.append(
+                        f"- 5v2, {title}, one pursuer lost at 10 s: BRNN {100 * sr:.1f} % "
+                        f"(target >= {100 * TARGET_LOSS_5V2:.0f} %): "
+                        f"{'met' if sr >= TARGET_LOSS_5V2 else '**not met**'}"
+                    )
+    lines += ["### Targets of issue 12 (BRNN)", "", *verdicts, ""]
+    t = data["transfer"]
+    lines += [
+        "### Team-size transfer",
+        "",
+        "A BRNN flies any team size (its recurrent layer runs over the pursuers it is "
+        "given); the variants (`docs/results/scenarios/`) are the built-in scenario with "
+        "other teams and nothing else changed. MADDPG cannot fly them by construction: one "
+        "actor per agent, trained for one team size.",
+        "",
+    ]
+    if t is None:
+        lines += ["Not flown yet: `scripts/robustness.py --part transfer`.", ""]
+    else:
+        lines += [
+            f"{t['episodes']} episodes per row, seed {t['seed']}.",
+            "",
+            "| variant | policy | success (95 % CI) | capture time |",
+            "|---|---|---|---|",
+        ]
+        for variant, _src in TRANSFER:
+            for r in t["rows"]:
+                if r["scenario"] == variant:
+                    lines.append(
+                        f"| {variant} | {r['policy']} | {_fmt(r).replace(', ', ' | ', 1)} |"
+                    )
+            lines.append(f"| {variant} | maddpg | cannot fly it (fixed team size) | — |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--part", action="append", help="fly only this scenario or 'transfer'")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes (one thread each)")
+    ap.add_argument("--assemble", action="store_true", help="only render the saved figures")
+    args = ap.parse_args()
+    known = [*builtin_scenarios(), "transfer"]
+    for part in args.part or []:
+        if part not in known:
+            ap.error(f"--part {part!r}: expected one of {', '.join(known)}")
+    if not args.assemble:
+        fly(args.part or known, args.episodes, args.seed, args.jobs)
+    OUT.write_text(render(), encoding="utf-8")
+    print(f"wrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
