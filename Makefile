@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ENGAGE_ARGS ?=
 
-.PHONY: install engage mosquitto chromium test test-fast lint calibration results clean
+.PHONY: install engage mosquitto chromium test test-fast lint calibration results robustness clean
 
 install: $(STAMP)
 
@@ -54,6 +54,13 @@ calibration: install
 # RESULTS.md and its figures (1000 episodes per policy and scenario, the shipped checkpoints).
 results: install
 	$(PY) scripts/make_results.py
+
+# The robustness matrix and the team-size transfer table (issue 12; docs/results/robustness.md
+# and docs/results/robustness/*.json), then RESULTS.md reassembled around them. Its own
+# target: it takes about an hour on a 2-core machine.
+robustness: install
+	$(PY) scripts/robustness.py
+	$(PY) scripts/make_results.py --assemble
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache
