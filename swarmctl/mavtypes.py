@@ -22,13 +22,16 @@ __all__ = [
     "Attitude",
     "CommandAck",
     "CommandLong",
+    "EstimatorFlags",
     "ExtendedSysState",
     "GlobalPositionInt",
     "Heartbeat",
+    "HomePosition",
     "MavMessage",
     "ParamValue",
     "SetMode",
     "StatusText",
+    "SysStatus",
 ]
 
 
@@ -132,6 +135,30 @@ class ExtendedSysState(MavMessage, Protocol):
 
     vtol_state: int
     landed_state: int
+
+
+class EstimatorFlags(MavMessage, Protocol):
+    """EKF_STATUS_REPORT (193, ArduPilot: EKF_STATUS_FLAGS bits) and ESTIMATOR_STATUS (230,
+    PX4: ESTIMATOR_STATUS_FLAGS bits): the estimator's ``flags``. The two enums share the
+    bit positions the start-up checks (attitude, velocity, absolute horizontal position)."""
+
+    flags: int
+
+
+class SysStatus(MavMessage, Protocol):
+    """SYS_STATUS (1): MAV_SYS_STATUS_SENSOR bits present, enabled and healthy."""
+
+    onboard_control_sensors_present: int
+    onboard_control_sensors_enabled: int
+    onboard_control_sensors_health: int
+
+
+class HomePosition(MavMessage, Protocol):
+    """HOME_POSITION (242): WGS84 ``latitude``/``longitude`` 1e-7 deg, ``altitude`` MSL mm."""
+
+    latitude: int
+    longitude: int
+    altitude: int
 
 
 class StatusText(MavMessage, Protocol):

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import math
-from typing import Any
 
 from swarmctl.autopilots.base import ModeCommand
 from swarmctl.errors import CommandRejected, CommandTimeout, ParamError
 from swarmctl.link import mavlink2
+from swarmctl.mavtypes import CommandAck, MavMessage, ParamValue
 from swarmctl.registry import Registry, Vehicle
 
 __all__ = [
@@ -63,7 +63,7 @@ async def send_command(
     params: tuple[float, ...] = (),
     *,
     policy: CommandPolicy | None = None,
-) -> Any:
+) -> CommandAck:
     """Send COMMAND_LONG and return its ACCEPTED COMMAND_ACK."""
     pol = policy or CommandPolicy()
     p = [float(x) for x in params] + [0.0] * (7 - len(params))
@@ -71,7 +71,7 @@ async def send_command(
     loop = asyncio.get_running_loop()
     try:
         for attempt in range(pol.attempts):
-            fut: asyncio.Future[Any] = loop.create_future()
+            fut: asyncio.Future[CommandAck] = loop.create_future()
             registry.ack_waiters[key] = fut
             vehicle.send(
                 vehicle.link.mav.command_long_encode(
@@ -180,12 +180,12 @@ def _param_bytes(name: str) -> bytes:
 
 
 async def _param_exchange(
-    registry: Registry, vehicle: Vehicle, name: str, request: Any, pol: CommandPolicy
+    registry: Registry, vehicle: Vehicle, name: str, request: MavMessage, pol: CommandPolicy
 ) -> float:
     loop = asyncio.get_running_loop()
     key = (vehicle.sysid, name)
     for _ in range(pol.attempts):
-        fut: asyncio.Future[Any] = loop.create_future()
+        fut: asyncio.Future[ParamValue] = loop.create_future()
         registry.param_waiters.setdefault(key, []).append(fut)
         vehicle.send(request)
         try:

@@ -23,13 +23,25 @@ import asyncio
 import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from swarmcore.clock import Clock
 from swarmcore.scenario import Scenario
 from swarmctl.adsb import AdsbTracker
 from swarmctl.autopilots import Autopilot, autopilot_for
 from swarmctl.link import Address, MavLink
+from swarmctl.mavtypes import (
+    AdsbVehicle,
+    CommandAck,
+    EstimatorFlags,
+    ExtendedSysState,
+    Heartbeat,
+    HomePosition,
+    MavMessage,
+    ParamValue,
+    StatusText,
+    SysStatus,
+)
 from swarmctl.telemetry import TelemetryStore
 
 __all__ = ["Registry", "RegistryStats", "Vehicle", "default_roster", "parse_id_list"]
@@ -94,7 +106,7 @@ class Vehicle:
     #: HOME_POSITION (lat, lon deg, alt m AMSL); None: not reported yet
     home: tuple[float, float, float] | None = None
 
-    def send(self, msg: Any) -> None:
+    def send(self, msg: MavMessage) -> None:
         self.link.send(msg, self.addr)
 
     @property
@@ -160,8 +172,9 @@ class Registry:
         self.bind_listeners: list[BindListener] = []
         self.changed = asyncio.Event()  # pulsed on every heartbeat, for waiters
         # Replies the command layer registered before sending.
-        self.ack_waiters: dict[tuple[int, int], asyncio.Future[Any]] = {}
-        self.param_waiters: dict[tuple[int, str], list[asyncio.Future[Any]]] = {}
+        self.ack_waiters: dict[tuple[int, int], asyncio.Future[CommandAck]] = {}
+        self.param_waiters: dict[tuple[int, str], list[asyncio.Future[ParamValue]]] = {}
+        # Keyed by the message's type: each handler gets the protocol of its type.
         self._dispatch: dict[str, Callable[[Vehicle, Any], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "GLOBAL_POSITION_INT": self._on_telemetry,
@@ -178,14 +191,14 @@ class Registry:
         }
 
     # ------------------------------------------------------------------ inbound
-    def handle(self, msg: Any, link: MavLink, addr: Address) -> None:
+    def handle(self, msg: MavMessage, link: MavLink, addr: Address) -> None:
         """The link's message handler."""
         sysid = msg.get_srcSystem()
         role = self._roles.get(sysid)
         adsb = self.adsb
         if adsb is not None and sysid in adsb.receivers and role is None:
             if msg.get_type() == "ADSB_VEHICLE":
-                adsb.handle(msg, self.clock.now())
+                adsb.handle(cast(AdsbVehicle, msg), self.clock.now())
             return  # a ground receiver: its other messages mean nothing to the bridge
         if role is None:
             if sysid not in self.stats.unknown_sysid_set and sysid != 255:
@@ -198,10 +211,11 @@ class Registry:
         if vehicle is None:
             if mtype != "HEARTBEAT":
                 return  # only a heartbeat binds
-            if role == "pursuer" and msg.autopilot == MAV_AUTOPILOT_INVALID:
+            hb = cast(Heartbeat, msg)
+            if role == "pursuer" and hb.autopilot == MAV_AUTOPILOT_INVALID:
                 return  # a pursuer binds on its autopilot, not a camera or companion
             # A target's heartbeat may say MAV_AUTOPILOT_INVALID: a tracked intruder.
-            vehicle = self._bind(msg, role, link, addr)
+            vehicle = self._bind(hb, role, link, addr)
             if vehicle is None:
                 return
             for bound in self.bind_listeners:
@@ -217,7 +231,7 @@ class Registry:
         if handler is not None:
             handler(vehicle, msg)
 
-    def _bind(self, msg: Any, role: Role, link: MavLink, addr: Address) -> Vehicle | None:
+    def _bind(self, msg: Heartbeat, role: Role, link: MavLink, addr: Address) -> Vehicle | None:
         sysid = msg.get_srcSystem()
         profile = autopilot_for(msg.autopilot)
         if profile is None and role == "pursuer":
@@ -247,7 +261,7 @@ class Registry:
         )
         return vehicle
 
-    def _on_heartbeat(self, v: Vehicle, msg: Any) -> None:
+    def _on_heartbeat(self, v: Vehicle, msg: Heartbeat) -> None:
         old = v.custom_mode
         v.base_mode = msg.base_mode
         v.custom_mode = msg.custom_mode
@@ -260,15 +274,15 @@ class Registry:
         self.changed.set()
         self.changed = asyncio.Event()
 
-    def _on_telemetry(self, v: Vehicle, msg: Any) -> None:
+    def _on_telemetry(self, v: Vehicle, msg: MavMessage) -> None:
         self.telemetry.handle(v.sysid, msg, self.clock.now())
 
-    def _on_ack(self, v: Vehicle, msg: Any) -> None:
+    def _on_ack(self, v: Vehicle, msg: CommandAck) -> None:
         fut = self.ack_waiters.get((v.sysid, msg.command))
         if fut is not None and not fut.done():
             fut.set_result(msg)
 
-    def _on_param(self, v: Vehicle, msg: Any) -> None:
+    def _on_param(self, v: Vehicle, msg: ParamValue) -> None:
         name = msg.param_id
         if isinstance(name, bytes):
             name = name.decode("ascii", "replace")
@@ -277,27 +291,27 @@ class Registry:
             if not fut.done():
                 fut.set_result(msg)
 
-    def _on_extended_sys_state(self, v: Vehicle, msg: Any) -> None:
+    def _on_extended_sys_state(self, v: Vehicle, msg: ExtendedSysState) -> None:
         v.landed_state = int(msg.landed_state)
 
-    def _on_estimator(self, v: Vehicle, msg: Any) -> None:
+    def _on_estimator(self, v: Vehicle, msg: EstimatorFlags) -> None:
         v.ekf_flags = int(msg.flags)
 
-    def _on_sys_status(self, v: Vehicle, msg: Any) -> None:
+    def _on_sys_status(self, v: Vehicle, msg: SysStatus) -> None:
         v.sensors = (
             int(msg.onboard_control_sensors_present),
             int(msg.onboard_control_sensors_enabled),
             int(msg.onboard_control_sensors_health),
         )
 
-    def _on_home(self, v: Vehicle, msg: Any) -> None:
+    def _on_home(self, v: Vehicle, msg: HomePosition) -> None:
         v.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
 
-    def _on_adsb(self, v: Vehicle, msg: Any) -> None:
+    def _on_adsb(self, v: Vehicle, msg: AdsbVehicle) -> None:
         if self.adsb is not None and v.role == "pursuer":
             self.adsb.handle(msg, self.clock.now())
 
-    def _on_statustext(self, v: Vehicle, msg: Any) -> None:
+    def _on_statustext(self, v: Vehicle, msg: StatusText) -> None:
         log.info("vehicle %d says: %s", v.sysid, msg.text)
 
     # ------------------------------------------------------------------ queries
