@@ -13,7 +13,8 @@ from sitl_helpers import Gcs, q_from_euler_ned, sim_sleep, stream_attitude
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
 
-pytestmark = pytest.mark.fleet(scenario="3v1-fan", seed=5, autopilot="ardupilot")
+# A stock ArduPilot streams only on request; these tests read the streams directly.
+pytestmark = pytest.mark.fleet(scenario="3v1-fan", seed=5, autopilot="ardupilot", streams="always")
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 GUIDED_NOGPS, LOITER, STABILIZE = 20, 5, 0
 

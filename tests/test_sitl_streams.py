@@ -152,6 +152,11 @@ def test_boot_defaults_and_bad_options() -> None:
     stock = MockSitl(sc, autopilot="ardupilot", streams="on-request", gcs=None)
     assert all(p.ekf_boot_s == 40.0 for p in stock.pursuers)  # a cold ArduCopter
     assert MockSitl(sc, autopilot="ardupilot", gcs=None).pursuers[0].ekf_boot_s == 0.0
+    # By default each profile streams as its stock autopilot: ArduPilot only on request.
+    ardu = MockSitl(sc, autopilot="ardupilot", gcs=None).pursuers[0].streams
+    assert all(st.period_s is None for mid, st in ardu.items() if mid != 0)
+    px4 = MockSitl(sc, autopilot="px4", gcs=None).pursuers[0].streams
+    assert px4[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT].period_s is not None
     assert MockSitl(sc, autopilot="px4", streams="on-request", gcs=None).pursuers[0].ekf_boot_s == 0
     with pytest.raises(SitlConfigError, match="streams"):
         MockSitl(sc, streams="sometimes", gcs=None)  # type: ignore[arg-type]

@@ -69,6 +69,7 @@ async def _grounded(autopilot: str) -> AsyncIterator[tuple[MockSitl, Gcs]]:
             gcs=("127.0.0.1", gcs.port),
             autopilot=autopilot,  # type: ignore[arg-type]
             grounded=True,
+            streams="always",  # this GCS reads the streams without asking
         ) as sitl:
             await gcs.wait_heartbeat(1)
             yield sitl, gcs

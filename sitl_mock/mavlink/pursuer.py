@@ -70,15 +70,17 @@ def boot_options(
 ) -> tuple[StreamPolicy, float]:
     """``MockSitl``'s ``streams`` and ``ekf_boot_s``, checked, with their defaults.
 
-    ``streams`` None: ``"always"`` (every profile, for now: the ground station does not
-    request streams yet). ``ekf_boot_s`` None: the profile's cold boot when the vehicle
-    waits to be asked for streams (a stock vehicle just powered up), else 0 (booted).
+    ``streams`` None: as the stock autopilot, ``"on-request"`` for ArduPilot (HEARTBEAT
+    only until a ground station asks), ``"always"`` for PX4. ``ekf_boot_s`` None: the
+    profile's cold boot when ``streams="on-request"`` is asked for (a stock vehicle just
+    powered up), else 0 (a vehicle already booted, as the tests and demos fly it).
     """
-    policy = "always" if streams is None else streams
+    stock: StreamPolicy = "on-request" if profile.name == "ardupilot" else "always"
+    policy = stock if streams is None else streams
     if policy not in ("always", "on-request"):
         raise SitlConfigError("streams", streams, "must be 'on-request' or 'always'")
     if ekf_boot_s is None:
-        ekf_boot_s = profile.cold_boot_ekf_s if policy == "on-request" else 0.0
+        ekf_boot_s = profile.cold_boot_ekf_s if streams == "on-request" else 0.0
     if not (isinstance(ekf_boot_s, int | float) and 0.0 <= ekf_boot_s < 3600.0):
         raise SitlConfigError("ekf_boot_s", ekf_boot_s, "must be seconds in [0, 3600)")
     return policy, float(ekf_boot_s)  # type: ignore[return-value]

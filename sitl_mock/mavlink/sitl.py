@@ -126,12 +126,14 @@ class MockSitl:
         so an engagement starts from the scenario's deployment exactly as the batched
         world starts an episode, and the evaders get no head start while a ground
         station discovers the fleet and switches modes.
-        ``streams``: ``"always"`` (the default for now) streams the rates from boot;
-        ``"on-request"`` sends only HEARTBEAT until a ground station asks
-        (SET_MESSAGE_INTERVAL, or ArduPilot's REQUEST_DATA_STREAM), as stock ArduCopter.
+        ``streams``: ``"always"`` streams the rates from boot; ``"on-request"`` sends
+        only HEARTBEAT until a ground station asks (SET_MESSAGE_INTERVAL, or ArduPilot's
+        REQUEST_DATA_STREAM); None: as the stock autopilot (ArduPilot on request, PX4
+        always).
         ``ekf_boot_s``: simulated seconds after boot until a pursuer's EKF has a
         position: no position, home, arming or position modes before. None: the
-        profile's cold boot with ``"on-request"`` (ArduCopter 40 s), else 0.
+        profile's cold boot when ``streams="on-request"`` is given (ArduCopter 40 s),
+        else 0 (booted).
         ``dynamics``: the pursuers fly the point mass or ``"multirotor"`` (its
         ``airframe``: top speed, rate limits, ... of ``swarmcore.multirotor``).
         ``grounded``: pursuers start landed, disarmed, on the floor below their
