@@ -17,6 +17,7 @@ from policy.base import Policy
 from sitl_mock.mavlink import MockSitl
 from swarmcore.clock import Clock, ScaledClock, VirtualClock
 from swarmcore.faults import FaultConfig
+from swarmcore.multirotor import AirframeConfig
 from swarmcore.scenario import Scenario
 from swarmcore.signing import SigningConfig
 from swarmctl.adsb import mock_icao
@@ -37,6 +38,8 @@ async def fly_embedded(
     speedup: float | Literal["max"] = 1.0,
     rate_hz: float | None = None,
     autopilot: Literal["px4", "ardupilot"] = "px4",
+    dynamics: Literal["pointmass", "multirotor"] = "pointmass",
+    v_top_m_s: float | None = None,
     config: EngagementConfig | None = None,
     recorder: FrameRecorder | None = None,
     on_event: Callable[[Event], None] | None = None,
@@ -73,6 +76,9 @@ async def fly_embedded(
     ``safety``: the bridge's safety layer settings (None: the defaults).
     ``forward``: other ground stations (``udp:HOST:PORT``) sharing the fleet
     (:mod:`swarmctl.forward`).
+    ``dynamics``: the mock's pursuers fly the point mass or a multirotor
+    (:mod:`swarmcore.multirotor`) whose drag makes ``v_top_m_s`` its top speed at the
+    tilt limit (None: the scenario's ``v_max_m_s``).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
     clock: Clock = VirtualClock() if speedup == "max" else ScaledClock(float(speedup))
@@ -101,6 +107,8 @@ async def fly_embedded(
             clock=clock,
             gcs=("127.0.0.1", local[1]),
             autopilot=autopilot,
+            dynamics=dynamics,
+            airframe=None if v_top_m_s is None else AirframeConfig(v_top_m_s=v_top_m_s),
             signing_key=signing_key,
             faults=faults,
             start_on_engage=start_on_engage,

@@ -87,6 +87,21 @@ def sitl(
     autopilot: Annotated[
         str, typer.Option(help="Which autopilot the pursuers emulate: px4 or ardupilot.")
     ] = "px4",
+    dynamics: Annotated[
+        str,
+        typer.Option(
+            help="The pursuers' model: pointmass or multirotor (attitude and rate loops, "
+            "yaw slew limit, motor lag, drag, gusts; swarmcore.multirotor).",
+        ),
+    ] = "pointmass",
+    v_top: Annotated[
+        float | None,
+        typer.Option(
+            "--v-top",
+            help="--dynamics multirotor: top speed at the tilt limit in m/s, set by drag "
+            "(default: the scenario's v_max_m_s; stock SITL copters reach 12-15).",
+        ),
+    ] = None,
     rate: Annotated[
         list[str] | None,
         typer.Option(
@@ -136,6 +151,7 @@ def sitl(
 
     from sitl_mock.mavlink import DEFAULT_EVADER_RATES_HZ, MockSitl, SitlConfigError
     from swarmcore.faults import FaultConfig
+    from swarmcore.multirotor import AirframeConfig
     from swarmcore.signing import SigningKeyError, load_key
     from swarmctl.spec import SpecError, problems_of
 
@@ -150,6 +166,16 @@ def sitl(
         fail(f"--speedup must be a positive number, got {speedup}")
     if autopilot not in ("px4", "ardupilot"):
         fail(f"--autopilot must be px4 or ardupilot, got {autopilot!r}")
+    if dynamics not in ("pointmass", "multirotor"):
+        fail(f"--dynamics must be pointmass or multirotor, got {dynamics!r}")
+    airframe = None
+    if v_top is not None:
+        if dynamics != "multirotor":
+            fail(f"--v-top {v_top:g}: the multirotor's top speed needs --dynamics multirotor")
+        try:
+            airframe = AirframeConfig(v_top_m_s=v_top)
+        except ValueError as exc:
+            fail(f"--v-top: {exc}")
     if not (math.isfinite(duration_s) and duration_s >= 0):
         fail(f"--duration-s must be zero or positive, got {duration_s}")
     try:
@@ -194,6 +220,8 @@ def sitl(
             adsb=adsb,
             adsb_rate_hz=adsb_rate_hz,
             grounded=grounded,
+            dynamics=dynamics,  # type: ignore[arg-type]
+            airframe=airframe,
         )
     except SitlConfigError as exc:
         fail(str(exc))
@@ -217,6 +245,9 @@ async def _serve(mock: MockSitl, duration_s: float) -> None:
             f"(sysid {s.evader_ids[0]}..{s.evader_ids[-1]}), speedup {s.clock.speedup:g}",
             flush=True,
         )
+        if s.dynamics is not None:
+            v_top = s.dynamics.v_top_m_s
+            print(f"multirotor pursuers: top speed {v_top:g} m/s at the tilt limit", flush=True)
         if s.signing is not None:
             print(f"MAVLink 2 signing on (link id {s.signing.link_id})", flush=True)
         if s.grounded:
