@@ -57,6 +57,8 @@ async def fly(
             speedup=spec.speedup,
             rate_hz=spec.rate_hz,
             autopilot=veh.autopilot,
+            dynamics=veh.dynamics,
+            v_top_m_s=veh.v_top_m_s,
             config=cfg,
             recorder=recorder,
             on_event=on_event,

@@ -177,6 +177,16 @@ class VehiclesSpec(_Model):
     autopilot: Literal["px4", "ardupilot"] = Field(
         default="px4", description="embedded mock only: the autopilot it behaves as"
     )
+    dynamics: Literal["pointmass", "multirotor"] = Field(
+        default="pointmass",
+        description="embedded mock only: its pursuers fly the point mass or a multirotor "
+        "(attitude and rate loops, yaw slew, motor lag, drag, gusts: swarmcore.multirotor)",
+    )
+    v_top_m_s: float | None = Field(
+        default=None, gt=0, lt=200, allow_inf_nan=False,
+        description="dynamics multirotor: top speed at the tilt limit, set by drag (default: "
+        "the scenario's v_max_m_s; stock SITL copters reach 12-15 m/s)",
+    )
     signing_key_file: Path | None = Field(
         default=None,
         description="MAVLink 2 signing key file (32 raw bytes or 64 hex); the embedded mock "
@@ -226,7 +236,16 @@ class VehiclesSpec(_Model):
         if self.adsb_icao is not None:
             self.adsb = True
         problems: list[tuple[str, str]] = []
+        if self.v_top_m_s is not None and self.dynamics != "multirotor":
+            problems.append((
+                "v_top_m_s", "is the multirotor's top speed: it needs dynamics multirotor"
+            ))
         if self.connect:
+            if self.dynamics != "pointmass":
+                problems.append((
+                    "dynamics",
+                    "chooses the embedded mock's vehicle model; real vehicles fly as they are",
+                ))
             if self.grounded:
                 problems.append((
                     "grounded",

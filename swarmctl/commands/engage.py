@@ -153,6 +153,8 @@ FLAGS = {
     "vehicles.grounded": "--grounded",
     "vehicles.deploy_tolerance_m": "--deploy-tolerance",
     "vehicles.autopilot": "--autopilot",
+    "vehicles.dynamics": "--dynamics",
+    "vehicles.v_top_m_s": "--v-top",
     "vehicles.signing_key_file": "--signing-key",
     "vehicles.forward": "--forward",
     **{f"safety.{k}": v for k, v in SAFETY_FLAGS.items()},
@@ -219,6 +221,18 @@ def engage(
         "px4",
         "--autopilot",
         help="Embedded mock only: the autopilot its vehicles behave as (px4 or ardupilot).",
+    ),
+    dynamics: str = typer.Option(
+        "pointmass",
+        "--dynamics",
+        help="Embedded mock only: its pursuers fly the point mass or a multirotor "
+        "(attitude and rate loops, yaw slew limit, motor lag, drag, gusts).",
+    ),
+    v_top: float = typer.Option(
+        None,
+        "--v-top",
+        help="--dynamics multirotor: top speed at the tilt limit in m/s, set by drag "
+        "(default: the scenario's v_max_m_s; stock SITL copters reach 12-15).",
     ),
     deploy_tolerance: float = typer.Option(
         5.0,
@@ -303,6 +317,8 @@ def engage(
             "grounded": grounded,
             "deploy_tolerance_m": deploy_tolerance,
             "autopilot": autopilot,
+            "dynamics": dynamics,
+            "v_top_m_s": v_top,
             "signing_key_file": signing_key,
             "forward": forward or [],
         },
