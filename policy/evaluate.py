@@ -99,6 +99,7 @@ def _run_chunk(
     device: str,
     randomization: RandomizationConfig | None = None,
     team_loss: TeamLoss | None = None,
+    dynamics: str = "pointmass",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     world = BatchedWorld(
         scenario,
@@ -107,6 +108,7 @@ def _run_chunk(
         device=device,
         randomization=randomization,
         team_loss=team_loss,
+        dynamics=dynamics,
     )
     with torch.inference_mode():
         for _ in range(world.max_steps):
@@ -127,6 +129,7 @@ class _Fleet:
     device: str
     randomization: RandomizationConfig | None = None
     team_loss: TeamLoss | None = None
+    dynamics: str = "pointmass"
 
 
 @dataclass(frozen=True)
@@ -164,6 +167,7 @@ def _fly_chunk(fleet: _Fleet, chunk: _Chunk) -> tuple[np.ndarray, np.ndarray]:
         fleet.device,
         fleet.randomization,
         fleet.team_loss,
+        fleet.dynamics,
     )
     return o.numpy(), t.numpy()
 
@@ -180,6 +184,7 @@ def evaluate(
     team_loss: TeamLoss | None = None,
     executor: Executor | None = None,
     chunk: int = MAX_BATCH,
+    dynamics: str = "pointmass",
 ) -> list[EvalResult]:
     """Run ``episodes`` episodes of ``scenario`` for each policy, on the same seeds.
 
@@ -187,6 +192,8 @@ def evaluate(
     ``randomization`` / ``team_loss``: the world's options (``swarmcore.world``); the
     evader is the scenario's (``swarmcore.evader.with_evader``).
     ``executor`` runs the chunks of ``chunk`` episodes (default: in this process).
+    ``dynamics``: the pursuers' model, ``"pointmass"`` or ``"multirotor"``
+    (``swarmcore.world.DYNAMICS``; the multirotor's default airframe).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
@@ -201,6 +208,7 @@ def evaluate(
         device,
         randomization,
         team_loss,
+        dynamics,
     )
     sizes = [min(chunk, episodes - start) for start in range(0, episodes, chunk)]
     tasks = [
@@ -243,7 +251,9 @@ def evaluate(
                 paper_success=paper.get(f"{policy.name}_success"),
                 paper_capture_time_s=paper.get(f"{policy.name}_capture_time_s"),
                 evader=scenario.evader.strategy,
-                dynamics="pointmass" if randomization is None else "randomized",
+                dynamics=(
+                    dynamics if dynamics != "pointmass" or randomization is None else "randomized"
+                ),
                 team_loss=None if team_loss is None else team_loss.label,
                 capture_times_s=ct,
             )

@@ -19,7 +19,7 @@ from swarmctl.commands._common import (
 )
 
 #: ``--dynamics``: the pursuers' vehicle model in the evaluation world.
-DYNAMICS = ("pointmass", "randomized")
+DYNAMICS = ("pointmass", "randomized", "multirotor")
 
 
 def _pct(x: float | None) -> str:
@@ -78,9 +78,10 @@ def eval_cmd(
     dynamics: str = typer.Option(
         "pointmass",
         "--dynamics",
-        help="pointmass (the frozen world) or randomized (per-episode top speed, attitude "
+        help="pointmass (the frozen world), randomized (per-episode top speed, attitude "
         "lag, thrust error, latency, observation noise and stale telemetry; the defaults of "
-        "swarmcore.randomization.RandomizationConfig).",
+        "swarmcore.randomization.RandomizationConfig) or multirotor (attitude and rate "
+        "loops, yaw slew limit, motor lag, drag, gusts: swarmcore.multirotor).",
     ),
     team_loss: str | None = typer.Option(
         None,
@@ -155,6 +156,7 @@ def eval_cmd(
                     team_loss=loss,
                     executor=executor,
                     chunk=chunk,
+                    dynamics="multirotor" if dynamics == "multirotor" else "pointmass",
                 )
             all_results.extend(results)
             if as_json:
