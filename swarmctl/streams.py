@@ -183,10 +183,9 @@ class StreamManager:
                 fallback.add(st.need.data_stream)
                 st.via = "REQUEST_DATA_STREAM"
         for group in sorted(fallback):
-            hz = max(
-                st.need.rate_hz for st in vs.streams.values() if st.need.data_stream == group
-            )
+            hz = max(st.need.rate_hz for st in vs.streams.values() if st.need.data_stream == group)
             v.send(v.link.mav.request_data_stream_encode(v.sysid, v.compid, group, round(hz), 1))
+
     # ------------------------------------------------------------------ watching
     @staticmethod
     def _short(st: _StreamState) -> bool:
@@ -235,15 +234,14 @@ class StreamManager:
         return st.measured_hz if st is not None else None
 
     def lacking(self, sysid: int) -> list[str]:
-        """The required streams of ``sysid`` that are not flowing (none measured yet
-        counts as lacking once a window has closed)."""
+        """The required streams of ``sysid`` that are not flowing once a measuring window
+        has closed, each with how it was asked and what the vehicle answered."""
         vs = self.vehicles.get(sysid)
         if vs is None:
             return ["heartbeat"]
         return [
-            f"{n} (asked {st.need.rate_hz:g} Hz: {st.result}"
-            + (f", via {st.via}" if st.via else "")
-            + f", measured {st.measured_hz or 0.0:.1f} Hz)"
+            f"{n}: {_answer(st)} (asked {st.need.rate_hz:g} Hz, {st.requests} time(s); "
+            f"measured {st.measured_hz or 0.0:.1f} Hz)"
             for n, st in vs.streams.items()
             if st.need.required and st.measured_hz is not None and st.measured_hz <= 0.0
         ]
@@ -256,9 +254,7 @@ class StreamManager:
                 **{
                     n: {
                         "requested_hz": st.need.rate_hz,
-                        "measured_hz": None
-                        if st.measured_hz is None
-                        else round(st.measured_hz, 2),
+                        "measured_hz": None if st.measured_hz is None else round(st.measured_hz, 2),
                         "result": st.result,
                         "via": st.via or None,
                         "requests": st.requests,
@@ -269,3 +265,13 @@ class StreamManager:
             }
             for sysid, vs in sorted(self.vehicles.items())
         }
+
+
+def _answer(st: _StreamState) -> str:
+    """What became of a stream's request, in words (for the start-up's error)."""
+    if st.result == "accepted":
+        return "accepted, but nothing came"
+    said = "never answered" if st.result == "no ack" else f"refused ({st.result})"
+    if st.via == "REQUEST_DATA_STREAM":
+        return f"the stream request {said}, nothing after REQUEST_DATA_STREAM either"
+    return f"the stream request {said}"

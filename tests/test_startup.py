@@ -1,7 +1,8 @@
 """Start-up as the autopilots need it: streams requested, the boot wait, parameters.
 
 Against the mock (real UDP on loopback, lockstep clock) in both autopilot profiles, with
-its pursuers sending nothing but heartbeats until asked (as a stock ArduPilot does);
+its pursuers sending nothing but heartbeats until asked (``streams="on-request"``, as a
+stock ArduPilot does) and an EKF that boots, or never answers, or never has a position;
 and against a scripted ArduPilot on a pymavlink socket that refuses SET_MESSAGE_INTERVAL
 (the bridge falls back on REQUEST_DATA_STREAM) or never gets an EKF position.
 """
@@ -31,18 +32,13 @@ from swarmctl.errors import EngagementError
 from swarmctl.streams import MAV_DATA_STREAM_POSITION
 
 torch.set_num_threads(1)
-QUIET = {  # the mock's streams off: only heartbeats until the bridge asks
-    k: 0.0
-    for k in ("GLOBAL_POSITION_INT", "ATTITUDE", "LOCAL_POSITION_NED", "SYS_STATUS",
-              "EXTENDED_SYS_STATE")
-}  # fmt: skip
+#: a stock vehicle: only heartbeats until the bridge asks; its EKF has a position after 5 s
+COLD = {"streams": "on-request", "ekf_boot_s": 5.0}
 
 
 def _short(max_time_s: float = 4.0) -> Scenario:
     sc = load_scenario("3v1-fan")
-    return sc.model_copy(
-        update={"timing": sc.timing.model_copy(update={"max_time_s": max_time_s})}
-    )
+    return sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": max_time_s})})
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
@@ -54,7 +50,7 @@ async def test_streams_are_requested_and_their_rates_recorded(autopilot: str) ->
         seed=1,
         speedup=LOCKSTEP,
         autopilot=autopilot,  # type: ignore[arg-type]
-        mock_options={"pursuer_rates_hz": QUIET},
+        mock_options=COLD,
     )
     assert result.outcome == "timeout", (result.reason, result.events)
     for sysid in ("1", "2", "3"):
@@ -64,9 +60,12 @@ async def test_streams_are_requested_and_their_rates_recorded(autopilot: str) ->
             assert st["via"] == "SET_MESSAGE_INTERVAL" and st["result"] == "accepted", st
             assert st["requested_hz"] == 10.0 and st["met"], st
             assert st["measured_hz"] == pytest.approx(10.0, rel=0.1)
-        assert got["home_position"] == "accepted"
+        # Asked at the first heartbeat, before the EKF has a home: the mock refuses then.
+        assert got["home_position"] in ("accepted", "DENIED")
     kinds = [e.kind for e in result.events]
     assert kinds.index("discovered") < kinds.index("ready") < kinds.index("engaged")
+    ready = next(e for e in result.events if e.kind == "ready")
+    assert 4.0 <= ready.t_run_s <= 8.0, ready  # the EKF's 5 s boot, on the vehicles' clock
     # The parameters that matter, read and shown: the hover thrust of each pursuer.
     params = [e.text for e in result.events if e.kind == "param" and e.sysid == 1]
     want = "MPC_THR_HOVER" if autopilot == "px4" else "MOT_THST_HOVER"
@@ -94,14 +93,15 @@ async def test_a_target_that_never_answers_ends_the_startup_naming_it() -> None:
         speedup=LOCKSTEP,
         config=EngagementConfig(position_timeout_s=25.0),
         mock_options={
-            "pursuer_rates_hz": QUIET,
+            "streams": "on-request",
+            "ekf_boot_s": 0.0,
             "evader_rates_hz": {"GLOBAL_POSITION_INT": 0.0, "ATTITUDE": 0.0},
         },
         on_start=start,
     )
     assert result.outcome == "aborted"
     assert "[101] not ready after 25 s" in result.reason
-    assert "GLOBAL_POSITION_INT (asked 10 Hz: no ack" in result.reason
+    assert "GLOBAL_POSITION_INT: the stream request never answered" in result.reason
     assert "nothing was armed" in result.reason
     kinds = [e.kind for e in result.events]
     assert "booting" in kinds  # progress, naming the laggard
@@ -111,6 +111,86 @@ async def test_a_target_that_never_answers_ends_the_startup_naming_it() -> None:
     for sysid in (1, 2, 3):  # never switched: still in the mode they started in
         assert seen["sitl"].vehicle(sysid).mode.name != "OFFBOARD"
     assert result.streams["101"]["GLOBAL_POSITION_INT"]["result"] == "no ack"
+
+
+def _deaf_to_stream_requests(vehicle: Any) -> None:
+    """``vehicle`` (a mock pursuer) drops SET_MESSAGE_INTERVAL unanswered and ignores
+    REQUEST_DATA_STREAM: a vehicle that never answers a stream request."""
+    on_command = vehicle._dispatch["COMMAND_LONG"]
+
+    def command(msg: Any, reply: Any, now_s: float) -> None:
+        if msg.command != 511:
+            on_command(msg, reply, now_s)
+
+    vehicle._dispatch["COMMAND_LONG"] = command
+    vehicle._dispatch.pop("REQUEST_DATA_STREAM", None)
+
+
+async def _grounded_startup(
+    autopilot: str, mock: dict[str, Any], on_start: Any = None
+) -> tuple[Any, Any]:
+    """A live take-off from the ground that the start-up must stop before arming."""
+    sc = _short()
+    seen: dict[str, Any] = {}
+
+    def start(bridge: Any, sitl: Any) -> None:
+        seen["sitl"] = sitl
+        if on_start is not None:
+            on_start(sitl)
+
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        seed=1,
+        speedup=LOCKSTEP,
+        autopilot=autopilot,  # type: ignore[arg-type]
+        grounded=True,
+        config=EngagementConfig(position_timeout_s=20.0, takeoff=True, allow_arm=True),
+        mock_options=mock,
+        on_start=start,
+    )
+    sitl = seen["sitl"]
+    assert result.outcome == "aborted", result.reason
+    assert "nothing was armed" in result.reason
+    kinds = {e.kind for e in result.events}
+    assert not {"armed", "takeoff", "engaged"} & kinds, kinds
+    initial = sitl.profile.initial_mode
+    for v in sitl.pursuers:  # the mock's own state: disarmed, in the mode it booted in
+        assert not v.armed and v.mode.name == initial, (v.system_id, v.mode.name)
+        assert v.counters.takeoffs == 0
+    return result, sitl
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_a_pursuer_that_never_answers_a_stream_request_stops_the_startup(
+    autopilot: str,
+) -> None:
+    result, _ = await _grounded_startup(
+        autopilot,
+        {"streams": "on-request", "ekf_boot_s": 0.0},
+        lambda sitl: _deaf_to_stream_requests(sitl.vehicle(2)),
+    )
+    assert "vehicle(s) [2] not ready after 20 s" in result.reason, result.reason
+    fallback = ", nothing after REQUEST_DATA_STREAM either" if autopilot == "ardupilot" else ""
+    want = f"GLOBAL_POSITION_INT: the stream request never answered{fallback}"
+    assert want in result.reason, result.reason
+    st = result.streams["2"]["GLOBAL_POSITION_INT"]
+    assert st["result"] == "no ack" and st["measured_hz"] == 0.0 and not st["met"], st
+    assert result.streams["1"]["GLOBAL_POSITION_INT"]["met"]  # the others were fine
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_a_pursuer_whose_ekf_never_has_a_position_stops_the_startup(
+    autopilot: str,
+) -> None:
+    result, _ = await _grounded_startup(autopilot, {"streams": "on-request", "ekf_boot_s": 600.0})
+    assert "vehicle(s) [1, 2, 3] not ready after 20 s" in result.reason, result.reason
+    assert "1: a position (GLOBAL_POSITION_INT" in result.reason
+    if autopilot == "ardupilot":  # EKF_STATUS_REPORT says why
+        assert "an EKF position (flags" in result.reason
+        assert "no absolute horizontal position" in result.reason
+    booting = [e for e in result.events if e.kind == "booting"]
+    assert booting and "[1, 2, 3]" in booting[0].text  # progress names the laggards
 
 
 def test_estimator_flags_name_what_is_missing() -> None:

@@ -80,11 +80,8 @@ class Startup:
         v = eng.reg.vehicles.get(sysid)
         if not eng.tel.fresh_one(sysid, now_s):
             missing = eng.b.streams.lacking(sysid) if v is not None else []
-            out.append(
-                "a position (GLOBAL_POSITION_INT"
-                + (f"; never answered the stream request: {', '.join(missing)}" if missing else "")
-                + ")"
-            )
+            streams = f" (streams: {'; '.join(missing)})" if missing else ""
+            out.append(f"a position (GLOBAL_POSITION_INT){streams}")
         if v is None:
             return out  # an ADS-B target: its position is all there is
         if v.ekf_flags is not None:
@@ -196,4 +193,3 @@ class Startup:
             eng.event("param", v.sysid, shown)
 
         await asyncio.gather(*(one(v) for v in eng.reg.pursuers()))
-
