@@ -16,7 +16,9 @@ tick, the ground station's heartbeat, command and mode timeouts, fault latencies
   quiescence, so the world step at ``t`` and its telemetry reach the bridge before the
   control tick of ``t`` runs, and its setpoints reach the mock before the step at
   ``t + dt``. Nothing is ever stale because the host is slow, the run goes as fast as
-  the CPU allows, and the same seed gives the same engagement.
+  the CPU allows, and the same seed gives the same engagement. ``max_speedup`` paces
+  it: never more than that many simulated seconds per wall second (a test or a viewer
+  talking to the engagement in real time), still never stale on a slower host.
 
 When the mock is embedded in ``swarmctl engage``, both sides share one clock object.
 """
@@ -30,6 +32,7 @@ import itertools
 import logging
 import math
 import time
+import weakref
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any, Protocol
 
@@ -144,6 +147,12 @@ class DatagramTally:
                 self._on_settled()
 
 
+#: per event loop, the lockstep drivers now in their one pass of the loop: each has one
+#: handle in the ready queue that is not work (two clocks in one loop must not take
+#: each other for work, or neither would ever advance)
+_IN_PASS: weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, int] = weakref.WeakKeyDictionary()
+
+
 class _Timer:
     """A virtual timer: a sleeper's future or a callback (``cancel`` like asyncio's)."""
 
@@ -167,16 +176,25 @@ class VirtualClock:
     driver task advances it as described in the module docstring. ``stall_wall_s``: a
     datagram counted in flight that has not arrived after this much wall time is taken
     as lost (counted in ``lost_datagrams``, logged) so a dropped datagram cannot freeze
-    the clock. Needs asyncio's own event loop (it reads the loop's ready queue).
+    the clock. ``max_speedup``: time never runs ahead of that many simulated seconds
+    per wall second since :meth:`start` (None: as fast as the work allows); a host too
+    slow for it runs slower, in lockstep all the same. Needs asyncio's own event loop (it
+    reads the loop's ready queue).
     """
 
     lockstep = True
     speedup = math.inf
 
-    def __init__(self, *, stall_wall_s: float = 5.0) -> None:
+    def __init__(self, *, stall_wall_s: float = 5.0, max_speedup: float | None = None) -> None:
         if not stall_wall_s > 0:
             raise ValueError(f"stall_wall_s must be positive, got {stall_wall_s}")
+        if max_speedup is not None and not (max_speedup > 0 and math.isfinite(max_speedup)):
+            raise ValueError(
+                f"max_speedup must be a positive finite number or None, got {max_speedup}"
+            )
         self.stall_wall_s = stall_wall_s
+        self.max_speedup = max_speedup
+        self._wall0 = 0.0
         self._now_s = 0.0
         self._heap: list[tuple[int, int, _Timer]] = []
         self._seq = itertools.count()
@@ -264,6 +282,8 @@ class VirtualClock:
                 "for the loop's ready queue to empty"
             )
         self._wake = asyncio.Event()
+        paced_s = self._now_s / self.max_speedup if self.max_speedup else 0.0
+        self._wall0 = time.monotonic() - paced_s
         self._driver = loop.create_task(self._drive(loop), name="virtual-clock")
 
     async def stop(self) -> None:
@@ -299,8 +319,12 @@ class VirtualClock:
                     tally.in_flight = 0
                 continue
             # One pass of the loop: what ran before us may have scheduled more work.
-            await asyncio.sleep(0)
-            if not ready and not tally.in_flight and not self._holds:
+            _IN_PASS[loop] = _IN_PASS.get(loop, 0) + 1
+            try:
+                await asyncio.sleep(0)
+            finally:
+                _IN_PASS[loop] -= 1
+            if len(ready) <= _IN_PASS[loop] and not tally.in_flight and not self._holds:
                 return
 
     async def _wait_kick(self, wall_timeout_s: float | None) -> bool:
@@ -322,6 +346,11 @@ class VirtualClock:
             if not heap:
                 await self._wait_kick(None)  # nothing scheduled: wait for a sleeper
                 continue
+            if self.max_speedup is not None and heap[0][2].deadline_s > self._now_s:
+                ahead_s = self._wall0 + heap[0][2].deadline_s / self.max_speedup - time.monotonic()
+                if ahead_s > 0:  # paced: wait for the wall clock (or new work), look again
+                    await self._wait_kick(ahead_s)
+                    continue
             timer = heapq.heappop(heap)[2]
             if timer.deadline_s > self._now_s:
                 self._now_s = timer.deadline_s

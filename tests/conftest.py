@@ -9,22 +9,27 @@ go to :func:`open_fleet` (``scenario``, ``seed``, ``speedup``, ``autopilot``,
 
 Whole engagements fly on the lockstep clock (``fly_embedded(..., speedup=LOCKSTEP)``):
 simulated time only moves when both sides have done their work, so they do not depend
-on the host's speed. The mock-only tests talk to the mock from a real-time pymavlink
+on the host's speed. A test that talks to a flying engagement in real time (REST, MQTT)
+paces the lockstep clock with ``paced_lockstep(x)``: at most ``x`` simulated seconds per
+wall second, so the engagement cannot end before the test has spoken, and still never
+stale on a slow host. The mock-only tests talk to the mock from a real-time pymavlink
 client, so they stay on a scaled clock and wait on conditions.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import pytest
 import torch
 from sitl_helpers import Gcs
 
+import swarmctl.embedded
 from sitl_mock.mavlink import MockSitl
 from swarmcore import load_scenario
+from swarmcore.clock import VirtualClock
 
 torch.set_num_threads(1)
 
@@ -66,3 +71,18 @@ async def fleet(request: pytest.FixtureRequest) -> AsyncIterator[tuple[MockSitl,
     kwargs = dict(marker.kwargs) if marker is not None else {}
     async with open_fleet(**kwargs) as pair:
         yield pair
+
+
+@pytest.fixture
+def paced_lockstep(monkeypatch: pytest.MonkeyPatch) -> Callable[[float], None]:
+    """``paced_lockstep(x)``: this test's lockstep engagements (``speedup="max"``, also
+    through serve's launchers) run at most ``x`` times real time."""
+
+    def pace(max_speedup: float) -> None:
+        class Paced(VirtualClock):
+            def __init__(self, **kw: Any) -> None:
+                super().__init__(max_speedup=max_speedup, **kw)
+
+        monkeypatch.setattr(swarmctl.embedded, "VirtualClock", Paced)
+
+    return pace

@@ -291,7 +291,7 @@ async def _engage(*args: str) -> tuple[int, str, str]:
 async def test_engage_targets_adsb_flies_to_an_outcome(tmp_path: Path) -> None:
     sc = _quick_scenario(tmp_path)
     rc, out, err = await _engage(
-        "--scenario", str(sc), "--targets", "adsb", "--speedup", "5", "--seed", "3", "--json"
+        "--scenario", str(sc), "--targets", "adsb", "--speedup", "max", "--seed", "3", "--json"
     )
     res = json.loads(out)
     assert res["outcome"] == "captured", (res["reason"], res["events"], err)

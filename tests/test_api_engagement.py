@@ -1,6 +1,9 @@
 """``swarmctl serve``'s control plane end to end: an engagement against the embedded mock
 SITL started over REST, a hot swap mid-flight, MQTT events on a real mosquitto (stopped
-and restarted mid-engagement), and a stop that holds every pursuer."""
+and restarted mid-engagement), and a stop that holds every pursuer.
+
+The engagement flies in lockstep paced to 4x real time: never stale on a loaded host, and
+never over before the test has said what it says to it in real time."""
 
 from __future__ import annotations
 
@@ -29,8 +32,8 @@ pytestmark = pytest.mark.timeout(120)
 SC = load_scenario("3v1-fan")
 AUTH = {"authorization": "Bearer T"}
 OCTET = {"content-type": "application/octet-stream"} | AUTH
-# Generous per-attempt command timeouts (simulated seconds): the test machine is shared,
-# and at 4x a 1 s timeout is 250 ms of wall time.
+#: at most this many simulated seconds per wall second (lockstep all the same)
+PACE = 4.0
 FAST = EngagementConfig(
     discover_timeout_s=8.0, position_timeout_s=8.0, commands=CommandPolicy(timeout_s=4.0)
 )
@@ -49,7 +52,7 @@ def _event(kind: str) -> Callable[[str, dict], bool]:
 async def _until(get: Callable[[], Awaitable[Any]], pred: Callable[[Any], bool], what: str) -> Any:
     value: Any = None
     try:
-        async with asyncio.timeout(30):
+        async with asyncio.timeout(60):
             while True:
                 value = await get()
                 if pred(value):
@@ -62,8 +65,11 @@ async def _until(get: Callable[[], Awaitable[Any]], pred: Callable[[Any], bool],
         raise AssertionError(f"{what}: never; last {value}") from None
 
 
-async def test_engagement_over_rest_with_swap_mqtt_outage_and_stop(broker: Mosquitto) -> None:
-    host = EngagementHost(SC, launcher=embedded_launcher(speedup=4.0, config=FAST))
+async def test_engagement_over_rest_with_swap_mqtt_outage_and_stop(
+    broker: Mosquitto, paced_lockstep: Callable[[float], None]
+) -> None:
+    paced_lockstep(PACE)
+    host = EngagementHost(SC, launcher=embedded_launcher(speedup="max", config=FAST))
     cfg = ControlPlaneConfig(
         api_port=0, token="T", mqtt_url=broker.url, fleet=FLEET, state_rate_hz=5.0
     )
@@ -102,14 +108,15 @@ async def test_engagement_over_rest_with_swap_mqtt_outage_and_stop(broker: Mosqu
         flying = host.controller().policy  # type: ignore[union-attr]
         r = await c.put("/policy", content=checkpoint_bytes(SC, tensor_edit=_nan), headers=OCTET)
         assert r.status_code == 422 and r.json()["error"] == "non_finite_weights"
-        await asyncio.sleep(0.3)
-        st = await status()
+        ticks = st["loop"]["ticks"]
+        st = await _until(status, lambda s: s["loop"]["ticks"] > ticks + 3, "ticks after it")
         assert st["policy_id"] == pid and st["policy_applied"] and st["swaps"] == 1
         assert host.controller().policy is flying  # type: ignore[union-attr]
 
+        await host.stop("the first part is done")  # no engagement left flying meanwhile
     # (the recorder's broker connection is gone with the block above; the plane too)
     # A second plane: the broker goes down mid-engagement and comes back.
-    host = EngagementHost(SC, launcher=embedded_launcher(speedup=4.0, config=FAST))
+    host = EngagementHost(SC, launcher=embedded_launcher(speedup="max", config=FAST))
     async with ControlPlane(host, builtin_record("heuristic", SC), cfg) as plane, httpx.AsyncClient(
         base_url=plane.url, timeout=30
     ) as c:

@@ -77,6 +77,21 @@ async def test_time_waits_for_work_and_for_datagrams_in_flight() -> None:
     assert clock.tally.in_flight == 0 and clock.lost_datagrams == 0
 
 
+async def test_two_lockstep_clocks_in_one_loop_both_run() -> None:
+    """Each clock's driver waits for the loop to be idle: the other clock's driver is not
+    work (two engagements in one process, e.g. one a test left flying)."""
+    clocks = [VirtualClock(), VirtualClock()]
+    for c in clocks:
+        c.start()
+    try:
+        async with asyncio.timeout(10):
+            await asyncio.gather(*(c.sleep(5.0) for c in clocks))
+    finally:
+        for c in clocks:
+            await c.stop()
+    assert [c.now() for c in clocks] == [5.0, 5.0]
+
+
 async def test_a_virtual_timeout_and_a_hold() -> None:
     clock = VirtualClock()
     clock.start()
@@ -104,6 +119,30 @@ def test_bad_clock_settings_are_refused() -> None:
         ScaledClock(math.inf)
     with pytest.raises(ValueError, match="stall_wall_s"):
         VirtualClock(stall_wall_s=0.0)
+    for bad in (0.0, -2.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match=f"max_speedup must be .*, got {bad}"):
+            VirtualClock(max_speedup=bad)
+
+
+async def test_a_paced_clock_never_runs_ahead_of_its_speedup() -> None:
+    """max_speedup=20: 2 simulated seconds of 0.1 s steps take at least 0.1 s of wall
+    time, and the steps still come in order, one per deadline."""
+    import time
+
+    clock = VirtualClock(max_speedup=20.0)
+    seen: list[float] = []
+    clock.start()
+    t0 = time.monotonic()
+    try:
+        for _ in range(20):
+            await clock.sleep(0.1)
+            seen.append(clock.now())
+            # never ahead: the simulated time so far took at least its paced wall time
+            assert time.monotonic() - t0 >= clock.now() / 20.0 - 1e-3
+    finally:
+        await clock.stop()
+    assert [round(t, 6) for t in seen] == [round(0.1 * (k + 1), 6) for k in range(20)]
+    assert clock.advances == 20
 
 
 async def test_a_lost_datagram_cannot_freeze_the_clock() -> None:

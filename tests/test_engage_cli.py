@@ -11,10 +11,12 @@ import sys
 from pathlib import Path
 
 from pymavlink import mavutil
+from typer.testing import CliRunner
 
 from sitl_mock.mavlink import MockSitl
 from swarmcore.clock import ScaledClock
 from swarmcore.scenario import load_scenario
+from swarmctl.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +54,7 @@ async def test_json_result_and_record(tmp_path: Path) -> None:
         "--scenario",
         str(sc),
         "--speedup",
-        "5",
+        "max",
         "--seed",
         "3",
         "--json",
@@ -84,15 +86,17 @@ async def test_json_result_and_record(tmp_path: Path) -> None:
     assert sorted(res["held"]) == [1, 2, 3]
 
 
-async def test_bad_arguments_are_refused_clearly() -> None:
-    code, _, err = await _run("engage", "--connect", "serial:/dev/ttyS0")
-    assert code == 2 and "udpin:HOST:PORT" in err
-    code, _, err = await _run("engage", "--connect", "udpin:127.0.0.1:14550", "--speedup", "4")
-    assert code == 2 and "--speedup: only applies" in err
-    code, _, err = await _run("engage", "--policy", "nonsense")
-    assert code == 2 and "unknown policy" in err
-    code, _, err = await _run("engage", "--scenario", "3v1-fan", "--pursuers", "1,2")
-    assert code == 2 and "embedded mock numbers its own" in err
+def test_bad_arguments_are_refused_clearly() -> None:
+    """In this process (the same typer app the command runs): four refusals, no four
+    interpreter starts."""
+    for argv, words in (
+        (["--connect", "serial:/dev/ttyS0"], "udpin:HOST:PORT"),
+        (["--connect", "udpin:127.0.0.1:14550", "--speedup", "4"], "--speedup: only applies"),
+        (["--policy", "nonsense"], "unknown policy"),
+        (["--scenario", "3v1-fan", "--pursuers", "1,2"], "embedded mock numbers its own"),
+    ):
+        r = CliRunner().invoke(app, ["engage", *argv])
+        assert r.exit_code == 2 and words in " ".join(r.output.split()), (argv, r.output)
 
 
 async def test_connect_without_live_refuses_to_arm_or_switch() -> None:
@@ -119,30 +123,53 @@ async def test_connect_without_live_refuses_to_arm_or_switch() -> None:
             assert sitl.vehicle(sysid).mode.name == "AUTO.LOITER"
 
 
-async def test_ctrl_c_holds_every_pursuer() -> None:
+async def test_ctrl_c_holds_every_pursuer(tmp_path: Path) -> None:
+    """Ctrl-C once the pursuers fly (their setpoints in the record, a condition, not a
+    sleep) against an engagement that cannot end by itself first (no capture, 600 s)."""
+    text = load_scenario("3v1-fan").to_toml().replace("radius_m = 25.0", "radius_m = 0.01")
+    text = text.replace("max_time_s = 120.0", "max_time_s = 600.0")
+    sc = tmp_path / "endless.toml"
+    sc.write_text(text.replace('name = "3v1-fan"', 'name = "endless"'), encoding="utf-8")
+    rec = tmp_path / "rec"
     proc = await asyncio.create_subprocess_exec(
-        sys.executable,
-        "-m",
-        "swarmctl.cli",
-        "engage",
-        "--scenario",
-        "3v1-fan",
-        "--speedup",
-        "2",
-        "--json",
+        sys.executable, "-m", "swarmctl.cli", "engage", "--scenario", str(sc),
+        "--speedup", "max", "--policy", "heuristic", "--json", "--record", str(rec),
         cwd=ROOT,
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
         env={**os.environ, "COLUMNS": "250"},
-    )
-    assert proc.stderr is not None and proc.stdout is not None
-    # The policy line comes just before the event loop starts; give it time to engage.
-    line = await asyncio.wait_for(proc.stderr.readline(), 60)
-    assert b"policy:" in line
-    await asyncio.sleep(4.0)
-    proc.send_signal(signal.SIGINT)
-    out, _ = await asyncio.wait_for(proc.communicate(), 60)
+    )  # fmt: skip
+    assert proc.stdout is not None
+    try:
+        async with asyncio.timeout(90):
+            while _setpoints(rec / "engagement.tlog") < 3 * 20:  # 2 s of engaged ticks
+                await asyncio.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        out, _ = await asyncio.wait_for(proc.communicate(), 60)
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
     res = json.loads(out)
     assert res["outcome"] == "aborted" and "Ctrl-C" in res["reason"]
     assert sorted(res["held"]) == [1, 2, 3]
+    assert res["duration_s"] < 590.0  # stopped by the signal, not by the clock
     assert proc.returncode == 1
+
+
+def _setpoints(tlog: Path) -> int:
+    """SET_ATTITUDE_TARGET frames in the record so far (0 before it exists)."""
+    if not tlog.exists():
+        return 0
+    data = tlog.read_bytes()
+    n, i = 0, 0
+    while i + 8 < len(data):  # [8-byte stamp][MAVLink 2 frame]
+        if data[i + 8] != 0xFD or i + 8 + 12 > len(data):
+            break
+        end = i + 8 + 12 + data[i + 9] + (13 if data[i + 10] & 1 else 0)
+        if end > len(data):
+            break
+        msgid = int.from_bytes(data[i + 15 : i + 18], "little")
+        n += msgid == 82  # SET_ATTITUDE_TARGET
+        i = end
+    return n

@@ -58,7 +58,7 @@ def test_signed_engagement_with_a_dead_link_end_to_end(tmp_path: Path) -> None:
             "heuristic",
             "--json",
             "--speedup",
-            "5",
+            "max",
             "--signing-key",
             str(key),
             "--kill-vehicle",

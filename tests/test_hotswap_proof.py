@@ -79,14 +79,14 @@ async def test_100_swaps_at_10_hz_every_tick_one_policy() -> None:
         base_url=plane.url, timeout=30
     ) as c:
         assert (await c.post("/engagements", headers=OCTET)).status_code == 202
-        async with asyncio.timeout(60):
+        async with asyncio.timeout(90):
             while host.state != "running":
                 await asyncio.sleep(0.05)
         ctl = host.controller()
         assert ctl is not None and ctl.rate_hz == 10.0
         audit = TickAudit(ctl)
         ctl.listeners.append(audit)
-        async with asyncio.timeout(5):
+        async with asyncio.timeout(10):
             while not audit.ticks:  # the initial policy is audited before the first swap
                 await asyncio.sleep(0.01)
         misses_before = ctl.stats.deadline_misses
@@ -96,10 +96,13 @@ async def test_100_swaps_at_10_hz_every_tick_one_policy() -> None:
             assert r.status_code == 200, r.text
             entry = r.json()["history"][-1]
             accepted.append((entry["tick"], entry["to_id"]))
-            async with asyncio.timeout(5):  # flown from the next tick boundary
+            async with asyncio.timeout(10):  # flown from the next tick boundary
                 while ctl.stats.ticks <= entry["tick"]:
                     await asyncio.sleep(0.01)
-        await asyncio.sleep(0.3)
+        last = ctl.stats.ticks
+        async with asyncio.timeout(10):  # a few ticks after the last swap: still flying
+            while ctl.stats.ticks < last + 3:
+                await asyncio.sleep(0.01)
         assert host.state == "running", host.info()
         stats = ctl.stats.summary()
         stop = await c.post("/engagements/current/stop", headers=OCTET)

@@ -55,7 +55,7 @@ def _short_fan(tmp_path: Path, max_time_s: float = 12.0) -> Path:
 
 
 def _engage(scenario: Path, *flags: str) -> tuple[dict[str, Any], str]:
-    argv = ["engage", "-s", str(scenario), "-p", "heuristic", "--speedup", "4", "--json"]
+    argv = ["engage", "-s", str(scenario), "-p", "heuristic", "--speedup", "max", "--json"]
     r = CliRunner().invoke(app, [*argv, *flags])
     assert r.exit_code == 0, r.output
     return json.loads(r.stdout[r.stdout.index("{") :]), r.stderr
@@ -152,7 +152,7 @@ async def test_rest_start_overlays_serve_safety_and_refuses_bad_values(
 
     cfg_path = tmp_path / "swarmctl.toml"
     cfg_path.write_text(
-        f'[engagement]\nscenario = "{_short_fan(tmp_path, 6.0)}"\nspeedup = 4.0\n'
+        f'[engagement]\nscenario = "{_short_fan(tmp_path, 6.0)}"\nspeedup = "max"\n'
         "[safety]\nmin_separation_m = 12.0\nhorizon_s = 3.0\n"
     )
     settings = load_config(cfg_path)

@@ -32,7 +32,7 @@ AUTH = {"authorization": "Bearer T"}
 def _settings(tmp_path: Path, extra: str) -> Any:
     path = tmp_path / "swarmctl.toml"
     scenario = _short_fan(tmp_path, 8.0)
-    path.write_text(f'[engagement]\nscenario = "{scenario}"\nspeedup = 4.0\n{extra}')
+    path.write_text(f'[engagement]\nscenario = "{scenario}"\nspeedup = "max"\n{extra}')
     return load_config(path)
 
 
@@ -173,7 +173,7 @@ def test_engage_refuse_modes_reaches_the_mock(tmp_path: Path) -> None:
     import json
 
     argv = ["engage", "-s", str(_short_fan(tmp_path, 6.0)), "-p", "heuristic", "--json"]
-    r = CliRunner().invoke(app, [*argv, "--speedup", "4", "--refuse-modes", "2"])
+    r = CliRunner().invoke(app, [*argv, "--speedup", "max", "--refuse-modes", "2"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout[r.stdout.index("{") :])
     refused = [e for e in out["events"] if e["kind"] == "mode-failed"]

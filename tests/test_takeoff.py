@@ -344,7 +344,7 @@ def test_engage_takeoff_flies_the_embedded_mock_from_the_ground(tmp_path: Path) 
     path = tmp_path / "low-fan.toml"
     path.write_text(text, encoding="utf-8")
     proc = _swarmctl(
-        "engage", "--scenario", str(path), "--takeoff", "--speedup", "3", "--seed", "3",
+        "engage", "--scenario", str(path), "--takeoff", "--speedup", "max", "--seed", "3",
         "--policy", "heuristic", "--json",
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr

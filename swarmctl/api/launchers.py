@@ -19,7 +19,7 @@ import logging
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from policy.base import Policy
 from swarmcore.scenario import Scenario
@@ -147,7 +147,7 @@ EmbeddedLauncher = SpecLauncher
 
 def embedded_launcher(
     *,
-    speedup: float = 1.0,
+    speedup: float | Literal["max"] = 1.0,
     rate_hz: float | None = None,
     config: EngagementConfig | None = None,
     record_dir: Path | None = None,
