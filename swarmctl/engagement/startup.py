@@ -25,14 +25,11 @@ from __future__ import annotations
 
 import asyncio
 import math
-from typing import TYPE_CHECKING
 
+from swarmctl.engagement.context import EngagementContext
 from swarmctl.errors import EngagementError, ParamError
 from swarmctl.protocol import read_param
 from swarmctl.registry import Vehicle
-
-if TYPE_CHECKING:
-    from swarmctl.engagement.lifecycle import Engagement
 
 __all__ = ["ESTIMATOR_NEEDED", "Startup", "estimator_lacks"]
 
@@ -69,7 +66,7 @@ def estimator_lacks(flags: int) -> list[str]:
 class Startup:
     """Readiness and parameters for one engagement (``eng``)."""
 
-    def __init__(self, eng: Engagement) -> None:
+    def __init__(self, eng: EngagementContext) -> None:
         self.eng = eng
 
     # ------------------------------------------------------------------ readiness
