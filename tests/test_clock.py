@@ -4,7 +4,10 @@ engagements that come out the same for the same seed."""
 from __future__ import annotations
 
 import asyncio
+import json
 import math
+import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -212,3 +215,30 @@ async def test_lockstep_is_never_stale_when_the_host_stalls() -> None:
     assert r.loop["deadline_misses"] == 0 and r.loop["overruns"] == 0
     assert not [e for e in r.events if e.kind == "stale"]
     assert r.duration_s == pytest.approx(6.0, abs=0.2)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+async def test_engage_5v2_speedup_max_is_the_same_engagement_twice() -> None:
+    """The issue's target, as a user runs it: ``swarmctl engage --scenario 5v2 --speedup
+    max --seed 3 --json`` twice (two processes, the shipped BRNN): the same outcome,
+    capture times, duration, tick count, setpoints and events."""
+    argv = ["engage", "--scenario", "5v2", "--speedup", "max", "--seed", "3", "--json"]
+    runs = []
+    for _ in range(2):
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "swarmctl.cli", *argv,
+            cwd=Path(__file__).resolve().parents[1],
+            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            env={**os.environ, "COLUMNS": "250"},
+        )  # fmt: skip
+        out, err = await asyncio.wait_for(proc.communicate(), 280)
+        assert proc.returncode == 0, err.decode()
+        runs.append(json.loads(out))
+    a, b = runs
+    assert a["outcome"] == "captured" and a["policy"] == "brnn", a["reason"]
+    for key in ("outcome", "reason", "evaders", "duration_s", "held", "events"):
+        assert a[key] == b[key], key
+    for key in ("ticks", "setpoints_sent", "deadline_misses", "overruns"):
+        assert a["loop"][key] == b["loop"][key], key
+    assert a["loop"]["deadline_misses"] == 0 and a["loop"]["ticks"] > 100

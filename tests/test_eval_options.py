@@ -77,5 +77,11 @@ def test_eval_command_flies_the_options() -> None:
     ],
 )
 def test_eval_command_refuses_bad_options_by_name(args: tuple[str, ...], message: str) -> None:
-    out = _eval("--scenario", "3v1-fan", "--policy", "heuristic", *args)
-    assert out.returncode == 2 and message in _flat(out.stderr), out.stderr
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    # in this process (the command's own app): a refusal needs no interpreter start
+    argv = ["eval", "--episodes", "4", "--scenario", "3v1-fan", "--policy", "heuristic", *args]
+    r = CliRunner().invoke(app, argv, env={"COLUMNS": "200"})
+    assert r.exit_code == 2 and message in _flat(r.output), r.output

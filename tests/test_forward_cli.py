@@ -1,5 +1,7 @@
 """``--forward`` as users give it: ``swarmctl engage --forward`` and ``serve``'s
-``[vehicles] forward``, in subprocesses; bad values refused before anything flies."""
+``[vehicles] forward``; bad values refused before anything flies (in this process, the
+command's own typer app: no interpreter start per refusal), a forwarded engagement in a
+subprocess."""
 
 from __future__ import annotations
 
@@ -12,6 +14,9 @@ from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from typer.testing import CliRunner
+
+from swarmctl.cli import app
 
 SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))
 
@@ -30,33 +35,29 @@ def _env() -> dict[str, str]:
     ],
 )
 def test_engage_refuses_a_bad_forward_naming_it(value: str, words: str) -> None:
-    r = subprocess.run(
-        [SWARMCTL, "engage", "--scenario", "3v1-fan", "--forward", value],
-        capture_output=True, text=True, timeout=120, env=_env(),
-    )
-    assert r.returncode == 2, (r.stdout, r.stderr)
-    out = r.stdout + r.stderr
+    code, out = _refused("engage", "--scenario", "3v1-fan", "--forward", value)
+    assert code == 2, out
     assert "--forward" in out and words in out and value in out, out
 
 
 def test_engage_refuses_the_same_target_twice() -> None:
-    r = subprocess.run(
-        [SWARMCTL, "engage", "--forward", "udp:127.0.0.1:14551", "--forward",
-         "udp:127.0.0.1:14551"],
-        capture_output=True, text=True, timeout=120, env=_env(),
+    code, out = _refused(
+        "engage", "--forward", "udp:127.0.0.1:14551", "--forward", "udp:127.0.0.1:14551"
     )
-    assert r.returncode == 2 and "given twice" in r.stdout + r.stderr
+    assert code == 2 and "given twice" in out, out
 
 
 def test_serve_refuses_a_bad_forward_key(tmp_path: Path) -> None:
     cfg = tmp_path / "swarmctl.toml"
     cfg.write_text('[vehicles]\nforward = ["tcp:127.0.0.1:5760"]\n')
-    r = subprocess.run(
-        [SWARMCTL, "serve", "--config", str(cfg)],
-        capture_output=True, text=True, timeout=120, env=_env(),
-    )
-    out = r.stdout + r.stderr
-    assert r.returncode == 2 and "vehicles.forward" in out and "tcp:" in out, out
+    code, out = _refused("serve", "--config", str(cfg))
+    assert code == 2 and "vehicles.forward" in out and "tcp:" in out, out
+
+
+def _refused(*argv: str) -> tuple[int, str]:
+    """The exit code and the output (rich's wrapping undone) of the command."""
+    r = CliRunner().invoke(app, list(argv), env={"COLUMNS": "200"})
+    return r.exit_code, " ".join(r.output.split())
 
 
 @pytest.mark.slow

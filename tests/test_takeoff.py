@@ -357,11 +357,17 @@ def test_engage_takeoff_flies_the_embedded_mock_from_the_ground(tmp_path: Path) 
 
 
 def test_engage_grounded_is_for_the_embedded_mock_only() -> None:
-    proc = _swarmctl("engage", "--connect", "udpin:127.0.0.1:0", "--grounded")
-    assert proc.returncode == 2 and "--grounded" in proc.stderr and "real" in proc.stderr
-    proc = _swarmctl("engage", "--takeoff", "--deploy-tolerance", "0")
-    assert proc.returncode == 2
-    assert "--deploy-tolerance: Input should be greater than 0" in proc.stderr
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    # in this process (the command's own app): refusals need no interpreter start
+    r = CliRunner().invoke(app, ["engage", "--connect", "udpin:127.0.0.1:0", "--grounded"])
+    out = " ".join(r.output.split())
+    assert r.exit_code == 2 and "--grounded" in out and "real" in out, out
+    r = CliRunner().invoke(app, ["engage", "--takeoff", "--deploy-tolerance", "0"])
+    assert r.exit_code == 2
+    assert "--deploy-tolerance: Input should be greater than 0" in " ".join(r.output.split())
 
 
 async def test_takeoff_timeout_names_the_laggards_and_holds_what_flies() -> None:

@@ -1,0 +1,156 @@
+"""Lockstep throughput: simulated seconds per wall second of ``--speedup max``, and where
+the wall time goes.
+
+One embedded engagement (mock SITL and bridge in this process, on the virtual clock) per
+run, as ``swarmctl engage --scenario 5v2 --speedup max --seed 3`` flies it, timed from
+the start of the engagement to its end (interpreter start and imports are not in it;
+``--cli`` times the whole command as well). Printed: simulated duration, wall and CPU
+time, their ratios, and the clock's counters. The baseline, in the same run, is the bare
+world: the same number of batch-1 world steps with the rule-based pursuer's actions, the
+part of a lockstep step no MAVLink exchange can remove.
+
+``--profile`` attributes the engagement's CPU time (cProfile on the process clock, which
+a loaded machine inflates less than the wall clock) to the mock's step, its telemetry
+and setpoint handling, the bridge's MAVLink decoding, the control tick and the rest (the
+event loop, the clock).
+
+Usage: ``.venv/bin/python bench/bench_lockstep.py [--scenario 5v2] [--seed 3]
+[--policy brnn] [--profile] [--cli]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import cProfile
+import os
+import pstats
+import subprocess
+import sys
+import time
+from typing import Any
+
+import torch
+
+from policy.registry import resolve_policy
+from swarmcore import BatchedWorld
+from swarmcore import clock as clock_mod
+from swarmcore.scenario import load_scenario
+from swarmctl.embedded import fly_embedded
+
+#: (label, function name, file suffix): cumulative CPU time of these frames (disjoint)
+STAGES = [
+    ("mock: world step, vehicles, snapshots", "_step", "sitl_mock/mavlink/sitl.py"),
+    ("mock: telemetry encoding and sends", "emit", "sitl_mock/mavlink/vehicle.py"),
+    ("mock: setpoints and commands received", "datagram_received", "mavlink/endpoints.py"),
+    ("bridge: MAVLink decoding and registry", "datagram_received", "swarmctl/link.py"),
+    ("bridge: control tick (policy, safety, sends)", "tick", "swarmctl/controller.py"),
+    ("lockstep clock: quiescence and timers", "_quiescent", "swarmcore/clock.py"),
+]
+
+
+def _bare_world_s(sc: Any, steps: int) -> float:
+    """Wall seconds of ``steps`` batch-1 world steps with the rule-based actions."""
+    world = BatchedWorld(sc, 1, seed=3)
+    pol = resolve_policy("heuristic", sc)
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        for _ in range(steps):
+            world.step(pol.act(world.team_state()))
+            world.reset(~world.running)
+    return time.perf_counter() - t0
+
+
+async def _engagement(args: argparse.Namespace) -> dict[str, Any]:
+    sc = load_scenario(args.scenario)
+    policy = resolve_policy(args.policy, sc)
+    made: list[Any] = []
+    real_init = clock_mod.VirtualClock.__init__
+
+    def init(self: Any, *a: Any, **kw: Any) -> None:
+        real_init(self, *a, **kw)
+        made.append(self)
+
+    clock_mod.VirtualClock.__init__ = init  # type: ignore[method-assign]
+    prof = cProfile.Profile(time.process_time) if args.profile else None
+    t0, c0 = time.perf_counter(), time.process_time()
+    if prof is not None:
+        prof.enable()
+    try:
+        result = await fly_embedded(sc, policy, seed=args.seed, speedup="max")
+    finally:
+        if prof is not None:
+            prof.disable()
+        clock_mod.VirtualClock.__init__ = real_init  # type: ignore[method-assign]
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out = {"result": result, "wall_s": wall, "cpu_s": cpu, "clock": made[-1], "sc": sc}
+    if prof is not None:
+        out["stats"] = pstats.Stats(prof)
+    return out
+
+
+def _stages(stats: pstats.Stats) -> list[tuple[str, float]]:
+    total = max(v[3] for v in stats.stats.values())  # type: ignore[attr-defined]
+    rows = []
+    for label, name, suffix in STAGES:
+        cum = sum(
+            v[3]
+            for (f, _, n), v in stats.stats.items()  # type: ignore[attr-defined]
+            if n == name and f.endswith(suffix)
+        )
+        rows.append((label, cum))
+    rest = total - sum(c for _, c in rows)
+    rows.append(("everything else (event loop, sockets, engagement)", rest))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="5v2")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--policy", default="brnn")
+    ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--cli", action="store_true", help="also time the whole engage command")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    run = asyncio.run(_engagement(args))
+    r, clock = run["result"], run["clock"]
+    sim = r.duration_s
+    ticks = r.loop["ticks"]
+    print(
+        f"{args.scenario} seed {args.seed} {args.policy}: {r.outcome}, {sim:.1f} s simulated, "
+        f"{ticks} ticks, {clock.advances} clock advances, {clock.fired} timers, "
+        f"{clock.tally.sent_total} lockstep datagrams, {clock.lost_datagrams} lost"
+    )
+    print(
+        f"engagement wall {run['wall_s']:.2f} s (sim/wall {sim / run['wall_s']:.1f}x), "
+        f"CPU {run['cpu_s']:.2f} s (sim/CPU {sim / run['cpu_s']:.1f}x), "
+        f"{1e3 * run['wall_s'] / ticks:.1f} ms wall per tick"
+        + (" (profiled)" if args.profile else "")
+    )
+    steps = round(sim / run["sc"].timing.dt_s)
+    bare = _bare_world_s(run["sc"], steps)
+    print(
+        f"baseline: {steps} bare world steps {bare:.2f} s (sim/wall {sim / bare:.1f}x); "
+        f"the engagement costs {run['wall_s'] / bare:.1f}x the bare world"
+    )
+    if "stats" in run:
+        rows = _stages(run["stats"])
+        total = sum(c for _, c in rows)
+        print(f"CPU time by stage (profiled, {total:.2f} s):")
+        for label, cum in rows:
+            print(f"  {label:52s} {cum:6.2f} s {100 * cum / total:5.1f} %")
+    if args.cli:
+        argv = [sys.executable, "-m", "swarmctl.cli", "engage", "--scenario", args.scenario,
+                "--speedup", "max", "--seed", str(args.seed), "--policy", args.policy,
+                "--json"]  # fmt: skip
+        t0 = time.perf_counter()
+        subprocess.run(argv, check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        print(f"whole command (interpreter, imports, engagement): {wall:.2f} s "
+              f"(sim/wall {sim / wall:.1f}x)")
+
+
+if __name__ == "__main__":
+    main()
