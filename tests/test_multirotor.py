@@ -18,6 +18,7 @@ from sitl_helpers import q_from_euler_ned, stream_attitude
 from sitl_mock.mavlink import MockSitl, SitlConfigError
 from sitl_mock.mavlink.dialect import mavlink
 from swarmcore import load_scenario
+from swarmcore.clock import VirtualClock
 from swarmcore.kinematics import VehicleLimits, step_point_mass, thrust_direction
 from swarmcore.multirotor import AirframeConfig, Multirotor, heading_of
 from swarmcore.world import BatchedWorld
@@ -229,26 +230,39 @@ def test_bad_options() -> None:
 
 
 async def test_the_mock_flies_an_attitude_setpoint_as_a_multirotor() -> None:
-    async with open_fleet(dynamics="multirotor", airframe=AirframeConfig(v_top_m_s=12.0)) as (
-        sitl,
-        gcs,
-    ):
-        assert sitl.dynamics is not None and sitl.dynamics.v_top_m_s == 12.0
-        start = sitl.truth().p_pos[0, 0].clone()
-        # Pitch nose down 25 degrees, heading north: a multirotor accelerates north.
-        q = q_from_euler_ned(0.0, math.radians(-25.0), 0.0)
-        task = asyncio.create_task(stream_attitude(gcs, 1, q, 0.62))
+    """On a paced lockstep clock: the world never skips a step on a slow host, and the
+    pymavlink client's real-time setpoints keep up with simulated time."""
+    clock = VirtualClock(max_speedup=2.0)
+    airframe = AirframeConfig(v_top_m_s=12.0)
+    async with open_fleet(
+        dynamics="multirotor", airframe=airframe, speedup=1.0, clock=clock, wait_heartbeat=False
+    ) as (sitl, gcs):
+        clock.start()
         try:
-            custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            while await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, custom, 6, 0) != 0:
-                await asyncio.sleep(0.05)
-            t0 = sitl.sim_time_s
-            while sitl.sim_time_s < t0 + 8.0:
-                await asyncio.sleep(0.05)
+            await gcs.wait_heartbeat(1)
+            assert sitl.dynamics is not None and sitl.dynamics.v_top_m_s == 12.0
+            # Pitch nose down 25 degrees, heading north: a multirotor accelerates north.
+            q = q_from_euler_ned(0.0, math.radians(-25.0), 0.0)
+            task = asyncio.create_task(stream_attitude(gcs, 1, q, 0.62))
+            try:
+                custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                while await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, custom, 6, 0) != 0:
+                    await asyncio.sleep(0.05)
+                start = sitl.truth().p_pos[0, 0].clone()
+                t0 = sitl.sim_time_s
+                while sitl.sim_time_s < t0 + 8.0:
+                    await asyncio.sleep(0.05)
+                # ATTITUDE's body rates are the multirotor's own (FLU to FRD).
+                rates = sitl.dynamics.rates_rad_s[0, 0].tolist()
+                got = sitl.vehicle(1).snapshot.rates_frd_rad_s
+                assert got == pytest.approx((rates[0], -rates[1], -rates[2]), abs=1e-6)
+                moved = sitl.truth().p_pos[0, 0] - start
+                heading = sitl.truth().p_rpy[0, 0, 2]
+            finally:
+                task.cancel()
         finally:
-            task.cancel()
-        moved = sitl.truth().p_pos[0, 0] - start
-        assert float(moved[1]) > 20.0  # north is +y in ENU
-        assert abs(float(moved[0])) < 0.3 * float(moved[1])
-        heading = sitl.truth().p_rpy[0, 0, 2]
-        assert abs(math.remainder(float(heading) - math.pi / 2, 2 * math.pi)) < 0.2
+            await clock.stop()
+    assert sitl.skipped_steps == 0
+    assert float(moved[1]) > 40.0  # north is +y in ENU (4.6 m/s^2 at 25 degrees)
+    assert abs(float(moved[0])) < 0.3 * float(moved[1])
+    assert abs(math.remainder(float(heading) - math.pi / 2, 2 * math.pi)) < 0.2

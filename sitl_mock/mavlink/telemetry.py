@@ -224,6 +224,11 @@ def world_snapshots(
     else:
         d = rpy - prev_rpy
         rates = (torch.remainder(d + math.pi, 2 * math.pi) - math.pi) / w.dt_s
+    if w.multirotor is not None:  # its own body rates, FLU to FRD
+        flip = torch.tensor([1.0, -1.0, -1.0], dtype=rates.dtype)
+        rates = torch.cat(
+            (w.multirotor.rates_rad_s[0].to(rates.dtype) * flip, rates[len(w.p_pos[0]) :])
+        )
     pos_t = torch.cat((w.p_pos[0], w.e_pos[0])).double().numpy()
     # pymap3d on arrays: one vectorised WGS-84 conversion per step, not one per vehicle.
     lat_a, lon_a, alt_a = pymap3d.enu2geodetic(
