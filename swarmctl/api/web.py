@@ -57,6 +57,8 @@ DEFAULT_RATE_HZ = 5.0
 DEFAULT_DROP_AFTER = 20
 #: events a frame carries (the most recent)
 FRAME_EVENTS = 40
+#: a frame is not started when the next tick is due sooner than this (wall seconds)
+TICK_GUARD_S = 0.01
 #: the loop's tick latency p99 in a frame is over this many recent ticks
 RECENT_TICKS = 500
 
@@ -96,6 +98,7 @@ class FeedStats:
     dropped: int = 0  # viewers dropped for not draining
     skipped: int = 0  # frames a slow viewer never got (a newer one replaced them)
     build_ms_max: float = 0.0
+    build_ms_total: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -103,6 +106,7 @@ class FeedStats:
             "viewers_total": self.viewers_total,
             "dropped": self.dropped,
             "skipped": self.skipped,
+            "build_ms_mean": round(self.build_ms_total / self.frames, 3) if self.frames else None,
             "build_ms_max": round(self.build_ms_max, 3),
         }
 
@@ -163,9 +167,25 @@ class WebFeed:
             if not self.viewers:
                 continue
             try:
+                await self._between_ticks()
                 self.publish()
             except Exception:  # the view's problem must never reach the engagement
                 log.exception("web view frame failed")
+
+    async def _between_ticks(self) -> None:
+        """When the next tick is due within ``TICK_GUARD_S``, wait until just after it:
+        a frame is built in the gap after a tick, not across a tick's wake-up."""
+        slot = self._slot
+        if slot is None or slot[0] is not self.host.bridge:
+            return
+        bridge, _state, t_tick = slot
+        clock = bridge.clock
+        speedup = getattr(clock, "speedup", None)
+        if not isinstance(speedup, float) or not math.isfinite(speedup):
+            return  # a virtual (lockstep) clock: no wall-time schedule to keep out of
+        until_s = (t_tick + bridge.controller.period_s - clock.now()) / speedup
+        if 0.0 < until_s < TICK_GUARD_S:
+            await asyncio.sleep(until_s + 0.001)
 
     def publish(self) -> bytes:
         """Build one frame and offer it to every viewer (drop the stalled ones)."""
@@ -178,7 +198,9 @@ class WebFeed:
                 self.stats.skipped += 1
             if v.skipped_in_row >= self.drop_after:
                 self._drop(v)
-        self.stats.build_ms_max = max(self.stats.build_ms_max, (time.perf_counter() - t0) * 1e3)
+        build_ms = (time.perf_counter() - t0) * 1e3
+        self.stats.build_ms_total += build_ms
+        self.stats.build_ms_max = max(self.stats.build_ms_max, build_ms)
         return data
 
     def close(self) -> None:
