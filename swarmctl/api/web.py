@@ -35,7 +35,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from fastapi.staticfiles import StaticFiles
@@ -308,7 +307,7 @@ class WebFeed:
             "deadline_misses": st.deadline_misses,
             "overruns": st.overruns,
             "policy_errors": st.policy_errors,
-            "latency_ms_p99": round(float(np.percentile(recent, 99)), 3) if recent else None,
+            "latency_ms_p99": round(_p99(recent), 3) if recent else None,
             "speedup": bridge.clock.speedup,
         }
 
@@ -356,6 +355,16 @@ class WebFeed:
 
     def as_dict(self) -> dict[str, Any]:
         return {"rate_hz": self.rate_hz, "viewers": len(self.viewers), **self.stats.as_dict()}
+
+
+def _p99(xs: list[float]) -> float:
+    """The 99th percentile, interpolated as ``numpy.percentile`` does (a sort of a few
+    hundred floats: a tenth of numpy's cost on a list this short)."""
+    s = sorted(xs)
+    k = (len(s) - 1) * 0.99
+    lo = int(k)
+    hi = min(lo + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (k - lo)
 
 
 def _arena(sc: Any, bridge: Bridge | None) -> dict[str, Any]:
