@@ -56,8 +56,9 @@ DEFAULT_RATE_HZ = 5.0
 DEFAULT_DROP_AFTER = 20
 #: events a frame carries (the most recent)
 FRAME_EVENTS = 40
-#: a frame is not started when the next tick is due sooner than this (wall seconds)
-TICK_GUARD_S = 0.01
+#: a frame is built in the first part of a control period only: when the next tick is
+#: due within this fraction of the period, the frame waits until just after that tick
+TICK_GUARD = 0.5
 #: the loop's tick latency p99 in a frame is over this many recent ticks
 RECENT_TICKS = 500
 
@@ -172,8 +173,9 @@ class WebFeed:
                 log.exception("web view frame failed")
 
     async def _between_ticks(self) -> None:
-        """When the next tick is due within ``TICK_GUARD_S``, wait until just after it:
-        a frame is built in the gap after a tick, not across a tick's wake-up."""
+        """A frame is built in the gap after a tick, never across a tick's wake-up: when
+        the next tick is due within ``TICK_GUARD`` of a period, wait until just after
+        it (its timer is earlier than ours, so the loop runs the tick first)."""
         slot = self._slot
         if slot is None or slot[0] is not self.host.bridge:
             return
@@ -182,9 +184,10 @@ class WebFeed:
         speedup = getattr(clock, "speedup", None)
         if not isinstance(speedup, float) or not math.isfinite(speedup):
             return  # a virtual (lockstep) clock: no wall-time schedule to keep out of
-        until_s = (t_tick + bridge.controller.period_s - clock.now()) / speedup
-        if 0.0 < until_s < TICK_GUARD_S:
-            await asyncio.sleep(until_s + 0.001)
+        period_s = bridge.controller.period_s
+        until_s = (t_tick + period_s - clock.now()) / speedup
+        if -period_s / speedup < until_s < TICK_GUARD * period_s / speedup:
+            await asyncio.sleep(max(until_s, 0.0) + 0.001)
 
     def publish(self) -> bytes:
         """Build one frame and offer it to every viewer (drop the stalled ones)."""
