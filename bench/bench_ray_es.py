@@ -1,14 +1,22 @@
 """ES generations per minute on 3v1-fan: single process against Ray with 1 and 2 workers.
 
-Three runs of the same fine-tuning (same seed, population, episodes, one torch thread per
-process) in one invocation: in this process, on a local Ray runtime with one worker (one
-slice per generation), and with two (two slices). Reported: seconds per generation (the
-median of the timed generations; the first generation, which pays the workers' imports,
-and the greedy probes are left out), generations per minute, the ratios the issue sets
-targets for (Ray x1 within 10 % of single; x2 at least 1.6 times x1), the load average,
-and whether the three runs wrote the same metrics and the same final weights.
+One fine-tuning run (same seed, population, episodes, one torch thread per process)
+whose generations are flown in turn by the three configurations: in this process, on a
+local Ray runtime with one worker (one slice per generation), and with two (two
+slices). Rounds of three generations, the order rotated each round (single, x1, x2;
+x1, x2, single; x2, single, x1; ...), so that a machine shared with other work loads
+the three alike: a run after a run would compare the load of one stretch of time with
+another's. The first generation, which pays the imports, and the greedy probes (before
+and after only) are not timed.
 
-    .venv/bin/python bench/bench_ray_es.py --generations 4
+Reported: seconds per generation of each configuration (median, and each), generations
+per minute, the ratios the issue sets targets for (Ray x1 within 10 % of single; x2 at
+least 1.6 times x1), both as the ratio of the medians and as the median over rounds of
+the ratio within a round, the load average at each round, and whether the interleaved
+run wrote the same metrics and final weights as a run flown in this process alone (the
+claim that the executor changes nothing; ``--no-check`` skips that run).
+
+    .venv/bin/python bench/bench_ray_es.py --rounds 3
 """
 
 from __future__ import annotations
@@ -20,7 +28,10 @@ import os
 import statistics
 import sys
 import tempfile
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -32,8 +43,51 @@ from policy.executor import Executor, LocalExecutor, RayExecutor
 from policy.learned import shipped_checkpoint
 from swarmcore.scenario import load_scenario
 
+CONFIGS = ("single", "ray x1", "ray x2")
 
-def run(cfg: ESConfig, executor: Executor, out: Path) -> tuple[list[float], list[dict], dict]:
+
+def _timed(job: tuple[Callable[[Any, Any], Any], Any], task: Any) -> tuple[Any, float]:
+    """``fn(shared, task)`` and the CPU seconds its process spent on it (where it ran)."""
+    fn, shared = job
+    c = time.process_time()
+    out = fn(shared, task)
+    return out, time.process_time() - c
+
+
+class Rotating:
+    """An executor flying generation ``g`` (its ``g``-th ``map``) on ``plan[g]``, and
+    the CPU time of each of its tasks."""
+
+    def __init__(self, execs: dict[str, Executor], plan: list[str]) -> None:
+        self.execs, self.plan, self.g = execs, plan, 0
+        self.workers = execs[plan[0]].workers
+        self.loads: list[float] = []  # the 1-minute load average as each generation ends
+        self.cpu: list[list[float]] = []  # per generation: each task's CPU seconds
+
+    def map(
+        self,
+        fn: Callable[[Any, Any], Any],
+        shared: Any,
+        tasks: Sequence[Any],
+        *,
+        on_done: Callable[[int], None] | None = None,
+    ) -> list[Any]:
+        if self.g >= len(self.plan):
+            raise RuntimeError("more generations than planned")
+        done = self.execs[self.plan[self.g]].map(_timed, (fn, shared), tasks, on_done=on_done)
+        out = [r for r, _ in done]
+        self.cpu.append([c for _, c in done])
+        self.loads.append(os.getloadavg()[0])
+        self.g += 1
+        if self.g < len(self.plan):
+            self.workers = self.execs[self.plan[self.g]].workers  # read before the next map
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+def run(cfg: ESConfig, executor: Any, out: Path) -> tuple[list[float], list[dict], dict]:
     sc = load_scenario("3v1-fan")
     final = es_finetune(cfg, sc, out, executor=executor).parent / "final.safetensors"
     rows = list(csv.DictReader((out / "metrics.csv").open()))
@@ -53,66 +107,107 @@ def _warm(_: None, seconds: float) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--generations", type=int, default=4, help="per run, the first untimed")
+    ap.add_argument("--rounds", type=int, default=3, help="timed generations per configuration")
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-check", action="store_true", help="skip the single-process run")
     args = ap.parse_args()
-    if args.generations < 3:
-        ap.error("--generations must be at least 3 (the first is not timed)")
+    if args.rounds < 1:
+        ap.error("--rounds must be at least 1")
     torch.set_num_threads(1)
-    init = shipped_checkpoint("brnn", "3v1-fan")
+    # generation 1 (untimed) in this process, then the rounds, each order rotated by one
+    plan = ["single"]
+    for r in range(args.rounds):
+        plan += [CONFIGS[(r + k) % 3] for k in range(3)]
     cfg = ESConfig(
-        init=str(init),
+        init=str(shipped_checkpoint("brnn", "3v1-fan")),
         seed=args.seed,
         threads=1,
         population=args.population,
         episodes=args.episodes,
-        generations=args.generations,
-        probe_every=10 * args.generations,  # probes only before and after: not timed
+        generations=len(plan),
+        probe_every=10 * len(plan),  # probes only before and after: not timed
         probe_episodes=8,
     )
     load_before = os.getloadavg()
-    results = {}
+    t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp:
-        results["single"] = run(cfg, LocalExecutor(), Path(tmp) / "single")
-        print(f"single: {results['single'][0]}", flush=True)
         with RayExecutor(workers=2, threads=1) as two:  # one runtime of 2 CPUs for both
             two.map(_warm, None, [2.0, 2.0])  # both workers import torch and swarmctl now
             one = RayExecutor(workers=1, threads=1)  # joins it, one slice per generation
-            results["ray x1"] = run(cfg, one, Path(tmp) / "ray1")
-            print(f"ray x1: {results['ray x1'][0]}", flush=True)
-            results["ray x2"] = run(cfg, two, Path(tmp) / "ray2")
-            print(f"ray x2: {results['ray x2'][0]}", flush=True)
+            rot = Rotating({"single": LocalExecutor(), "ray x1": one, "ray x2": two}, plan)
+            per_gen, rows, weights = run(cfg, rot, Path(tmp) / "interleaved")
+        wall_interleaved = time.monotonic() - t0
+        load_mid = os.getloadavg()
+        same: bool | None = None
+        if not args.no_check:
+            _, base_rows, base_w = run(cfg, LocalExecutor(), Path(tmp) / "single")
+            same = (
+                rows == base_rows
+                and weights.keys() == base_w.keys()
+                and all(torch.equal(weights[k], base_w[k]) for k in weights)
+            )
     load_after = os.getloadavg()
 
-    base_rows, base_w = results["single"][1], results["single"][2]
-    same = all(
-        rows == base_rows
-        and w.keys() == base_w.keys()
-        and all(torch.equal(w[k], base_w[k]) for k in w)
-        for _, rows, w in results.values()
-    )
-    med = {k: statistics.median(v[0]) for k, v in results.items()}
+    each: dict[str, list[float]] = {c: [] for c in CONFIGS}
+    for g, s in enumerate(per_gen, start=1):  # per_gen[0] is generation 2 = plan[1]
+        each[plan[g]].append(s)
+    timed = {c: statistics.median(v) for c, v in each.items()}
+    # per round: x1 / single and x1 / x2, within the round's three generations
+    r_single, r_two = [], []
+    for r in range(args.rounds):
+        by = {plan[1 + 3 * r + k]: per_gen[3 * r + k] for k in range(3)}
+        r_single.append(by["ray x1"] / by["single"])
+        r_two.append(by["ray x1"] / by["ray x2"])
     print(
         f"\n3v1-fan ES, population {args.population} (+1 centre) x {args.episodes} episodes, "
-        f"{args.generations - 1} timed generations per run, 1 torch thread per process"
+        f"1 torch thread per process; {args.rounds} rounds, generations flown in turn "
+        f"({', '.join(plan[1:])}); interleaved run {wall_interleaved:.0f} s"
     )
-    print("| run | s / generation (median) | generations / min | each |")
+    print("| run | s / generation (median) | generations / min | each (in round order) |")
     print("|---|---:|---:|---|")
-    for k, v in results.items():
-        each = ", ".join(f"{x:.1f}" for x in v[0])
-        print(f"| {k} | {med[k]:.2f} | {60 / med[k]:.2f} | {each} |")
-    r1 = med["ray x1"] / med["single"]
-    r2 = med["ray x1"] / med["ray x2"]
-    print(f"ray x1 / single time per generation: {r1:.3f} (target <= 1.10: "
-          f"{'met' if r1 <= 1.10 else 'NOT met'})")
-    print(f"ray x2 speed-up over ray x1: {r2:.2f}x (target >= 1.6: "
-          f"{'met' if r2 >= 1.6 else 'NOT met'})")
-    print(f"same metrics and final weights in all three runs: {same}")
-    print(f"load average (1, 5, 15 min) before {load_before}, after {load_after}; "
-          f"{os.cpu_count()} CPUs")
-    if not same:
+    for c in CONFIGS:
+        print(f"| {c} | {timed[c]:.2f} | {60 / timed[c]:.2f} | "
+              f"{', '.join(f'{x:.1f}' for x in each[c])} |")
+    m1 = timed["ray x1"] / timed["single"]
+    m2 = timed["ray x1"] / timed["ray x2"]
+    q1, q2 = statistics.median(r_single), statistics.median(r_two)
+    print(f"ray x1 / single time per generation: {m1:.3f} of the medians, {q1:.3f} median of "
+          f"rounds ({', '.join(f'{x:.2f}' for x in r_single)}); target <= 1.10: "
+          f"{'met' if max(m1, q1) <= 1.10 else 'NOT met'}")
+    print(f"ray x2 speed-up over ray x1: {m2:.2f}x of the medians, {q2:.2f}x median of rounds "
+          f"({', '.join(f'{x:.2f}' for x in r_two)}); target >= 1.6: "
+          f"{'met' if min(m2, q2) >= 1.6 else 'NOT met'}")
+    # CPU seconds per generation: the one task of single and x1, the larger slice of x2
+    # (what bounds a generation on two free cores) and the sum of its slices.
+    cpu = {c: [] for c in CONFIGS}
+    cpu_sum = []
+    for g in range(1, len(plan)):
+        cpu[plan[g]].append(max(rot.cpu[g]))
+        if plan[g] == "ray x2":
+            cpu_sum.append(sum(rot.cpu[g]))
+    cm = {c: statistics.median(v) for c, v in cpu.items()}
+    print(
+        f"CPU s per generation (median; a task's process CPU time where it ran): single "
+        f"{cm['single']:.2f}, ray x1 {cm['ray x1']:.2f}, ray x2 larger slice "
+        f"{cm['ray x2']:.2f} (both slices {statistics.median(cpu_sum):.2f}); share of a CPU "
+        f"the generation got (task CPU / generation wall): single "
+        f"{cm['single'] / timed['single']:.2f}, ray x1 {cm['ray x1'] / timed['ray x1']:.2f}, "
+        f"ray x2 {statistics.median(cpu_sum) / timed['ray x2']:.2f} (of 2)"
+    )
+    print(
+        f"CPU-time bound (a generation on free cores, dispatch not counted): ray x1 / "
+        f"single {cm['ray x1'] / cm['single']:.3f}, ray x2 over ray x1 "
+        f"{cm['ray x1'] / cm['ray x2']:.2f}x"
+    )
+    print(f"the interleaved run wrote the same metrics and final weights as a run in this "
+          f"process alone: {'not checked' if same is None else same}")
+    print(f"load average (1, 5, 15 min) before {tuple(round(x, 2) for x in load_before)}, "
+          f"after the interleaved run {tuple(round(x, 2) for x in load_mid)}, at the end "
+          f"{tuple(round(x, 2) for x in load_after)}; 1-minute load as each generation ended "
+          f"{', '.join(f'{x:.1f}' for x in rot.loads)}; {os.cpu_count()} CPUs")
+    if same is False:
         sys.exit(1)
 
 
