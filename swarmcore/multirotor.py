@@ -51,6 +51,9 @@ YAW_P_1_S = 4.5
 RATE_TAU_S = 0.05
 # Tilt errors beyond this get no yaw correction at all (thrust-vector priority).
 YAW_FADE_RAD = math.radians(30.0)
+#: The longest integration substep (0.4 of the rate loop's time constant): a world step
+#: of 0.1 s is flown in five.
+MAX_SUBSTEP_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -149,7 +152,7 @@ class Multirotor:
         self.wind_enu_m_s = torch.zeros(*shape, 3, dtype=dtype, device=device)
         #: the attitude setpoint's heading ``(B, N)``; None holds the current heading
         self.yaw_sp_rad: torch.Tensor | None = None
-        #: the last step's tilt error (rad), for tracking statistics
+        #: the tilt error (rad) after the last step, for tracking statistics
         self.tilt_error_rad = torch.zeros(*shape, dtype=dtype, device=device)
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
@@ -181,70 +184,81 @@ class Multirotor:
         noise: torch.Tensor | None,
         **_: object,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One step; returns new ``(pos, vel, body z, heading)`` (``step_point_mass``'s
-        contract). ``noise``: standard normal of ``vel``'s shape, drives the gusts."""
+        """One step of ``dt_s``, integrated in substeps of at most ``MAX_SUBSTEP_S`` (the
+        rate loop's 0.05 s would not survive a 0.1 s world step); returns new ``(pos,
+        vel, body z, heading)`` (``step_point_mass``'s contract). ``noise``: standard
+        normal of ``vel``'s shape, drives the gusts (one draw per step)."""
         af = self.airframe
         action = limits.bounds.clamp(action)
         z_sp = thrust_direction(action[..., 0], action[..., 1])
         yaw_sp = self.yaw_sp_rad if self.yaw_sp_rad is not None else yaw
-        rot = body_axes(thrust_dir, yaw)
-        rot_t = rot.transpose(-1, -2)
-        z_b = rot[..., :, 2]
-
-        # Attitude loop: tilt first, heading within what the tilt error leaves.
-        axis = torch.linalg.cross(z_b, z_sp, dim=-1)
-        sin_a = torch.linalg.vector_norm(axis, dim=-1)
-        tilt_err = torch.atan2(sin_a, (z_b * z_sp).sum(-1))
-        self.tilt_error_rad = tilt_err
-        axis_b = (rot_t @ (axis / sin_a.clamp_min(1e-9).unsqueeze(-1)).unsqueeze(-1)).squeeze(-1)
-        rate_xy = ANGLE_P_1_S * tilt_err.unsqueeze(-1) * axis_b[..., :2]
-        xy_norm = torch.linalg.vector_norm(rate_xy, dim=-1, keepdim=True)
-        rate_xy = rate_xy * (af.rate_max_rad_s / xy_norm.clamp_min(af.rate_max_rad_s))
-        weight = (1.0 - tilt_err / YAW_FADE_RAD).clamp(0.0, 1.0)
-        yaw_rate = (YAW_P_1_S * _wrap(yaw_sp - yaw)).clamp(
-            -af.yaw_rate_max_rad_s, af.yaw_rate_max_rad_s
-        ) * weight
-        rate_sp = torch.cat((rate_xy, yaw_rate.unsqueeze(-1)), dim=-1)
-
-        # Rate loop under the angular-acceleration limits.
-        acc = (rate_sp - self.rates_rad_s) / RATE_TAU_S
-        acc_max = torch.tensor(
-            [af.accel_rp_max_rad_s2, af.accel_rp_max_rad_s2, af.accel_yaw_max_rad_s2],
-            dtype=acc.dtype,
-            device=acc.device,
-        )
-        acc = torch.maximum(torch.minimum(acc, acc_max), -acc_max)
-        self.rates_rad_s = self.rates_rad_s + acc * dt_s
-        new_rot = rot @ _rodrigues(self.rates_rad_s * dt_s)
-        new_z = new_rot[..., :, 2]
-        new_z = new_z / torch.linalg.vector_norm(new_z, dim=-1, keepdim=True)
-        new_yaw = heading_of(new_rot)
-
-        # Motors: the autopilot's linearisation, the airframe's curve, the motor lag.
-        n_max = limits.n_max
-        demand = (action[..., 2] / n_max).clamp(0.0, 1.0)
-        produced = thrust_curve(_actuator_for(demand, af.thrust_expo_param), af.thrust_expo)
-        target = produced * n_max
-        tau = torch.where(target > self.thrust_n, af.motor_tau_up_s, af.motor_tau_down_s)
-        self.thrust_n = self.thrust_n + (target - self.thrust_n) * (1.0 - torch.exp(-dt_s / tau))
-
-        # Gusts (Ornstein-Uhlenbeck air velocity) and quadratic drag on the air speed.
+        # Gusts (Ornstein-Uhlenbeck air velocity, exact over the step).
         if noise is not None and af.gust_sigma_m_s > 0.0:
             a = math.exp(-dt_s / af.gust_tau_s)
             self.wind_enu_m_s = (
                 a * self.wind_enu_m_s + af.gust_sigma_m_s * math.sqrt(1.0 - a * a) * noise
             )
-        air = vel - self.wind_enu_m_s
-        drag = -self.drag_1_m * torch.linalg.vector_norm(air, dim=-1, keepdim=True) * air
-        acc_lin = GRAVITY_M_S2 * self.thrust_n.unsqueeze(-1) * new_z + drag
-        acc_lin[..., 2] -= GRAVITY_M_S2
-        new_vel = vel + acc_lin * dt_s
-        new_pos = pos + new_vel * dt_s
-        z = new_pos[..., 2]
+        # Motors: the autopilot's linearisation, then the airframe's real curve.
+        n_max = limits.n_max
+        demand = (action[..., 2] / n_max).clamp(0.0, 1.0)
+        target = thrust_curve(_actuator_for(demand, af.thrust_expo_param), af.thrust_expo) * n_max
+        acc_max = torch.tensor(
+            [af.accel_rp_max_rad_s2, af.accel_rp_max_rad_s2, af.accel_yaw_max_rad_s2],
+            dtype=vel.dtype,
+            device=vel.device,
+        )
+        n_sub = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
+        h = dt_s / n_sub
+        rot = body_axes(thrust_dir, yaw)
+        for _ in range(n_sub):
+            rot = self._attitude(rot, z_sp, yaw_sp, acc_max, h)
+            tau = torch.where(target > self.thrust_n, af.motor_tau_up_s, af.motor_tau_down_s)
+            self.thrust_n = self.thrust_n + (target - self.thrust_n) * (1.0 - torch.exp(-h / tau))
+            air = vel - self.wind_enu_m_s
+            drag = -self.drag_1_m * torch.linalg.vector_norm(air, dim=-1, keepdim=True) * air
+            acc_lin = GRAVITY_M_S2 * self.thrust_n.unsqueeze(-1) * rot[..., :, 2] + drag
+            acc_lin[..., 2] -= GRAVITY_M_S2
+            vel = vel + acc_lin * h
+            pos = pos + vel * h
+        new_z = rot[..., :, 2] / torch.linalg.vector_norm(rot[..., :, 2], dim=-1, keepdim=True)
+        new_yaw = heading_of(rot)
+        self.tilt_error_rad = torch.acos((new_z * z_sp).sum(-1).clamp(-1.0, 1.0))
+        pos, vel = pos.clone(), vel.clone()
+        z = pos[..., 2]
         below, above = z < alt_band_m[0], z > alt_band_m[1]
-        new_pos[..., 2] = z.clamp(alt_band_m[0], alt_band_m[1])
-        vz = new_vel[..., 2]
-        new_vel[..., 2] = torch.where(
+        pos[..., 2] = z.clamp(alt_band_m[0], alt_band_m[1])
+        vz = vel[..., 2]
+        vel[..., 2] = torch.where(
             below, vz.clamp_min(0.0), torch.where(above, vz.clamp_max(0.0), vz)
         )
-        return new_pos, new_vel, new_z, new_yaw
+        return pos, vel, new_z, new_yaw
+
+    def _attitude(
+        self,
+        rot: torch.Tensor,
+        z_sp: torch.Tensor,
+        yaw_sp: torch.Tensor,
+        acc_max: torch.Tensor,
+        h: float,
+    ) -> torch.Tensor:
+        """One substep of the attitude and rate loops; the new body rotation."""
+        af = self.airframe
+        z_b = rot[..., :, 2]
+        # Attitude loop: tilt first, heading within what the tilt error leaves.
+        axis = torch.linalg.cross(z_b, z_sp, dim=-1)
+        sin_a = torch.linalg.vector_norm(axis, dim=-1)
+        tilt_err = torch.atan2(sin_a, (z_b * z_sp).sum(-1))
+        unit = axis / sin_a.clamp_min(1e-9).unsqueeze(-1)
+        axis_b = (rot.transpose(-1, -2) @ unit.unsqueeze(-1)).squeeze(-1)
+        rate_xy = ANGLE_P_1_S * tilt_err.unsqueeze(-1) * axis_b[..., :2]
+        xy_norm = torch.linalg.vector_norm(rate_xy, dim=-1, keepdim=True)
+        rate_xy = rate_xy * (af.rate_max_rad_s / xy_norm.clamp_min(af.rate_max_rad_s))
+        weight = (1.0 - tilt_err / YAW_FADE_RAD).clamp(0.0, 1.0)
+        yaw_err = _wrap(yaw_sp - heading_of(rot))
+        yaw_rate = (YAW_P_1_S * yaw_err).clamp(-af.yaw_rate_max_rad_s, af.yaw_rate_max_rad_s)
+        rate_sp = torch.cat((rate_xy, (yaw_rate * weight).unsqueeze(-1)), dim=-1)
+        # Rate loop under the angular-acceleration limits.
+        acc = (rate_sp - self.rates_rad_s) / RATE_TAU_S
+        acc = torch.maximum(torch.minimum(acc, acc_max), -acc_max)
+        self.rates_rad_s = self.rates_rad_s + acc * h
+        return rot @ _rodrigues(self.rates_rad_s * h)

@@ -108,6 +108,29 @@ def test_yaw_slews_at_its_limit_while_the_tilt_is_tracked() -> None:
     assert yaws[-1] == pytest.approx(math.pi * 0.9, abs=0.05)
 
 
+def test_the_world_step_does_not_change_the_flight() -> None:
+    """A 0.1 s world step (the scenarios', the mock's) flies as 0.01 s steps do: the
+    model substeps its fast loops (a 0.05 s rate loop stepped at 0.1 s oscillates)."""
+    limits = _limits()
+    ends = []
+    for dt in (0.1, 0.01):
+        model = Multirotor((1, 1), limits, AirframeConfig(gust_sigma_m_s=0.0))
+        pos, vel = torch.tensor([[[0.0, 0.0, 100.0]]]), torch.zeros(1, 1, 3)
+        z, yaw = torch.tensor([[[0.0, 0.0, 1.0]]]), torch.zeros(1, 1)
+        model.yaw_sp_rad = torch.tensor([[2.0]])
+        errs = []
+        for k in range(round(6.0 / dt)):
+            az = 0.5 if k * dt < 3.0 else 2.5  # a reversal half-way
+            action = _level_at_tilt(0.6, az)
+            pos, vel, z, yaw = model.step(pos, vel, z, yaw, action, limits, dt, BAND, None)
+            errs.append(float(model.tilt_error_rad[0, 0]))
+        ends.append((pos, vel, yaw, errs[-1]))
+        assert max(errs[round(1.0 / dt) : round(3.0 / dt)]) < math.radians(1.0)
+    (p1, v1, y1, e1), (p2, v2, y2, e2) = ends
+    assert torch.allclose(v1, v2, atol=0.3) and torch.allclose(p1, p2, atol=2.0)
+    assert abs(float(y1 - y2)) < 0.05 and max(e1, e2) < math.radians(1.0)
+
+
 def statistics_mean(xs: list[float]) -> float:
     return sum(xs) / len(xs)
 
@@ -158,11 +181,13 @@ def test_a_world_reset_puts_the_multirotor_back_in_hover() -> None:
     world = BatchedWorld(sc, 3, seed=1, dynamics="multirotor")
     mr = world.multirotor
     assert mr is not None and mr.rates_rad_s.shape == (3, sc.n_pursuers, 3)
-    for _ in range(20):
-        world.step(torch.tensor([[[0.6, 1.0, 1.8]] * sc.n_pursuers] * 3))
+    for k in range(20):  # a turn at the end: the body still rotating
+        world.step(torch.tensor([[[0.6, 1.0 if k < 19 else 2.5, 1.8]] * sc.n_pursuers] * 3))
     assert float(mr.rates_rad_s.abs().max()) > 0.1 and float(mr.thrust_n.max()) > 1.2
+    assert float(mr.wind_enu_m_s.abs().max()) > 0.0  # the world's noise drives the gusts
     world.reset(torch.tensor([False, True, False]))
     assert float(mr.rates_rad_s[1].abs().max()) == 0.0 and bool((mr.thrust_n[1] == 1.0).all())
+    assert float(mr.wind_enu_m_s[1].abs().max()) == 0.0
     assert float(mr.rates_rad_s[0].abs().max()) > 0.1
 
 
