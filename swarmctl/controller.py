@@ -8,10 +8,13 @@ trained at.
 
 Each tick builds the policy's :class:`~swarmcore.world.TeamState` from telemetry, runs
 ``policy.act`` under ``torch.inference_mode``, clamps to the pursuer's action bounds and
-encodes one SET_ATTITUDE_TARGET per streaming pursuer: quaternion NED <- FRD with body z
-along the commanded thrust direction and yaw = ``a_psi``, collective thrust =
-``a_n * hover_thrust`` clamped to 0..1, body rates ignored by the type mask. A policy that
-raises or returns non-finite actions is replaced for that tick by the rule-based pursuer.
+encodes one SET_ATTITUDE_TARGET per streaming pursuer (``attitude_targets``): the
+quaternion NED <- FRD with body z along the commanded thrust direction about a **held
+heading**, and the collective thrust in the autopilot's own units, body rates ignored by
+the type mask. A policy that raises or returns non-finite actions is replaced for that
+tick by the rule-based pursuer.
+
+(Why the heading is held and how the thrust maps: :mod:`swarmctl.controller_attitude`.)
 
 ``swap_policy`` takes effect at the next tick boundary (the REST hot-swap builds on it).
 
@@ -40,9 +43,9 @@ import torch
 from policy.base import Policy
 from policy.heuristic import HeuristicPursuer
 from swarmcore.clock import Clock
-from swarmcore.frames import q_ned_from_thrust_dir_np
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
+from swarmctl.controller_attitude import attitude_targets
 from swarmctl.membership import Membership, Status
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyConfig, SafetyLayer
@@ -154,6 +157,13 @@ class Controller:
         self._hover = np.full(n_p, self._hover_default)
         self._min_elev_default = float(self.bounds.low()[0])
         self._min_elev_rad = np.full(n_p, self._min_elev_default)
+        #: the heading each streaming pursuer holds (ENU rad; NaN: its current one)
+        self._heading_rad = np.full(n_p, np.nan)
+        #: ArduPilot's ATC_ANGLE_BOOST: the autopilot divides the thrust by cos(tilt)
+        self._angle_boost = np.zeros(n_p, dtype=bool)
+        #: "hold" (the heading held, see the module doc) or "thrust" (yaw = a_psi, the old
+        #: mapping, kept for bench_attitude's comparison)
+        self.heading_mode = "hold"
 
     # ------------------------------------------------------------------ control
     def swap_policy(self, policy: Policy) -> None:
@@ -162,6 +172,16 @@ class Controller:
 
     def set_hover_thrust(self, sysid: int, hover_thrust: float) -> None:
         self._hover[self.telemetry.pursuer_ids.index(sysid)] = hover_thrust
+
+    def set_angle_boost(self, sysid: int, enabled: bool) -> None:
+        """Whether ``sysid`` boosts its thrust by 1/cos(tilt) itself (ArduPilot's
+        ATC_ANGLE_BOOST): the bridge then sends the thrust times that cosine."""
+        self._angle_boost[self.telemetry.pursuer_ids.index(sysid)] = enabled
+
+    def held_heading_deg(self, sysid: int) -> float | None:
+        """The heading ``sysid`` holds while streamed (ENU degrees; None: not streamed)."""
+        h = self._heading_rad[self.telemetry.pursuer_ids.index(sysid)]
+        return None if math.isnan(h) else math.degrees(h)
 
     def set_tilt_limit(self, sysid: int, tilt_max_deg: float) -> None:
         """The vehicle's own tilt limit: its commanded tilt is clipped to the smaller of
@@ -181,7 +201,8 @@ class Controller:
         state = self.telemetry.team_state(
             np.ones(len(self.telemetry.pursuer_ids), dtype=bool), self.e_active, 0.0
         )
-        _attitude_targets(self._actions(state), self._hover)
+        n_p = len(self.telemetry.pursuer_ids)
+        attitude_targets(self._actions(state), self._hover, np.zeros(n_p), self._angle_boost)
         st = self.stats
         st.policy_errors = st.policy_exceptions = st.policy_nonfinite = 0
         st.policy_out_of_bounds = 0
@@ -226,12 +247,22 @@ class Controller:
         self.members.release(sysid, reason, self.clock.now())
 
     def start_streaming(self, *sysids: int) -> None:
+        """Setpoints to ``sysids`` from this tick on, each about the heading it has now
+        (held until its stream stops)."""
+        ids = self.telemetry.pursuer_ids
+        yaw = self.telemetry.rpy_enu_rad[0][:, 2]
         for s in sysids:
+            if not self.members.is_streaming(s):
+                self._heading_rad[ids.index(s)] = yaw[ids.index(s)]
             self.members.start_streaming(s)
 
     def stop_streaming(self, sysid: int | None = None) -> None:
         """No more setpoints to ``sysid`` (None: to anyone)."""
         self.members.stop_streaming(sysid)
+        if sysid is None:
+            self._heading_rad[:] = np.nan
+        else:
+            self._heading_rad[self.telemetry.pursuer_ids.index(sysid)] = np.nan
 
     def capture(self, slot: int) -> None:
         """Target ``slot`` is captured: it stops playing."""
@@ -343,6 +374,7 @@ class Controller:
         # setpoints, so a short telemetry gap does not trip its setpoint-loss failsafe.
         yaw = tel.rpy_enu_rad[0][:, 2]
         level = np.stack((np.full_like(yaw, math.pi / 2), yaw, np.ones_like(yaw)), -1)
+        heading = np.where(np.isnan(self._heading_rad), yaw, self._heading_rad)
         if self.engaged:
             safe = self.safety.apply_np(
                 tel.pos_enu_m[0], tel.vel_enu_m_s[0], active, self._actions(state)
@@ -352,7 +384,7 @@ class Controller:
             act[:, 0] = np.maximum(act[:, 0], self._min_elev_rad)
         else:
             act = level
-        self._send(act)
+        self._send(act, heading)
         self.stats.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
         self.stats.ticks += 1
         if self.listeners:
@@ -360,11 +392,13 @@ class Controller:
             for listener in self.listeners:
                 listener(state, act_t, now)
 
-    def _send(self, act: np.ndarray) -> None:
+    def _send(self, act: np.ndarray, heading: np.ndarray) -> None:
         members = self.members
         if not members.is_streaming_any():
             return
-        q, thrust = _attitude_targets(act, self._hover)
+        if self.heading_mode == "thrust":
+            heading = act[:, 1]
+        q, thrust = attitude_targets(act, self._hover, heading, self._angle_boost)
         boot_ms = int(self.clock.now() * 1e3) & 0xFFFFFFFF
         vehicles = self.registry.vehicles
         for i, sysid in enumerate(self.telemetry.pursuer_ids):
@@ -378,13 +412,3 @@ class Controller:
             )
             v.send(msg)
             self.stats.setpoints_sent += 1
-
-
-def _attitude_targets(act: np.ndarray, hover: np.ndarray) -> tuple[list[Any], list[float]]:
-    """SET_ATTITUDE_TARGET's quaternions (NED <- FRD, body z along the commanded thrust
-    direction, yaw = ``a_psi``) and thrusts (``a_n * hover``, 0..1) of ``(Np, 3)`` actions."""
-    theta, psi = act[:, 0], act[:, 1]
-    c = np.cos(theta)
-    thrust_dir = np.stack((c * np.cos(psi), c * np.sin(psi), np.sin(theta)), -1)
-    q = q_ned_from_thrust_dir_np(thrust_dir, psi).tolist()
-    return q, np.clip(act[:, 2] * hover, 0.0, 1.0).tolist()

@@ -8,15 +8,17 @@ import math
 import socket
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmcore.clock import ScaledClock
-from swarmcore.frames import enu_to_geodetic, thrust_dir_yaw_from_q_ned
+from swarmcore.frames import enu_to_geodetic, euler_ned_from_q, thrust_dir_yaw_from_q_ned
 from swarmcore.scenario import load_scenario
 from swarmcore.world import TeamState
 from swarmctl.controller import ATTITUDE_TYPE_MASK, Controller
+from swarmctl.controller_attitude import q_ned_from_thrust_heading
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyConfig, SafetyLayer
@@ -98,8 +100,10 @@ async def _recv_setpoints(sock: socket.socket, n: int) -> list[Any]:
 async def test_tick_encodes_attitude_and_thrust_per_streaming_pursuer() -> None:
     theta, psi, n = 1.1, -2.0, 1.6
     pol = Fixed([theta, psi, n])
-    ctl, link, sock, _ = await _rig(pol, ScaledClock(1.0))
+    ctl, link, sock, tel = await _rig(pol, ScaledClock(1.0))
+    headings = [0.3, -1.2, 2.0]
     try:
+        tel.rpy_enu_rad[0][:, 2] = headings  # as ATTITUDE reported them
         ctl.set_hover_thrust(2, 0.4)
         ctl.start_streaming(1, 2)  # 3 is not streamed
         ctl.include(1)
@@ -118,13 +122,58 @@ async def test_tick_encodes_attitude_and_thrust_per_streaming_pursuer() -> None:
                 math.sin(theta),
             ]
             assert d.tolist() == pytest.approx(want, abs=1e-5)
-            assert float(yaw) == pytest.approx(psi, abs=1e-5)
+            # The heading is the one the vehicle had when its stream started, not a_psi.
+            assert float(yaw) == pytest.approx(headings[m.target_system - 1], abs=1e-5)
         assert by_id[1].thrust == pytest.approx(n * SC.pursuer.hover_thrust)
         assert by_id[2].thrust == pytest.approx(n * 0.4)
         st = pol.seen[0]
         assert st.p_active.tolist() == [[True, True, False]]
         assert st.p_pos[0, :, 0].tolist() == pytest.approx([10.0, 20.0, 30.0], abs=0.05)
         assert ctl.stats.ticks == 1 and ctl.stats.setpoints_sent == 2
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
+
+
+async def test_the_heading_is_held_while_the_thrust_turns_and_boost_is_undone() -> None:
+    """The thrust azimuth reverses tick to tick; the setpoint's heading stays the one
+    held since the stream started, whatever the vehicle's yaw does meanwhile; a stream
+    that stops and starts again holds the heading of its new start. With ArduPilot's
+    angle boost on, the thrust is sent times cos(tilt), so the boosted thrust is a_n *
+    hover along body z."""
+    pol = Fixed([1.0, 0.5, 1.2])
+    ctl, link, sock, tel = await _rig(pol, ScaledClock(1.0))
+    try:
+        tel.rpy_enu_rad[0][:, 2] = 0.7
+        ctl.start_streaming(1)
+        ctl.include(1)
+        ctl.set_angle_boost(1, True)
+        ctl.engage()
+        for k, psi in enumerate((0.5, 0.5 - math.pi, -2.5)):  # a reversal, then a turn
+            pol.action = torch.tensor([1.0, psi, 1.2])
+            tel.rpy_enu_rad[0][0, 2] = 0.7 + 0.2 * k  # the vehicle's yaw wanders
+            ctl.tick()
+            (m,) = await _recv_setpoints(sock, 1)
+            d, yaw = thrust_dir_yaw_from_q_ned(torch.tensor(m.q))
+            assert float(yaw) == pytest.approx(0.7, abs=1e-5)
+            assert math.atan2(float(d[1]), float(d[0])) == pytest.approx(
+                math.atan2(math.sin(psi), math.cos(psi)), abs=1e-5
+            )
+            assert float(d[2]) == pytest.approx(math.sin(1.0), abs=1e-5)
+            assert m.thrust == pytest.approx(1.2 * SC.pursuer.hover_thrust * math.sin(1.0))
+        assert ctl.held_heading_deg(1) == pytest.approx(math.degrees(0.7))
+        ctl.stop_streaming(1)
+        assert ctl.held_heading_deg(1) is None
+        tel.rpy_enu_rad[0][0, 2] = -0.4
+        ctl.start_streaming(1)
+        ctl.tick()
+        (m,) = await _recv_setpoints(sock, 1)
+        assert float(thrust_dir_yaw_from_q_ned(torch.tensor(m.q))[1]) == pytest.approx(-0.4)
+        # The old mapping, for comparison only: yaw = the thrust azimuth.
+        ctl.heading_mode = "thrust"
+        ctl.tick()
+        (m,) = await _recv_setpoints(sock, 1)
+        assert float(thrust_dir_yaw_from_q_ned(torch.tensor(m.q))[1]) == pytest.approx(-2.5)
     finally:
         sock.close()
         await link.__aexit__(None, None, None)
@@ -209,3 +258,23 @@ async def test_fixed_rate_loop_on_a_scaled_clock() -> None:
     finally:
         sock.close()
         await link.__aexit__(None, None, None)
+
+
+def test_setpoint_quaternions_tilt_about_the_held_heading() -> None:
+    """Over random thrust directions up to 60 deg of tilt and random headings: body z
+    along the thrust, and the ZYX Euler yaw an autopilot reads is the heading itself."""
+    rng = np.random.default_rng(7)
+    n = 500
+    elev = rng.uniform(math.radians(30), math.pi / 2, n)
+    az = rng.uniform(-math.pi, math.pi, n)
+    heading = rng.uniform(-math.pi, math.pi, n)
+    want = np.stack((np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)), -1)
+    q = q_ned_from_thrust_heading(want, heading)
+    assert np.allclose((q * q).sum(-1), 1.0)
+    d, yaw = thrust_dir_yaw_from_q_ned(torch.from_numpy(q))
+    assert np.allclose(d.numpy(), want, atol=1e-9)
+    err = np.angle(np.exp(1j * (yaw.numpy() - heading)))
+    assert np.abs(err).max() < 1e-9
+    rpy = euler_ned_from_q(torch.from_numpy(q)).numpy()  # as ATTITUDE would report it
+    err_ned = np.angle(np.exp(1j * (rpy[:, 2] - (math.pi / 2 - heading))))
+    assert np.abs(err_ned).max() < 1e-9

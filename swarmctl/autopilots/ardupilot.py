@@ -49,6 +49,9 @@ class ArduPilotCopter(Autopilot):
         ("ANGLE_MAX", 0.01),
     )
     options_param: ClassVar[str] = "GUID_OPTIONS"
+    # GUIDED's angle control calls set_throttle_out(thrust, apply_angle_boost=true):
+    # with ATC_ANGLE_BOOST on (default 1) the thrust is divided by cos(target tilt).
+    angle_boost_params: ClassVar[tuple[str, ...]] = ("ATC_ANGLE_BOOST",)
 
     def _mode(self, number: int) -> ModeCommand:
         return ModeCommand(

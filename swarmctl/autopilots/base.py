@@ -37,6 +37,9 @@ class Autopilot:
     hover_params: ClassVar[tuple[str, ...]] = ()
     #: The tilt limit's names, newest first, each with its factor to degrees.
     tilt_params: ClassVar[tuple[tuple[str, float], ...]] = ()
+    #: Whether the autopilot divides an attitude setpoint's thrust by cos(tilt) itself
+    #: (empty: it never does).
+    angle_boost_params: ClassVar[tuple[str, ...]] = ()
 
     def offboard_mode(self) -> ModeCommand:
         raise NotImplementedError

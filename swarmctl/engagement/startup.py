@@ -1,24 +1,25 @@
 """Start-up: wait for every vehicle to be ready, then read the parameters that matter.
 
-**Ready** means, per vehicle (its streams requested by :mod:`swarmctl.streams` on its
-first heartbeat): a fresh position (GLOBAL_POSITION_INT); an estimator that says it has
-one (EKF_STATUS_REPORT on ArduPilot, ESTIMATOR_STATUS on PX4: attitude, horizontal
-velocity, absolute horizontal and vertical position, not in constant-position mode, not
-uninitialised or glitching; where neither is reported, SYS_STATUS's AHRS health bit);
-and, for a pursuer whose HOME_POSITION request (MAV_CMD_REQUEST_MESSAGE) was accepted,
-a home. The wait runs on the
-vehicles' clock for ``position_timeout_s`` (90 s by default: ArduPilot needs about 40 s
+**Ready** means, per vehicle (its streams requested by :mod:`swarmctl.streams` on its first
+heartbeat): a fresh position (GLOBAL_POSITION_INT); an estimator that says it has one
+(EKF_STATUS_REPORT on ArduPilot, ESTIMATOR_STATUS on PX4: attitude, horizontal velocity,
+absolute horizontal and vertical position, not in constant-position mode, not uninitialised
+or glitching; where neither is reported, SYS_STATUS's AHRS health bit); and, for a pursuer
+whose HOME_POSITION request (MAV_CMD_REQUEST_MESSAGE) was accepted, a home. The wait runs on
+the vehicles' clock for ``position_timeout_s`` (90 s by default: ArduPilot needs about 40 s
 of its time from power-up to an EKF origin), with a progress event every
 ``PROGRESS_EVERY_S`` naming the laggards and what each lacks; a timeout ends the start-up
 with an error that names them (nothing has been armed yet).
 
 **Parameters** (PARAM_REQUEST_READ), per pursuer: the hover thrust (``MOT_THST_HOVER``,
-``MPC_THR_HOVER``) and the tilt limit (``ANGLE_MAX`` in centi-degrees on ArduPilot,
-``MPC_TILTMAX_AIR`` in degrees on PX4). Names that changed between releases are tried
-newest first: ArduPilot 4.7 (2025) renamed ``ANGLE_MAX`` (centi-degrees) to
-``ATC_ANGLE_MAX`` (degrees), so Copter's tilt is ``ATC_ANGLE_MAX``, else ``ANGLE_MAX``.
-Each value is shown as an event; the tilt limit caps the commanded tilt (the controller
-clips to the smaller of the scenario's and the vehicle's).
+``MPC_THR_HOVER``), the tilt limit (``ANGLE_MAX`` in centi-degrees on ArduPilot,
+``MPC_TILTMAX_AIR`` in degrees on PX4) and, on ArduPilot, ``ATC_ANGLE_BOOST`` (whether it
+divides the setpoint's thrust by the tilt's cosine: see :mod:`swarmctl.controller`). Names
+that changed between releases are tried newest first: ArduPilot 4.7 (2025) renamed
+``ANGLE_MAX`` (centi-degrees) to ``ATC_ANGLE_MAX`` (degrees), so Copter's tilt is
+``ATC_ANGLE_MAX``, else ``ANGLE_MAX``. Each value is shown as an event; the tilt limit caps
+the commanded tilt (the controller clips to the smaller of the scenario's and the
+vehicle's).
 """
 
 from __future__ import annotations
@@ -152,9 +153,10 @@ class Startup:
         async def one(v: Vehicle) -> None:
             ap = v.autopilot
             assert ap is not None  # checked in discover()
-            hover, tilt_read = await asyncio.gather(
+            hover, tilt_read, boost_read = await asyncio.gather(
                 self._read_first(v, ap.hover_params),
                 self._read_first(v, tuple(n for n, _ in ap.tilt_params)),
+                self._read_first(v, ap.angle_boost_params),
                 return_exceptions=True,
             )
             try:
@@ -187,6 +189,16 @@ class Startup:
                 shown += f", {name} {raw:g} (tilt limit {tilt:.1f} deg)"
             except ParamError as exc:
                 shown += f"; tilt limit unread ({exc}): the scenario's"
+            if ap.angle_boost_params:
+                if isinstance(boost_read, tuple):
+                    name, boost = boost_read
+                    eng.ctl.set_angle_boost(v.sysid, boost != 0)
+                    how = "thrust times cos(tilt)" if boost != 0 else "thrust as is"
+                    shown += f", {name} {boost:g} ({how})"
+                elif isinstance(boost_read, ParamError):
+                    shown += f"; angle boost unread ({boost_read}): thrust as is"
+                else:
+                    raise boost_read
             eng.event("param", v.sysid, shown)
 
         await asyncio.gather(*(one(v) for v in eng.reg.pursuers()))
