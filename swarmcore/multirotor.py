@@ -210,7 +210,7 @@ class Multirotor:
         n_sub = max(1, math.ceil(dt_s / MAX_SUBSTEP_S - 1e-9))
         h = dt_s / n_sub
         rot = body_axes(thrust_dir, yaw)
-        for _ in range(n_sub):
+        for _substep in range(n_sub):
             rot = self._attitude(rot, z_sp, yaw_sp, acc_max, h)
             tau = torch.where(target > self.thrust_n, af.motor_tau_up_s, af.motor_tau_down_s)
             self.thrust_n = self.thrust_n + (target - self.thrust_n) * (1.0 - torch.exp(-h / tau))
