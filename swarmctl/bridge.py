@@ -26,6 +26,7 @@ from swarmctl.registry import Registry, default_roster
 from swarmctl.safety import SafetyConfig
 from swarmctl.streams import StreamManager
 from swarmctl.telemetry import TelemetryStore
+from swarmctl.vehicle_clock import VehicleClock
 
 __all__ = ["Bridge"]
 
@@ -101,6 +102,8 @@ class Bridge:
             rate_hz=rate_hz,
             safety=safety,
         )
+        if isinstance(self.clock, VehicleClock):  # real links: follow the vehicles' time
+            self.registry.time_listeners.append(self.clock.observe)
         #: requests every vehicle's streams on its first heartbeat, re-requests short ones
         self.streams = StreamManager(self.registry, self.clock, self.controller.rate_hz)
         # Another GCS watching: its mode requests go to the engagement's event log.

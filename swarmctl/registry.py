@@ -138,6 +138,8 @@ class RegistryStats:
 
 #: ``on_mode(vehicle, old_custom_mode, new_custom_mode)`` after a heartbeat changed the mode.
 ModeListener = Callable[[Vehicle, int, int], None]
+#: messages stamped with the sender's ``time_boot_ms``
+_STAMPED = frozenset(("ATTITUDE", "GLOBAL_POSITION_INT", "SYSTEM_TIME"))
 #: ``on_bind(vehicle)`` on a vehicle's first heartbeat (stream requests start there).
 BindListener = Callable[[Vehicle], None]
 
@@ -170,6 +172,8 @@ class Registry:
         self.stats = RegistryStats()
         self.mode_listeners: list[ModeListener] = []
         self.bind_listeners: list[BindListener] = []
+        #: ``on_time(sysid, time_boot_ms)`` for every stamped message (the vehicle clock)
+        self.time_listeners: list[Callable[[int, int], None]] = []
         self.changed = asyncio.Event()  # pulsed on every heartbeat, for waiters
         # Replies the command layer registered before sending.
         self.ack_waiters: dict[tuple[int, int], asyncio.Future[CommandAck]] = {}
@@ -227,6 +231,10 @@ class Registry:
         if msg.get_srcComponent() != vehicle.compid and mtype == "HEARTBEAT":
             return  # a camera or gimbal of the same system: not the autopilot's mode
         vehicle.counts[mtype] = vehicle.counts.get(mtype, 0) + 1
+        if self.time_listeners and mtype in _STAMPED:
+            boot_ms = int(getattr(msg, "time_boot_ms", 0))
+            for on_time in self.time_listeners:
+                on_time(vehicle.sysid, boot_ms)
         handler = self._dispatch.get(mtype)
         if handler is not None:
             handler(vehicle, msg)

@@ -49,6 +49,7 @@ from swarmctl.protocol import (
     set_param,
 )
 from swarmctl.registry import Vehicle
+from swarmctl.vehicle_clock import VehicleClock
 
 __all__ = ["Engagement", "run_engagement"]
 
@@ -350,6 +351,8 @@ class Engagement:
         r.links = self.b.link_stats()
         self.b.streams.measure()
         r.streams = self.b.streams.summary()
+        if isinstance(self.b.clock, VehicleClock):
+            r.clock = self.b.clock.summary()
         r.registry = self.reg.stats.as_dict()
         telemetry: dict[str, Any] = dict(self.tel.stats.as_dict())
         if self.reg.adsb is not None:

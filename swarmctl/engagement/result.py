@@ -81,6 +81,8 @@ class EngagementResult:
     telemetry: dict[str, Any] = field(default_factory=dict)
     #: per vehicle, per message: requested and measured rate (swarmctl.streams)
     streams: dict[str, Any] = field(default_factory=dict)
+    #: real links: the vehicles' clock the bridge followed (swarmctl.vehicle_clock)
+    clock: dict[str, Any] = field(default_factory=dict)
     # (t_s, pursuer ENU (Np, 3), evader ENU (Ne, 3)) per tick of the engagement
     trajectory: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
 
@@ -100,4 +102,5 @@ class EngagementResult:
             "registry": self.registry,
             "telemetry": self.telemetry,
             "streams": self.streams,
+            **({"clock": self.clock} if self.clock else {}),
         }
