@@ -71,15 +71,15 @@ async def fly(
             safety=plan.safety,
             forward=veh.forward,
         )
-    from swarmcore.clock import ScaledClock
     from swarmcore.signing import SigningConfig
     from swarmctl.bridge import Bridge
+    from swarmctl.vehicle_clock import VehicleClock
 
     bridge = Bridge(
         plan.scenario,
         list(veh.connect),
         policy,
-        clock=ScaledClock(1.0),
+        clock=VehicleClock(float(spec.speedup)),  # follows the vehicles' time_boot_ms
         rate_hz=spec.rate_hz,
         recorder=recorder,
         pursuer_ids=plan.pursuer_ids,

@@ -285,9 +285,10 @@ class EngagementSpec(_Model):
     seed: int = Field(default=0, ge=0, description="deployment seed (and the mock's)")
     speedup: Speedup = Field(
         default=1.0,
-        description="simulated seconds per wall second (embedded mock only), or \"max\": "
-        "mock and bridge in lockstep on a virtual clock, as fast as the host allows and "
-        "the same engagement for the same seed",
+        description="simulated seconds per wall second, or \"max\": mock and bridge in "
+        "lockstep on a virtual clock, as fast as the host allows and the same engagement "
+        "for the same seed (embedded mock only); with vehicles.connect, the SITL's speedup "
+        "to start from: the bridge follows the vehicles' clock (time_boot_ms)",
     )
     rate_hz: float | None = Field(
         default=None, gt=0, le=1000, allow_inf_nan=False,
@@ -307,10 +308,12 @@ class EngagementSpec(_Model):
     def _consistent(self) -> EngagementSpec:
         problems: list[tuple[str, str]] = []
         if not self.vehicles.embedded:
-            if self.speedup != 1.0:
+            if self.speedup == "max":
                 problems.append((
                     "speedup",
-                    "only applies to the embedded mock SITL; real vehicles fly in real time",
+                    "max (lockstep) needs the embedded mock SITL; with vehicles.connect the "
+                    "bridge follows the vehicles' clock (a number: the SITL's speedup to "
+                    "start from)",
                 ))
             if self.faults.active:
                 none = FaultConfig()

@@ -91,7 +91,10 @@ def test_bad_arguments_are_refused_clearly() -> None:
     interpreter starts."""
     for argv, words in (
         (["--connect", "serial:/dev/ttyS0"], "udpin:HOST:PORT"),
-        (["--connect", "udpin:127.0.0.1:14550", "--speedup", "4"], "--speedup: only applies"),
+        (
+            ["--connect", "udpin:127.0.0.1:14550", "--speedup", "max"],
+            "--speedup: max (lockstep) needs the embedded mock",
+        ),
         (["--policy", "nonsense"], "unknown policy"),
         (["--scenario", "3v1-fan", "--pursuers", "1,2"], "embedded mock numbers its own"),
     ):

@@ -22,6 +22,7 @@ from swarmcore.scenario import load_scenario
 from swarmctl.bridge import Bridge
 from swarmctl.engagement import EngagementConfig, run_engagement
 from swarmctl.protocol import CommandPolicy
+from swarmctl.spec import EngagementSpec, SpecError
 from swarmctl.vehicle_clock import VehicleClock
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,6 +46,13 @@ def test_the_fitted_rate_follows_the_stamps_through_jitter_and_a_reboot() -> Non
     assert 1 not in clock.rates
     summary = clock.summary()
     assert summary["initial_speedup"] == 1.0 and summary["speedup"] == pytest.approx(3, rel=0.03)
+
+
+def test_connect_takes_a_speedup_but_not_lockstep() -> None:
+    spec = EngagementSpec.build({"vehicles": {"connect": ["udpin:0.0.0.0:14550"]}, "speedup": 5})
+    assert spec.speedup == 5.0
+    with pytest.raises(SpecError, match="speedup"):
+        EngagementSpec.build({"vehicles": {"connect": ["udpin:0.0.0.0:14550"]}, "speedup": "max"})
 
 
 @pytest.mark.slow
