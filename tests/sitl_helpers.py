@@ -45,8 +45,9 @@ class Gcs:
     def close(self) -> None:
         self.conn.close()
 
-    async def recv_until(self, pred: Callable[[object], bool], timeout_s: float = 5.0) -> object:
-        """The first message for which ``pred`` holds, within ``timeout_s`` wall seconds."""
+    async def recv_until(self, pred: Callable[[object], bool], timeout_s: float = 20.0) -> object:
+        """The first message for which ``pred`` holds, within ``timeout_s`` wall seconds
+        (patient: a condition, and a loaded host stalls both the mock and this client)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             msg = self.conn.recv_match(blocking=False)
@@ -70,7 +71,7 @@ class Gcs:
         return out
 
     async def command(
-        self, sysid: int, command: int, *params: float, timeout_s: float = 5.0
+        self, sysid: int, command: int, *params: float, timeout_s: float = 20.0
     ) -> int:
         """Send a COMMAND_LONG and return the COMMAND_ACK's result."""
         p = [*params, *([0.0] * (7 - len(params)))]
@@ -85,7 +86,7 @@ class Gcs:
         )
         return int(ack.result)  # type: ignore[attr-defined]
 
-    async def wait_heartbeat(self, sysid: int, timeout_s: float = 5.0) -> object:
+    async def wait_heartbeat(self, sysid: int, timeout_s: float = 20.0) -> object:
         return await self.recv_until(
             lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s
         )

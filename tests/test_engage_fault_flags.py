@@ -18,7 +18,8 @@ KEY_HEX = bytes(range(1, 33)).hex()
 @pytest.mark.parametrize(
     ("argv", "words"),
     [
-        (["--loss", "5", "--connect", "udpin:127.0.0.1:14550"], "cannot be used with --connect"),
+        (["--loss", "5", "--connect", "udpin:127.0.0.1:14550"],
+         "cannot be used with vehicles.connect (real vehicles, --connect)"),
         (["--loss", "150"], "--loss"),
         (["--latency-ms", "-3"], "--latency-ms"),
         (["--kill-vehicle", "2@soon"], "SYSID@SECONDS"),

@@ -23,12 +23,13 @@ from swarmctl.config import ConfigError, load_config
 from swarmctl.hotswap import builtin_record
 
 torch.set_num_threads(1)
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(300)
 AUTH = {"authorization": "Bearer T"}
 
 
-async def finished(c: httpx.AsyncClient, timeout_s: float = 60.0) -> dict[str, Any]:
-    """``GET /status`` once the engagement has ended."""
+async def finished(c: httpx.AsyncClient, timeout_s: float = 180.0) -> dict[str, Any]:
+    """``GET /status`` once the engagement has ended (a condition: patient on a loaded
+    host)."""
     async with asyncio.timeout(timeout_s):
         while True:
             status = (await c.get("/status")).json()

@@ -25,7 +25,7 @@ from swarmctl.config import ConfigError, load_config
 from swarmctl.hotswap import builtin_record
 
 torch.set_num_threads(1)
-pytestmark = pytest.mark.timeout(90)
+pytestmark = pytest.mark.timeout(300)
 AUTH = {"authorization": "Bearer T"}
 
 

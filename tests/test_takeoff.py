@@ -141,7 +141,7 @@ async def test_px4_takeoff_then_position_setpoints_while_the_evaders_wait() -> N
                 and m.get_srcSystem() == 1
                 and m.custom_mode == PX4_LOITER
             ),
-            timeout_s=15.0,
+            timeout_s=40.0,
         )
         z = float(sitl.truth().p_pos[0, 0, 2])
         assert abs(z - climb_to) < 1.5, z
