@@ -108,6 +108,17 @@ METHOD = """## How the learned policies were trained
   20-step returns (0.80 x); scripted lead pursuit with fixed or distance-scaled leads,
   intercept horizons of 2 and 4 s and a two-flank pincer (47.5-54.7 s on 3v1-fan); a
   second DDPG stage on 5v2 (probe success 93 % → 0-11 % within 1600 updates).
+- Team loss (issue 12), tried and not shipped: evolution strategies from the shipped 5v2
+  BRNN under pursuer dropout (`[dropout]` prob 1, one pursuer out of the team at 5-20 s;
+  population 16, 24 episodes per candidate, σ 0.02, step 0.008, seed 12; the config and
+  command in `docs/training/brnn-5v2-dropout-es.toml`, metrics in `.csv` beside, `--budget
+  35`): 11 generations (4,500 episodes) in 41 minutes on this 2-core machine shared with
+  other jobs (13 minutes of CPU); its greedy probe under dropout (100 episodes) went from
+  50 % to 54 %, within the probe's noise, so the candidate was not shipped. A first try
+  with `[randomization]` as well and 32 x 32 episodes per generation was stopped before
+  its first generation ended (4 minutes). The shipped ES stage took 60 generations of 2.6
+  times as many episodes each; a team-loss stage of that size is a retraining job, not
+  run here.
 """
 
 
