@@ -54,6 +54,8 @@ CELLS: list[tuple[str, str, bool, TeamLoss | None]] = [
     ("threat, 1 lost at 10 s", "threat", True, LOSS),
 ]
 
+#: The order the columns are flown in: the threat evader and team loss first.
+ORDER = (0, 4, 5, 9, 1, 2, 3, 6, 7, 8)
 Row = dict[str, Any]
 
 
@@ -97,7 +99,7 @@ def fly(parts: list[str], episodes: int, seed: int, jobs: int) -> None:
         if part == "transfer":
             jobs_of[part] = [("t", (v, s, episodes, seed)) for v, s in TRANSFER]
         else:
-            jobs_of[part] = [("m", (part, i, episodes, seed)) for i in range(len(CELLS))]
+            jobs_of[part] = [("m", (part, i, episodes, seed)) for i in ORDER]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futs = {
@@ -105,17 +107,20 @@ def fly(parts: list[str], episodes: int, seed: int, jobs: int) -> None:
             for part, js in jobs_of.items()
         }
         for part, fs in futs.items():
-            done = [f.result() for f in fs]
-            out = {
-                "part": part,
-                "episodes": episodes,
-                "seed": seed,
-                "jobs": jobs,
-                "cpu_s": round(sum(w for w, _ in done), 1),
-                "rows": [r for _, rows in done for r in rows],
-            }
-            path = PARTS / f"{part}.json"
-            path.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
+            done: list[tuple[float, list[Row]]] = []
+            for f in fs:  # saved after every cell: an interrupted run keeps what it flew
+                done.append(f.result())
+                out = {
+                    "part": part,
+                    "episodes": episodes,
+                    "seed": seed,
+                    "jobs": jobs,
+                    "complete": len(done) == len(fs),
+                    "cpu_s": round(sum(w for w, _ in done), 1),
+                    "rows": [r for _, rows in done for r in rows],
+                }
+                path = PARTS / f"{part}.json"
+                path.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
             print(f"{part}: {out['cpu_s']:.0f} s of worker time, wrote {path}", flush=True)
     print(f"flown in {time.perf_counter() - t0:.0f} s wall with {jobs} workers", flush=True)
 
@@ -193,7 +198,8 @@ def render() -> str:
             lines += [
                 f"### {name}, {title}",
                 "",
-                f"{d['episodes']} episodes per cell, seed {d['seed']}.",
+                f"{d['episodes']} episodes per cell, seed {d['seed']}"
+                + ("." if d.get("complete", True) else "; **interrupted**: — is a cell not flown."),
                 "",
                 "| policy | " + " | ".join(CELLS[i][0] for i in idx) + " |",
                 "|---|" + "---|" * len(idx),
