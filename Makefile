@@ -57,7 +57,7 @@ results: install
 
 # The robustness matrix and the team-size transfer table (issue 12; docs/results/robustness.md
 # and docs/results/robustness/*.json), then RESULTS.md reassembled around them. Its own
-# target: it takes about an hour on a 2-core machine.
+# target: it took 80 minutes of wall time here (200 episodes per cell, a shared 2-core machine).
 robustness: install
 	$(PY) scripts/robustness.py
 	$(PY) scripts/make_results.py --assemble

@@ -177,7 +177,7 @@ def render() -> str:
         "",
         "Regenerate: `make robustness` (`.venv/bin/python scripts/robustness.py`; one part: "
         "`--part 5v2`), then `make results` puts this page into RESULTS.md. It is its own "
-        f"target because it is long: {cpu / 60:.0f} minutes of worker time in all on this "
+        f"target because it is long: {cpu / 60:.0f} minutes of worker wall time in all on this "
         "2-core machine (shared with other jobs).",
         "",
     ]
@@ -243,7 +243,8 @@ def render() -> str:
         lines += ["Not flown yet: `scripts/robustness.py --part transfer`.", ""]
     else:
         lines += [
-            f"{t['episodes']} episodes per row, seed {t['seed']}.",
+            f"{t['episodes']} episodes per row, seed {t['seed']}"
+            + ("." if t.get("complete", True) else "; **interrupted**: a variant is missing."),
             "",
             "| variant | policy | success (95 % CI) | capture time |",
             "|---|---|---|---|",
