@@ -205,6 +205,8 @@ def targets(rows: list[dict[str, Any]]) -> list[str]:
                 f"{sc}/{ev} heuristic: success {100 * s_mr:.0f} % vs {100 * s_pm:.0f} % "
                 f"(within 10 points: {'MET' if ok else 'NOT MET'})"
             )
+        elif s_pm == 0.0:
+            out.append(f"{sc}/{ev} {pol}: no capture on the point mass either (nothing to keep)")
         else:
             ok_s = s_mr >= 0.95 * s_pm
             ok_t = t_mr is not None and t_pm is not None and t_mr <= 1.15 * t_pm
