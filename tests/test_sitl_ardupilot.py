@@ -103,6 +103,35 @@ async def test_guid_options_bit_3_reads_thrust_as_thrust(fleet: tuple[MockSitl, 
     assert abs(end[0] - start[0]) < 0.3 * abs(end[1] - start[1])
 
 
+@pytest.mark.parametrize("boost", [1, 0])
+async def test_angle_boost_divides_the_thrust_by_the_tilts_cosine(
+    fleet: tuple[MockSitl, Gcs], boost: int
+) -> None:
+    """ATC_ANGLE_BOOST on (the default): hover thrust at a 30 degree tilt holds altitude,
+    as GUIDED's get_throttle_boosted makes it; off: the same thrust sinks."""
+    sitl, gcs = fleet
+    for name, value, ptype in (
+        (b"GUID_OPTIONS", 8.0, mavlink.MAV_PARAM_TYPE_INT32),
+        (b"ATC_ANGLE_BOOST", float(boost), mavlink.MAV_PARAM_TYPE_INT8),
+    ):
+        gcs.mav.param_set_send(1, 1, name, value, ptype)
+        m = await gcs.recv_until(
+            lambda m, n=name.decode(): m.get_type() == "PARAM_VALUE" and m.param_id == n
+        )
+        assert m.param_value == value
+    q = q_from_euler_ned(0.0, -math.radians(30.0), 0.0)
+    async with streaming(gcs, 1, q, sitl.vehicle(1).hover_thrust):
+        await asyncio.sleep(0.05)
+        assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, GUIDED_NOGPS) == 0
+        start_up = float(sitl.truth().p_pos[0, 0, 2])
+        await sim_sleep(sitl, 3.0)
+        climb_m = float(sitl.truth().p_pos[0, 0, 2]) - start_up
+    if boost:
+        assert abs(climb_m) < 2.0
+    else:  # a vertical acceleration of g (cos 30 - 1) = -1.3 m/s^2: about 6 m in 3 s
+        assert climb_m < -3.0
+
+
 async def test_guid_timeout_levels_off_and_stays_guided(fleet: tuple[MockSitl, Gcs]) -> None:
     sitl, gcs = fleet
     gcs.mav.param_set_send(1, 1, b"GUID_OPTIONS", 8.0, mavlink.MAV_PARAM_TYPE_INT32)

@@ -127,19 +127,21 @@ async def test_parameters_under_their_2025_names() -> None:
     async with open_fleet(**STOCK) as (sitl, gcs):
         pursuer = sitl.scenario.pursuer
         assert (await read_param(gcs, 2, "MAV_SYSID")).param_value == 2.0
-        angle = await read_param(gcs, 2, "ANGLE_MAX")
-        assert angle.param_value == round(pursuer.tilt_max_deg * 100)
-        assert angle.param_type == mavlink.MAV_PARAM_TYPE_INT16
+        angle = await read_param(gcs, 2, "ATC_ANGLE_MAX")
+        assert angle.param_value == pytest.approx(pursuer.tilt_max_deg)
+        assert angle.param_type == mavlink.MAV_PARAM_TYPE_REAL32
+        boost = await read_param(gcs, 2, "ATC_ANGLE_BOOST")
+        assert boost.param_value == 1.0 and boost.param_type == mavlink.MAV_PARAM_TYPE_INT8
         hover = await read_param(gcs, 2, "MOT_THST_HOVER")
         assert hover.param_value == pytest.approx(pursuer.hover_thrust)
         assert (await read_param(gcs, 2, "MOT_THST_EXPO")).param_value == pytest.approx(0.65)
         for name in ("MAV1_RAW_SENS", "MAV1_EXT_STAT", "MAV1_EXTRA3", "MAV_GCS_SYSID"):
             assert (await read_param(gcs, 2, name)).param_id == name
         # The pre-2025 names are gone: nothing answers them.
-        for old in ("SYSID_THISMAV", "SR0_POSITION"):
+        for old in ("SYSID_THISMAV", "SR0_POSITION", "ANGLE_MAX"):
             gcs.mav.param_request_read_send(2, 1, old.encode(), -1)
-        await read_param(gcs, 2, "MAV_SYSID")  # answered after both
-        assert sitl.vehicle(2).counters.unhandled["PARAM_REQUEST_READ(unknown)"] == 2
+        await read_param(gcs, 2, "MAV_SYSID")  # answered after all three
+        assert sitl.vehicle(2).counters.unhandled["PARAM_REQUEST_READ(unknown)"] == 3
     async with open_fleet(autopilot="px4") as (sitl, gcs):
         tilt = await read_param(gcs, 1, "MPC_TILTMAX_AIR")
         assert tilt.param_value == pytest.approx(sitl.scenario.pursuer.tilt_max_deg)

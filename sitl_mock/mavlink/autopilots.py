@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from sitl_mock.mavlink.dialect import mavlink
-from sitl_mock.mavlink.params import INT16, INT32, ParamSpec
+from sitl_mock.mavlink.params import INT8, INT16, INT32, ParamSpec
 
 __all__ = ["ARDUPILOT", "PX4", "AutopilotProfile", "FlightMode", "ModeKind", "profile_named"]
 
@@ -73,7 +73,7 @@ class AutopilotProfile:
     # PX4 (SIH) booted and streamed from a cold start in the same report; its default
     # profile streams at once and reports a position from boot (0 s).
     cold_boot_ekf_s: float
-    tilt_param: str  # the tilt limit a ground station reads (ANGLE_MAX, MPC_TILTMAX_AIR)
+    tilt_param: str  # the tilt limit a ground station reads (ATC_ANGLE_MAX, MPC_TILTMAX_AIR)
 
     def mode_named(self, name: str) -> FlightMode:
         for m in self.modes:
@@ -121,9 +121,13 @@ class AutopilotProfile:
         return [
             ParamSpec("MOT_THST_HOVER", hover_thrust, 0.125, 0.6875),
             # Thrust curve expo (AP_MotorsMulticopter, default 0.65) and the lean angle
-            # limit in centidegrees (ArduCopter's ANGLE_MAX, 1000-8000, default 3000).
+            # limit: Copter 4.7 renamed ANGLE_MAX (centi-degrees, 1000-8000) to
+            # ATC_ANGLE_MAX (degrees, 10-80; QGroundControl's 4.7 remap table pairs them).
             ParamSpec("MOT_THST_EXPO", 0.65, -1.0, 1.0),
-            ParamSpec("ANGLE_MAX", round(tilt_max_deg * 100.0), 1000, 8000, INT16),
+            ParamSpec("ATC_ANGLE_MAX", tilt_max_deg, 10.0, 80.0),
+            # GUIDED's attitude control boosts its thrust by 1 / cos(target tilt) while
+            # this is on (AC_AttitudeControl_Multi::get_throttle_boosted; default 1).
+            ParamSpec("ATC_ANGLE_BOOST", 1, 0, 1, INT8),
             ParamSpec("GUID_TIMEOUT", 3.0, 0.1, 5.0),
             # Bit 3 (8): SET_ATTITUDE_TARGET thrust is thrust, not a climb rate.
             ParamSpec("GUID_OPTIONS", 0, 0, 4095, INT32),
@@ -207,7 +211,7 @@ ARDUPILOT = AutopilotProfile(
     climb_speed_param="WPNAV_SPEED_UP",
     climb_speed_scale=0.01,
     cold_boot_ekf_s=40.0,
-    tilt_param="ANGLE_MAX",
+    tilt_param="ATC_ANGLE_MAX",
 )
 
 

@@ -18,9 +18,10 @@ from sitl_mock.mavlink.dialect import mavlink
 __all__ = ["INT16", "INT32", "REAL32", "ParamSpec", "ParamStore"]
 
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+INT8 = mavlink.MAV_PARAM_TYPE_INT8
 INT16 = mavlink.MAV_PARAM_TYPE_INT16
 INT32 = mavlink.MAV_PARAM_TYPE_INT32
-_INTEGER_TYPES = frozenset({mavlink.MAV_PARAM_TYPE_INT8, INT16, INT32})
+_INTEGER_TYPES = frozenset({INT8, INT16, INT32})
 
 
 @dataclass(frozen=True)

@@ -307,7 +307,13 @@ class PursuerVehicle(SimVehicle):
             up = (thrust - 0.5) * 2.0
             speed = self.params.get("WPNAV_SPEED_UP" if up > 0 else "WPNAV_SPEED_DN") / 100.0
             return Demand("attitude_climb", q_ned=q, climb_m_s=up * speed)
-        return Demand("attitude", q_ned=q, load_factor=thrust / self.hover_thrust)
+        load_factor = thrust / self.hover_thrust
+        if self.profile.name == "ardupilot" and int(self.params.get("ATC_ANGLE_BOOST")):
+            # get_throttle_boosted: thrust / cos(target tilt), the cosine at least 0.1.
+            _, x, y, _ = q
+            cos_tilt = 1.0 - 2.0 * (x * x + y * y)  # body z . world down of q
+            load_factor /= min(1.0, max(0.1, cos_tilt))
+        return Demand("attitude", q_ned=q, load_factor=load_factor)
 
     # ------------------------------------------------------------ messages out
     def heartbeat(self) -> mavlink.MAVLink_message:
