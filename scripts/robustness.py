@@ -7,7 +7,7 @@ checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_resu
 (``--part 5v2``) and the page re-rendered without flying (``--assemble``).
 
 - Matrix, per built-in scenario: every policy (rule-based, intercept, MADDPG, BRNN) x
-  evader (threat, straight, hover, zigzag) x dynamics (point mass, randomized) x team
+  evader (threat, straight, hover, zigzag) x dynamics (point mass, randomized, multirotor) x team
   loss (whole team; one random pursuer out from 10 s, against the threat evader), every
   policy on the same seeded episodes (``policy.evaluate``).
 - Transfer: the 3v1-fan BRNN on a 4v1 variant, the 5v2 BRNN on 6v2 and 7v3 variants
@@ -18,7 +18,6 @@ checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_resu
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -46,16 +45,24 @@ TARGET_SCRIPTED = 0.95
 TARGET_LOSS_5V2 = 0.80
 #: (variant file, the built-in whose BRNN flies it)
 TRANSFER = (("4v1-fan", "3v1-fan"), ("6v2", "5v2"), ("7v3", "5v2"))
-#: The matrix's columns: (label, evader, randomized dynamics, team loss).
-CELLS: list[tuple[str, str, bool, TeamLoss | None]] = [
-    *[(ev, ev, False, None) for ev in EVADER_STRATEGIES],
-    ("threat, 1 lost at 10 s", "threat", False, LOSS),
-    *[(ev, ev, True, None) for ev in EVADER_STRATEGIES],
-    ("threat, 1 lost at 10 s", "threat", True, LOSS),
+#: The matrix's columns: (label, evader, dynamics, team loss); new ones go at the end (the
+#: saved figures name their column by index).
+DYNAMICS = (
+    ("pointmass", "point mass"),
+    ("randomized", "randomized dynamics"),
+    ("multirotor", "multirotor dynamics"),
+)
+CELLS: list[tuple[str, str, str, TeamLoss | None]] = [
+    (lab, ev, dyn, loss)
+    for dyn in ("pointmass", "randomized", "multirotor")
+    for lab, ev, loss in [
+        *[(e, e, None) for e in EVADER_STRATEGIES],
+        ("threat, 1 lost at 10 s", "threat", LOSS),
+    ]
 ]
 
 #: The order the columns are flown in: the threat evader and team loss first.
-ORDER = (0, 4, 5, 9, 1, 2, 3, 6, 7, 8)
+ORDER = (0, 4, 5, 9, 10, 14, 1, 2, 3, 6, 7, 8, 11, 12, 13)
 Row = dict[str, Any]
 
 
@@ -64,7 +71,7 @@ def _cell(args: tuple[str, int, int, int]) -> tuple[float, list[Row]]:
     name, idx, episodes, seed = args
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    label, evader, randomized, loss = CELLS[idx]
+    label, evader, dyn, loss = CELLS[idx]
     sc = with_evader(load_scenario(name), evader)
     pols = []
     for spec in POLICIES:
@@ -72,8 +79,16 @@ def _cell(args: tuple[str, int, int, int]) -> tuple[float, list[Row]]:
             pols.append(resolve_policy(spec, sc))
         except PolicySpecError as exc:  # a checkpoint not shipped: the row stays empty
             print(f"{name}: skipping {spec}: {exc}", flush=True)
-    rz = RandomizationConfig() if randomized else None
-    res = evaluate(sc, pols, episodes=episodes, seed=seed, randomization=rz, team_loss=loss)
+    rz = RandomizationConfig() if dyn == "randomized" else None
+    res = evaluate(
+        sc,
+        pols,
+        episodes=episodes,
+        seed=seed,
+        randomization=rz,
+        team_loss=loss,
+        dynamics="multirotor" if dyn == "multirotor" else "pointmass",
+    )
     rows = [{**r.to_json(), "cell": idx, "label": label} for r in res]
     return time.perf_counter() - t0, rows
 
@@ -91,15 +106,17 @@ def _transfer(args: tuple[str, str, int, int]) -> tuple[float, list[Row]]:
     return time.perf_counter() - t0, rows
 
 
-def fly(parts: list[str], episodes: int, seed: int, jobs: int) -> None:
-    """Fly ``parts`` (scenario names and/or ``transfer``) and save each one's figures."""
+def fly(parts: list[str], episodes: int, seed: int, jobs: int, dynamics: str | None = None) -> None:
+    """Fly ``parts`` (scenario names and/or ``transfer``) and save each one's figures;
+    ``dynamics``: only that dynamics' columns, merged into a part's saved figures."""
     PARTS.mkdir(parents=True, exist_ok=True)
     jobs_of: dict[str, list[Any]] = {}
     for part in parts:
         if part == "transfer":
             jobs_of[part] = [("t", (v, s, episodes, seed)) for v, s in TRANSFER]
         else:
-            jobs_of[part] = [("m", (part, i, episodes, seed)) for i in ORDER]
+            cols = [i for i in ORDER if dynamics is None or CELLS[i][2] == dynamics]
+            jobs_of[part] = [("m", (part, i, episodes, seed)) for i in cols]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futs = {
@@ -108,14 +125,25 @@ def fly(parts: list[str], episodes: int, seed: int, jobs: int) -> None:
         }
         for part, fs in futs.items():
             done: list[tuple[float, list[Row]]] = []
-            for f in fs:  # saved after every cell: an interrupted run keeps what it flew
+            old = _load(part) if dynamics is not None else None
+            if old is not None and old["episodes"] == episodes and old["seed"] == seed:
+                mine = {a[1] for _k, a in jobs_of[part]}
+                kept = [r for r in old["rows"] if r["cell"] not in mine]
+                done.append((old["cpu_s"], kept))
+                fs = [None, *fs]  # type: ignore[list-item]
+            for f in fs:
+                if f is None:
+                    continue  # saved after every cell: an interrupted run keeps what it flew
                 done.append(f.result())
                 out = {
                     "part": part,
                     "episodes": episodes,
                     "seed": seed,
                     "jobs": jobs,
-                    "complete": len(done) == len(fs),
+                    "complete": len({r.get("cell") for _, rs in done for r in rs})
+                    == (len(TRANSFER) if part == "transfer" else len(CELLS))
+                    if part != "transfer"
+                    else len(done) == len(fs),
                     "cpu_s": round(sum(w for w, _ in done), 1),
                     "rows": [r for _, rows in done for r in rows],
                 }
@@ -140,13 +168,11 @@ def _load(part: str) -> dict[str, Any] | None:
 def _missing() -> str:
     """What the matrix lacks, said from what the code base has."""
     out = []
-    if importlib.util.find_spec("swarmcore.multirotor") is None:
-        out.append(
-            "No multirotor column: the real-autopilot issue's multirotor model "
-            "(`eval --dynamics multirotor`) is not in the code base yet."
-        )
-    else:
-        out.append("No multirotor column: the multirotor model is not wired in here yet.")
+    out.append(
+        "Multirotor: `swarmcore/multirotor.py` (`eval --dynamics multirotor`: attitude "
+        "and rate loops, yaw slew limit, motor lag, drag, gusts; its default airframe), "
+        "flown with `--dynamics multirotor`; a table not flown yet says so."
+    )
     if "learned" not in EVADER_STRATEGIES:
         out.append("No learned-evader column: no learned evader is shipped yet.")
     return " ".join(out)
@@ -193,8 +219,11 @@ def render() -> str:
             ]
             continue
         by = {(r["cell"], r["policy"]): r for r in d["rows"]}
-        for randomized, title in ((False, "point mass"), (True, "randomized dynamics")):
-            idx = [i for i, c in enumerate(CELLS) if c[2] == randomized]
+        for dyn, title in DYNAMICS:
+            idx = [i for i, c in enumerate(CELLS) if c[2] == dyn]
+            if not any((i, p) in by for i in idx for p in POLICIES):
+                lines += [f"### {name}, {title}", "", f"Not flown yet (`--dynamics {dyn}`).", ""]
+                continue
             lines += [
                 f"### {name}, {title}",
                 "",
@@ -267,13 +296,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (one thread each)")
     ap.add_argument("--assemble", action="store_true", help="only render the saved figures")
+    ap.add_argument(
+        "--dynamics",
+        choices=[d for d, _ in DYNAMICS],
+        help="fly only this dynamics' columns, kept beside the saved others",
+    )
     args = ap.parse_args()
     known = [*builtin_scenarios(), "transfer"]
     for part in args.part or []:
         if part not in known:
             ap.error(f"--part {part!r}: expected one of {', '.join(known)}")
     if not args.assemble:
-        fly(args.part or known, args.episodes, args.seed, args.jobs)
+        fly(args.part or known, args.episodes, args.seed, args.jobs, args.dynamics)
     OUT.write_text(render(), encoding="utf-8")
     print(f"wrote {OUT}")
 
