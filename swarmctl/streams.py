@@ -14,7 +14,8 @@ short (below ``SHORT_FRACTION`` of the request over a ``window_s`` window, at mo
   message's stream group (no reply exists for it): ``MAV_DATA_STREAM_POSITION`` carries
   GLOBAL_POSITION_INT, ``EXTRA1`` ATTITUDE, ``EXTENDED_STATUS`` SYS_STATUS and ``EXTRA3``
   EKF_STATUS_REPORT (ArduPilot's ``STREAM_*_msgs`` tables in its ``GCS_Mavlink.cpp``);
-- HOME_POSITION once, with ``MAV_CMD_REQUEST_MESSAGE``.
+- HOME_POSITION with ``MAV_CMD_REQUEST_MESSAGE`` on the first heartbeat, and again (up to
+  ``MAX_REQUESTS`` in all) when the vehicle accepted but no HOME_POSITION arrived.
 
 Stream-rate parameters (``SRn_*``, renamed ``MAVn_*`` in 2025 builds) are never relied on.
 Every request and the rate measured for every message are in :meth:`StreamManager.summary`,
@@ -95,6 +96,7 @@ class _StreamState:
 class _VehicleStreams:
     streams: dict[str, _StreamState] = field(default_factory=dict)
     home_result: str = "not asked"
+    home_requests: int = 0
     last_request_s: float = -1e9
     window_start_s: float | None = None
     window_counts: dict[str, int] = field(default_factory=dict)
@@ -148,6 +150,7 @@ class StreamManager:
     async def _request(self, v: Vehicle, vs: _VehicleStreams, names: list[str], home: bool) -> None:
         # Home first: the boot wait needs it, the streams may already flow.
         if home:
+            vs.home_requests += 1
             try:
                 await send_command(
                     self.registry,
@@ -198,6 +201,10 @@ class StreamManager:
             v = self.registry.vehicles.get(sysid)
             if v is None:
                 continue
+            if self._home_lost(v, vs, now):
+                # Accepted, yet no HOME_POSITION came (lost on the way): ask again.
+                log.info("vehicle %d: no HOME_POSITION since it accepted: asking again", sysid)
+                self._start(v, vs, home=True)
             if vs.window_start_s is None:
                 vs.window_start_s, vs.window_counts = now, dict(v.counts)
                 continue
@@ -213,6 +220,15 @@ class StreamManager:
             if short and now - vs.last_request_s >= self.retry_s and not v.released:
                 log.info("vehicle %d: streams short (%s): asking again", sysid, ", ".join(short))
                 self._start(v, vs)
+
+    def _home_lost(self, v: Vehicle, vs: _VehicleStreams, now: float) -> bool:
+        return (
+            vs.home_result == "accepted"
+            and v.home is None
+            and not v.released
+            and vs.home_requests < MAX_REQUESTS
+            and now - vs.last_request_s >= self.retry_s
+        )
 
     async def run(self) -> None:
         """Measure every ``window_s / 2`` until cancelled (the bridge's task)."""

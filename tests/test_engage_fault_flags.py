@@ -63,7 +63,9 @@ def test_signed_engagement_with_a_dead_link_end_to_end(tmp_path: Path) -> None:
             "--signing-key",
             str(key),
             "--kill-vehicle",
-            "3@6-12",
+            # in the mock's time: after the start-up (streams, boot wait, switch-in: about
+            # 9 s here, 14 s when a HOME_POSITION is lost) and before the 20 s are up
+            "3@16-22",
             "--loss",
             "5",
         ],
