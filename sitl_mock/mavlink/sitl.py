@@ -253,6 +253,10 @@ class MockSitl:
         self._link_vehicles: dict[int, dict[int, SimVehicle]] = {}
         self._task: asyncio.Task[None] | None = None
         self._t0_s = 0.0
+        # The instant (boot seconds) the pass now running acts at: one loop pass or one
+        # inbound message happens at one time, so a message stamped before a dead-link
+        # window closes is also judged by that stamp, however long the pass took.
+        self._instant_s = 0.0
         self._next_step_s = 0.0
         self._prev_rpy: torch.Tensor | None = None
         self.sim_steps = 0
@@ -473,8 +477,9 @@ class MockSitl:
             self.not_for_us += 1
             return
         faults = self.faults
+        self._instant_s = now - self._t0_s
         for v in chosen:
-            if faults is not None and faults.dead(v.system_id, now - self._t0_s):
+            if faults is not None and faults.dead(v.system_id, self._instant_s):
                 faults.counters.dead_rx += 1  # its radio is off: the message never arrives
                 continue
             v.handle(msg, self._gated(v, v.replier(link.send_to, addr)), now)
@@ -486,7 +491,7 @@ class MockSitl:
             return send
 
         def out(item: T) -> None:
-            if faults.dead(v.system_id, self.sim_time_s):
+            if faults.dead(v.system_id, self._instant_s):
                 faults.counters.dead_tx += 1
                 return
             send(item)
@@ -512,7 +517,7 @@ class MockSitl:
                 self._next_step_s += dt
             wake = self._next_step_s
             t = clock.now()
-            boot_s = t - self._t0_s
+            boot_s = self._instant_s = t - self._t0_s
             factor = self.faults.rate_factor(boot_s) if self.faults is not None else 1.0
             for v in self.vehicles:
                 for s in v.streams.values():
