@@ -25,6 +25,7 @@ import torch
 from safetensors.torch import save as st_save
 
 from policy.base import Policy
+from policy.evader_net import LearnedEvader, load_evader, resolve_evader
 from policy.executor import Executor, LocalExecutor, cached
 from policy.learned import LearnedPolicy, load_policy
 from swarmcore.randomization import RandomizationConfig
@@ -100,6 +101,7 @@ def _run_chunk(
     randomization: RandomizationConfig | None = None,
     team_loss: TeamLoss | None = None,
     dynamics: str = "pointmass",
+    evader: LearnedEvader | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     world = BatchedWorld(
         scenario,
@@ -109,6 +111,7 @@ def _run_chunk(
         randomization=randomization,
         team_loss=team_loss,
         dynamics=dynamics,
+        evader_policy=evader,
     )
     with torch.inference_mode():
         for _ in range(world.max_steps):
@@ -130,6 +133,7 @@ class _Fleet:
     randomization: RandomizationConfig | None = None
     team_loss: TeamLoss | None = None
     dynamics: str = "pointmass"
+    evader: tuple[str, bytes] | None = None  # a learned evader: its label and checkpoint
 
 
 @dataclass(frozen=True)
@@ -150,15 +154,16 @@ def _portable(policy: Policy) -> tuple[str, bytes] | Policy:
 def _fly_chunk(fleet: _Fleet, chunk: _Chunk) -> tuple[np.ndarray, np.ndarray]:
     """One chunk of episodes of one policy (an executor task)."""
 
-    def build() -> tuple[Scenario, list[Policy]]:
+    def build() -> tuple[Scenario, list[Policy], LearnedEvader | None]:
         sc = Scenario.model_validate_json(fleet.scenario_json)
         pols = [
             load_policy(p[1], sc, name=p[0]) if isinstance(p, tuple) else p
             for p in fleet.policies
         ]
-        return sc, pols
+        ev = None if fleet.evader is None else load_evader(fleet.evader[1], name=fleet.evader[0])
+        return sc, pols, ev
 
-    sc, pols = cached(fleet.key, build)
+    sc, pols, ev = cached(fleet.key, build)
     o, t = _run_chunk(
         sc,
         pols[chunk.policy],
@@ -168,6 +173,7 @@ def _fly_chunk(fleet: _Fleet, chunk: _Chunk) -> tuple[np.ndarray, np.ndarray]:
         fleet.randomization,
         fleet.team_loss,
         fleet.dynamics,
+        ev,
     )
     return o.numpy(), t.numpy()
 
@@ -185,6 +191,7 @@ def evaluate(
     executor: Executor | None = None,
     chunk: int = MAX_BATCH,
     dynamics: str = "pointmass",
+    evader: LearnedEvader | None = None,
 ) -> list[EvalResult]:
     """Run ``episodes`` episodes of ``scenario`` for each policy, on the same seeds.
 
@@ -194,11 +201,21 @@ def evaluate(
     ``executor`` runs the chunks of ``chunk`` episodes (default: in this process).
     ``dynamics``: the pursuers' model, ``"pointmass"`` or ``"multirotor"``
     (``swarmcore.world.DYNAMICS``; the multirotor's default airframe).
+    ``evader``: the network of a scenario whose evader is ``learned`` (None: the one
+    shipped for the scenario, ``policy.evader_net.resolve_evader``); refused otherwise.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     if chunk < 1:
         raise ValueError(f"chunk must be at least 1 episode, got {chunk}")
+    learned = scenario.evader.strategy == "learned"
+    if evader is not None and not learned:
+        raise ValueError(
+            f"a learned evader was given but {scenario.name} flies the "
+            f"{scenario.evader.strategy!r} evader (swarmcore.evader.with_evader)"
+        )
+    if learned and evader is None:
+        evader = resolve_evader(None, scenario)
     executor = executor or LocalExecutor()
     # A fresh key per evaluation: a worker builds this evaluation's policies once.
     fleet = _Fleet(
@@ -209,6 +226,7 @@ def evaluate(
         randomization,
         team_loss,
         dynamics,
+        None if evader is None else (evader.name, evader.to_bytes()),
     )
     sizes = [min(chunk, episodes - start) for start in range(0, episodes, chunk)]
     tasks = [
@@ -250,7 +268,7 @@ def evaluate(
                 capture_time_s_ci95=ci,
                 paper_success=paper.get(f"{policy.name}_success"),
                 paper_capture_time_s=paper.get(f"{policy.name}_capture_time_s"),
-                evader=scenario.evader.strategy,
+                evader=scenario.evader.strategy if evader is None else evader.name,
                 dynamics=(
                     dynamics if dynamics != "pointmass" or randomization is None else "randomized"
                 ),

@@ -23,7 +23,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from swarmcore.errors import ScenarioError
 
 __all__ = [
+    "EVADERS",
     "EVADER_STRATEGIES",
+    "LEARNED_EVADER",
     "ArenaConfig",
     "CaptureConfig",
     "DeploymentConfig",
@@ -95,9 +97,15 @@ class PursuerConfig(_VehicleConfig):
     )
 
 
-#: The evader library (``swarmcore.evader``): ``threat`` is the calibrated default.
-EvaderStrategy = Literal["threat", "straight", "hover", "zigzag"]
-EVADER_STRATEGIES: tuple[str, ...] = get_args(EvaderStrategy)
+#: The evader library (``swarmcore.evader``): ``threat`` is the calibrated default;
+#: ``learned`` flies a network (``BatchedWorld(evader_policy=...)``, ``policy.evader_net``).
+EvaderStrategy = Literal["threat", "straight", "hover", "zigzag", "learned"]
+#: Every evader a scenario or ``eval --evader`` may name.
+EVADERS: tuple[str, ...] = get_args(EvaderStrategy)
+#: The evader whose actions come from a network rather than from the world's own rules.
+LEARNED_EVADER = "learned"
+#: The scripted strategies: the world flies them with nothing but the scenario.
+EVADER_STRATEGIES: tuple[str, ...] = tuple(e for e in EVADERS if e != LEARNED_EVADER)
 
 
 class EvaderConfig(_VehicleConfig):
@@ -107,7 +115,8 @@ class EvaderConfig(_VehicleConfig):
     strategy: EvaderStrategy = Field(
         default="threat",
         description="threat (calibrated default), straight (cruise to the exit, hover there), "
-        "hover (hold the spawn point), zigzag (full-speed legs either side of the exit course)",
+        "hover (hold the spawn point), zigzag (full-speed legs either side of the exit course), "
+        "learned (a trained network: policy.evader_net)",
     )
     zigzag_angle_deg: float = Field(
         default=45.0, ge=0, le=90, description="zigzag only: leg angle off the exit course"

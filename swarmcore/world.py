@@ -19,7 +19,9 @@ Options (all off by default; off, the world is bit for bit the calibrated one):
 observation noise and stale telemetry; the policy reads ``observed_state()``) and
 ``team_loss`` (``swarmcore.team_loss``: pursuers that leave the team during an
 episode). Their draws come from generators of their own, so the deployments and the
-process noise of a seed are the same with and without them.
+process noise of a seed are the same with and without them. A ``learned`` evader flies
+``evader_policy``, a network called on the whole batch each step (``swarmcore.evader``:
+``learned_evader``); it draws no random numbers.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from typing import Any
 
 import torch
 
-from swarmcore.evader import evader_actions
+from swarmcore.evader import EvaderNetwork, check_evader_policy, evader_actions, learned_evader
 from swarmcore.kinematics import VehicleLimits, attitude_rpy, step_point_mass
 from swarmcore.multirotor import AirframeConfig, Multirotor
 from swarmcore.randomization import RandomizationConfig
@@ -133,6 +135,7 @@ class BatchedWorld:
         team_loss: TeamLoss | TeamDropout | None = None,
         dynamics: str = "pointmass",
         airframe: AirframeConfig | None = None,
+        evader_policy: EvaderNetwork | None = None,
     ) -> None:
         """``copies > 1``: the batch is that many copies of ``batch // copies`` episodes,
         with the same deployments and the same noise stream in every copy (common random
@@ -142,7 +145,10 @@ class BatchedWorld:
         the module's docstring (copies share their draws too). ``dynamics``: the pursuers'
         model, ``"pointmass"`` (``kinematics.step_point_mass``) or ``"multirotor"``
         (:attr:`multirotor`, a :class:`~swarmcore.multirotor.Multirotor` of
-        ``airframe``)."""
+        ``airframe``). ``evader_policy``: the network of a ``learned`` evader, which
+        needs one (every other strategy refuses one)."""
+        check_evader_policy(scenario, evader_policy)
+        self.evader_policy = evader_policy
         if dynamics not in DYNAMICS:
             raise ValueError(f"dynamics must be one of {', '.join(DYNAMICS)}, got {dynamics!r}")
         if airframe is not None and dynamics != "multirotor":
@@ -480,18 +486,16 @@ class BatchedWorld:
             )
         run = self.running
         t = self.t_s
-        e_action, threat = evader_actions(
-            sc.evader,
-            self.e_limits,
-            self.e_pos,
-            self.e_vel,
-            self.e_exit,
-            self.e_phase,
-            self.p_pos,
-            self.p_active,
-            t,
-            self.e_home,
-        )
+        if self.evader_policy is None:
+            e_action, threat = evader_actions(
+                *(sc.evader, self.e_limits, self.e_pos, self.e_vel, self.e_exit, self.e_phase),
+                *(self.p_pos, self.p_active, t, self.e_home),
+            )
+        else:
+            e_action, threat = learned_evader(
+                *(sc, self.e_limits, self.evader_policy, self.e_pos, self.e_vel, self.e_exit),
+                *(self.p_pos, self.p_vel, self.p_active, t),
+            )
         p_noise = self._randn(*self.p_vel.shape)
         e_noise = self._randn(*self.e_vel.shape)
         p_action = torch.nan_to_num(p_action.to(self.dtype), nan=0.0)
