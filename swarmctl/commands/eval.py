@@ -73,7 +73,14 @@ def eval_cmd(
         None,
         "--evader",
         help="Evader strategy for every scenario: threat (the calibrated default), straight, "
-        "hover or zigzag; default: each scenario's own (threat in the built-in ones).",
+        "hover, zigzag or learned (a trained evader network: --evader-checkpoint, or the one "
+        "shipped for the scenario); default: each scenario's own (threat in the built-in ones).",
+    ),
+    evader_checkpoint: Path | None = typer.Option(
+        None,
+        "--evader-checkpoint",
+        help="The learned evader's checkpoint (safetensors; scripts/train_evader.py), for "
+        "--evader learned or a scenario whose evader is learned; default: the shipped one.",
     ),
     dynamics: str = typer.Option(
         "pointmass",
@@ -104,15 +111,18 @@ def eval_cmd(
     Reports the success rate with its 95 % Wilson interval and the mean capture time of
     the successful episodes with its 95 % interval.
     """
+    from policy.evader_net import EvaderSpecError, resolve_evader
     from policy.evaluate import evaluate
     from policy.executor import ClusterError
     from policy.registry import PolicySpecError, resolve_policy
-    from swarmcore.evader import EVADER_STRATEGIES, with_evader
+    from swarmcore.evader import EVADERS, LEARNED_EVADER, with_evader
     from swarmcore.randomization import RandomizationConfig
     from swarmcore.team_loss import check_team_loss, parse_team_loss
 
-    if evader is not None and evader not in EVADER_STRATEGIES:
-        fail(f"--evader {evader!r}: unknown evader; expected one of {', '.join(EVADER_STRATEGIES)}")
+    if evader is not None and evader not in EVADERS:
+        fail(f"--evader {evader!r}: unknown evader; expected one of {', '.join(EVADERS)}")
+    if evader_checkpoint is not None and evader not in (None, LEARNED_EVADER):
+        fail(f"--evader-checkpoint flies the learned evader; --evader is {evader!r}")
     if dynamics not in DYNAMICS:
         fail(f"--dynamics {dynamics!r}: unknown dynamics; expected one of {', '.join(DYNAMICS)}")
     randomization = RandomizationConfig() if dynamics == "randomized" else None
@@ -140,11 +150,19 @@ def eval_cmd(
             fail(f"{sc.name}: {exc}")
         if not policies:
             fail("no policy given")
-        plan.append((sc, policies))
+        learned = None
+        if sc.evader.strategy == LEARNED_EVADER:
+            try:
+                learned = resolve_evader(evader_checkpoint, sc)
+            except EvaderSpecError as exc:
+                fail(f"--evader learned, {sc.name}: {exc}")
+        elif evader_checkpoint is not None:
+            fail(f"--evader-checkpoint: {sc.name} flies the {sc.evader.strategy!r} evader")
+        plan.append((sc, policies, learned))
     all_results = []
     executor = executor_or_exit(ray, workers)
     try:
-        for sc, policies in plan:
+        for sc, policies, learned in plan:
             with console.status(f"{sc.name}: {episodes} episodes x {len(policies)} policies"):
                 results = evaluate(
                     sc,
@@ -157,6 +175,7 @@ def eval_cmd(
                     executor=executor,
                     chunk=chunk,
                     dynamics="multirotor" if dynamics == "multirotor" else "pointmass",
+                    evader=learned,
                 )
             all_results.extend(results)
             if as_json:
