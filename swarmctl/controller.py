@@ -46,6 +46,7 @@ from swarmcore.clock import Clock
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 from swarmctl.controller_attitude import attitude_targets
+from swarmctl.link import Address, MavLink
 from swarmctl.membership import Membership, Status
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyConfig, SafetyLayer
@@ -164,6 +165,10 @@ class Controller:
         #: "hold" (the heading held, see the module doc) or "thrust" (yaw = a_psi, the old
         #: mapping, kept for bench_attitude's comparison)
         self.heading_mode = "hold"
+        #: True: SET_ATTITUDE_TARGET packed by the link's AttitudeTargetEncoder (the same
+        #: bytes, swarmctl.fast_encode); False: through pymavlink's message objects (the
+        #: benches' same-run baseline)
+        self.fast_encode = True
 
     # ------------------------------------------------------------------ control
     def swap_policy(self, policy: Policy) -> None:
@@ -401,14 +406,28 @@ class Controller:
         q, thrust = attitude_targets(act, self._hover, heading, self._angle_boost)
         boot_ms = int(self.clock.now() * 1e3) & 0xFFFFFFFF
         vehicles = self.registry.vehicles
+        fast = self.fast_encode
+        frames: dict[MavLink, list[tuple[bytes, Address]]] = {}
         for i, sysid in enumerate(self.telemetry.pursuer_ids):
             if not members.is_streaming(sysid):
                 continue
             v = vehicles.get(sysid)
             if v is None or v.released:
                 continue
-            msg = v.link.mav.set_attitude_target_encode(
-                boot_ms, sysid, v.compid, ATTITUDE_TYPE_MASK, q[i], 0.0, 0.0, 0.0, thrust[i]
-            )
-            v.send(msg)
+            link = v.link
+            if fast:
+                frame = link.attitude_target.encode(
+                    boot_ms, sysid, v.compid, ATTITUDE_TYPE_MASK, q[i], 0.0, 0.0, 0.0, thrust[i]
+                )
+                batch = frames.get(link)
+                if batch is None:
+                    batch = frames[link] = []
+                batch.append((frame, v.addr))
+            else:  # pymavlink's message objects (bench_bridge_scale --compare)
+                msg = link.mav.set_attitude_target_encode(
+                    boot_ms, sysid, v.compid, ATTITUDE_TYPE_MASK, q[i], 0.0, 0.0, 0.0, thrust[i]
+                )
+                v.send(msg)
             self.stats.setpoints_sent += 1
+        for link, batch in frames.items():
+            link.send_frames(batch)

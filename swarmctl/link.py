@@ -40,6 +40,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from swarmcore.clock import DatagramTally
 from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError
+from swarmctl.fast_encode import AttitudeTargetEncoder
 from swarmctl.link_url import DEFAULT_RECONNECT, LinkUrl, Reconnect, parse_link_url
 from swarmctl.mavtypes import MavMessage
 
@@ -181,6 +182,8 @@ class MavLink:
         self._encoder = mavlink2.MAVLink(
             None, srcSystem=source_system, srcComponent=source_component
         )
+        #: SET_ATTITUDE_TARGET packed fast, on this encoder's sequence and signer
+        self.attitude_target = AttitudeTargetEncoder(self._encoder, self.signer)
         self._parsers: dict[Address, Any] = {}
         self._transport: asyncio.BaseTransport | None = None
         self._protocol: _StreamProtocol | None = None
@@ -486,6 +489,34 @@ class MavLink:
         self.stats.sent += len(targets) if self.url.kind != "tcp" else 1
         if self.recorder is not None:
             self.recorder(buf)
+
+    def send_frames(self, frames: list[tuple[bytes, Address]]) -> None:
+        """Send encoded frames, each to its address, as :meth:`send_bytes` would one by
+        one (the controller's tick: one call per link, not one per pursuer)."""
+        transport: Any = self._transport
+        if self.url.kind == "tcp":
+            for buf, addr in frames:
+                self.send_bytes(buf, addr)
+            return
+        st = self.stats
+        if transport is None or transport.is_closing():
+            st.send_errors += len(frames)
+            return
+        tally, recorder, fixed = self.tally, self.recorder, self._default_peer is not None
+        for buf, addr in frames:
+            try:
+                if fixed:
+                    transport.sendto(buf)
+                else:
+                    transport.sendto(buf, addr)
+            except OSError:
+                st.send_errors += 1
+                continue
+            if tally is not None:
+                tally.sent(addr)
+            st.sent += 1
+            if recorder is not None:
+                recorder(buf)
 
     @property
     def mav(self) -> Any:

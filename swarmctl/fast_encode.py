@@ -1,0 +1,106 @@
+"""SET_ATTITUDE_TARGET frames without a pymavlink message object: the tick's send path.
+
+The controller sends one SET_ATTITUDE_TARGET per streaming pursuer per tick; through
+pymavlink that is a message object, its generic ``MAVLink_message._pack`` (a header
+object, a ``bytearray`` grown field by field, the CRC and the signature) and the link's
+``encode``, about 0.1-0.2 ms a frame on this host: three quarters of a 200-pursuer tick.
+:class:`AttitudeTargetEncoder` builds the same bytes in a few C calls: the payload with
+the dialect's own precompiled ``struct.Struct`` (``MAVLink_set_attitude_target_message
+.unpacker``, the one pymavlink packs with), the MAVLink 2 header with one ``Struct``, the
+CRC with the dialect's ``x25crc`` and the message's ``crc_extra``, and the signature from
+a SHA-256 state keyed once.
+
+It is byte-for-byte ``msg.pack(mav)`` (what :meth:`swarmctl.link.MavLink.encode` does),
+``tests/test_fast_encode.py`` checks it on random values, signed and not, across the
+sequence wrap:
+
+- MAVLink 2 only; the payload's trailing zero bytes are cut (at least one byte stays),
+  and the length byte says what is left, as pymavlink's ``_pack`` does;
+- the sequence number is the pymavlink encoder's own ``mav.seq``, read and advanced
+  here, so the link's other messages (commands, heartbeats) and these share one
+  sequence;
+- signed with the link's :class:`~swarmcore.signing.Signer` (its strictly increasing
+  timestamps are the same ones :meth:`Signer.pack` uses, so fast and normal sends stay
+  monotonic together), or, without one, with pymavlink's own signing state when
+  ``mav.signing.sign_outgoing`` is on (its ``timestamp`` advanced as ``sign_packet``
+  advances it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections.abc import Sequence
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from swarmcore.signing import Signer
+
+__all__ = ["AttitudeTargetEncoder"]
+
+_MSG = mavlink2.MAVLink_set_attitude_target_message
+_HEADER = struct.Struct("<BBBBBBBHB")  # pymavlink's MAVLink_header.pack, MAVLink 2
+_CRC = struct.Struct("<H")
+_SIG_HEAD = struct.Struct("<BQ")  # link id, timestamp: the first 7 bytes go on the wire
+_MAGIC_V2 = 253
+_IFLAG_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+
+
+class AttitudeTargetEncoder:
+    """Packs SET_ATTITUDE_TARGET as ``mav`` would (its identity, its sequence), signed
+    with ``signer`` when given."""
+
+    def __init__(self, mav: Any, signer: Signer | None = None) -> None:
+        self.mav = mav
+        self.signer = signer
+        self._payload = _MSG.unpacker.pack
+        self._crc_extra = bytes((_MSG.crc_extra,))
+        self._id_lo = _MSG.id & 0xFFFF
+        self._id_hi = _MSG.id >> 16
+        self._keyed = hashlib.sha256(signer.config.key) if signer is not None else None
+
+    def encode(
+        self,
+        time_boot_ms: int,
+        target_system: int,
+        target_component: int,
+        type_mask: int,
+        q: Sequence[float],
+        body_roll_rate: float,
+        body_pitch_rate: float,
+        body_yaw_rate: float,
+        thrust: float,
+    ) -> bytes:
+        """One frame, the arguments as ``mav.set_attitude_target_encode`` takes them; the
+        encoder's sequence number advances by one."""
+        payload = self._payload(
+            time_boot_ms, q[0], q[1], q[2], q[3], body_roll_rate, body_pitch_rate,
+            body_yaw_rate, thrust, target_system, target_component, type_mask,
+        )  # fmt: skip
+        if payload[-1] == 0:
+            payload = payload.rstrip(b"\x00") or b"\x00"
+        mav = self.mav
+        signer = self.signer
+        native = mav.signing.sign_outgoing and signer is None
+        signed = signer is not None or native
+        seq = mav.seq
+        mav.seq = (seq + 1) % 256
+        frame = _HEADER.pack(
+            _MAGIC_V2, len(payload), _IFLAG_SIGNED if signed else 0, 0, seq,
+            mav.srcSystem, mav.srcComponent, self._id_lo, self._id_hi,
+        ) + payload  # fmt: skip
+        frame += _CRC.pack(mavlink2.x25crc(frame[1:] + self._crc_extra).crc)
+        if not signed:
+            return frame
+        if signer is not None:
+            assert self._keyed is not None
+            frame += _SIG_HEAD.pack(signer.config.link_id, signer.timestamp())[:7]
+            h = self._keyed.copy()
+        else:  # pymavlink's own signing state, as its sign_packet uses it
+            s = mav.signing
+            frame += _SIG_HEAD.pack(s.link_id, s.timestamp)[:7]
+            s.timestamp += 1
+            h = hashlib.sha256(s.secret_key)
+        h.update(frame)
+        return frame + h.digest()[:6]
