@@ -13,7 +13,13 @@ Two measurements per fleet size, in one run:
 The scenario is 5v2 with ``teams.pursuers`` replaced (a custom scenario TOML, written to a
 temporary directory). Latency = snapshot to last send, wall clock.
 
-Usage: ``.venv/bin/python bench/bench_bridge_scale.py [--sizes 7,50,200] [--seconds 15]``
+``--compare`` adds, per fleet size, a ``bridge`` row with the old encoder
+(``Controller.fast_encode = False``: a pymavlink message object and ``pack`` per pursuer)
+right after the fast one: the same-run baseline of ``swarmctl.fast_encode``.
+``--bridge-only`` leaves out the mock rows (no second process).
+
+Usage: ``.venv/bin/python bench/bench_bridge_scale.py [--sizes 7,50,200] [--seconds 15]
+[--compare] [--bridge-only]``
 """
 
 from __future__ import annotations
@@ -84,7 +90,7 @@ async def _with_mock(sc: Scenario, path: Path, seconds: float) -> dict[str, Any]
     return out
 
 
-async def _bridge_only(sc: Scenario, seconds: float) -> dict[str, Any]:
+async def _bridge_only(sc: Scenario, seconds: float, fast: bool = True) -> dict[str, Any]:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     sink.setblocking(False)
@@ -124,6 +130,7 @@ async def _bridge_only(sc: Scenario, seconds: float) -> dict[str, Any]:
                 await asyncio.sleep(0.05)
 
         fresher = asyncio.create_task(keep_fresh())
+        ctl.fast_encode = fast
         ctl.start_streaming(*bridge.pursuer_ids)
         for s in bridge.pursuer_ids:
             ctl.include(s)
@@ -147,6 +154,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="7,50,100,200")
     ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--compare", action="store_true", help="a row with the old encoder too")
+    ap.add_argument("--bridge-only", action="store_true", help="no mock rows")
     args = ap.parse_args()
     torch.set_num_threads(1)
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -163,7 +172,12 @@ def main() -> None:
             path = _scenario(n, args.seconds, Path(tmp))
             sc = load_scenario(path)
             s = asyncio.run(_bridge_only(sc, args.seconds))
-            print(_row("bridge", n, s), flush=True)
+            print(_row("bridge", n, s) + " (fast encoder)", flush=True)
+            if args.compare:
+                s = asyncio.run(_bridge_only(sc, args.seconds, fast=False))
+                print(_row("bridge", n, s) + " (old encoder: pymavlink pack)", flush=True)
+            if args.bridge_only:
+                continue
             if n <= MOCK_MAX_PURSUERS:
                 s = asyncio.run(_with_mock(sc, path, args.seconds))
                 print(_row("mock", n, s) + f" ({s['received']} msgs received)", flush=True)

@@ -7,10 +7,13 @@ The bridge runs with synthetic, fresh telemetry and real sends to a loopback sin
 inflates less). The baseline, measured in the same run on the same
 states, is the policy's own ``act`` under ``torch.inference_mode``: the tick's overhead
 is what it costs beyond that. ``--profile`` prints the top functions of a cProfile of
-the ticks (cumulative time), to see which stage the overhead is in.
+the ticks (cumulative time), to see which stage the overhead is in. ``--compare`` also
+ticks every state a second time with pymavlink's message objects instead of the fast
+encoder (``Controller.fast_encode = False``, the old send path), alternating which goes
+first: the same-run baseline of the encoder.
 
 Usage: ``.venv/bin/python bench/bench_tick.py [--sizes 5,200] [--ticks 500]
-[--policy brnn] [--profile]``
+[--policy brnn] [--profile] [--compare]``
 """
 
 from __future__ import annotations
@@ -53,7 +56,29 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q))
 
 
-async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) -> dict[str, Any]:
+def _drain(sink: socket.socket) -> None:
+    sink.setblocking(False)
+    try:
+        while True:
+            sink.recv(4096)
+    except BlockingIOError:
+        pass
+
+
+def _old_tick(ctl: Any, sink: socket.socket) -> float:
+    """One tick of the same state through pymavlink's message objects (wall ms)."""
+    ctl.fast_encode = False
+    t0 = time.perf_counter()
+    ctl.tick()
+    ms = (time.perf_counter() - t0) * 1e3
+    ctl.fast_encode = True
+    _drain(sink)
+    return ms
+
+
+async def _measure(
+    sc: Scenario, policy_name: str, ticks: int, profile: bool, compare: bool = False
+) -> dict[str, Any]:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     port = sink.getsockname()[1]
@@ -97,6 +122,7 @@ async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) ->
         act_ms: list[float] = []
         tick_cpu_ms: list[float] = []
         act_cpu_ms: list[float] = []
+        old_ms: list[float] = []
         prof = cProfile.Profile() if profile else None
         for _ in range(ticks):
             fresh_state()
@@ -106,6 +132,9 @@ async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) ->
                 policy.act(state)
             act_ms.append((time.perf_counter() - t0) * 1e3)
             act_cpu_ms.append((time.thread_time() - c0) * 1e3)
+            old_first = compare and len(tick_ms) % 2 == 1
+            if old_first:
+                old_ms.append(_old_tick(ctl, sink))
             if prof is not None:
                 prof.enable()
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -114,12 +143,9 @@ async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) ->
             tick_cpu_ms.append((time.thread_time() - c0) * 1e3)
             if prof is not None:
                 prof.disable()
-            sink.setblocking(False)
-            try:
-                while True:
-                    sink.recv(4096)
-            except BlockingIOError:
-                pass
+            _drain(sink)
+            if compare and not old_first:
+                old_ms.append(_old_tick(ctl, sink))
         out.update(
             tick_p50=_pct(tick_ms, 50),
             tick_p99=_pct(tick_ms, 99),
@@ -128,6 +154,7 @@ async def _measure(sc: Scenario, policy_name: str, ticks: int, profile: bool) ->
             tick_cpu_p50=_pct(tick_cpu_ms, 50),
             act_cpu_p50=_pct(act_cpu_ms, 50),
             sent=ctl.stats.setpoints_sent,
+            old_p50=_pct(old_ms, 50) if old_ms else None,
         )
         if prof is not None:
             buf = io.StringIO()
@@ -143,25 +170,33 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=500)
     ap.add_argument("--policy", default="brnn", help="5 pursuers: brnn; larger: heuristic")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument(
+        "--compare", action="store_true", help="also tick each state with the old encoder"
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(
-        f"{args.ticks} ticks per row, synthetic fresh telemetry, sends to a loopback sink; "
-        "wall ms"
+        f"{args.ticks} ticks per row, synthetic fresh telemetry, sends to a loopback sink; wall ms"
     )
     print(
         f"{'fleet':>5} {'policy':<18} {'tick p50':>9} {'tick p99':>9} {'act p50':>8} "
         f"{'overhead p50':>12} {'cpu: tick p50':>13} {'act p50':>8}"
+        + (f" {'old-enc tick p50':>16} {'old/new':>7}" if args.compare else "")
     )
     with tempfile.TemporaryDirectory() as tmp:
         for n in (int(x) for x in args.sizes.split(",")):
             sc = _scenario(n, Path(tmp))
             name = args.policy if n == 5 or args.policy == "heuristic" else "heuristic"
-            r = asyncio.run(_measure(sc, name, args.ticks, args.profile))
+            r = asyncio.run(_measure(sc, name, args.ticks, args.profile, args.compare))
+            old = (
+                f" {r['old_p50']:>16.3f} {r['old_p50'] / r['tick_p50']:>6.2f}x"
+                if r["old_p50"] is not None
+                else ""
+            )
             print(
                 f"{r['n']:>5} {r['policy'][:18]:<18} {r['tick_p50']:>9.3f} {r['tick_p99']:>9.3f} "
                 f"{r['act_p50']:>8.3f} {r['overhead_p50']:>12.3f} {r['tick_cpu_p50']:>13.3f} "
-                f"{r['act_cpu_p50']:>8.3f}",
+                f"{r['act_cpu_p50']:>8.3f}{old}",
                 flush=True,
             )
             if args.profile:

@@ -46,9 +46,9 @@ from swarmcore.clock import Clock
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 from swarmctl.controller_attitude import attitude_targets
-from swarmctl.link import Address, MavLink
+from swarmctl.link import MavLink
 from swarmctl.membership import Membership, Status
-from swarmctl.registry import Registry
+from swarmctl.registry import Registry, Vehicle
 from swarmctl.safety import SafetyConfig, SafetyLayer
 from swarmctl.team import act_on_active
 from swarmctl.telemetry import TelemetryStore
@@ -406,28 +406,35 @@ class Controller:
         q, thrust = attitude_targets(act, self._hover, heading, self._angle_boost)
         boot_ms = int(self.clock.now() * 1e3) & 0xFFFFFFFF
         vehicles = self.registry.vehicles
-        fast = self.fast_encode
-        frames: dict[MavLink, list[tuple[bytes, Address]]] = {}
+        # Who is sent to, grouped by link: one batch of frames per link.
+        by_link: dict[MavLink, list[tuple[int, Vehicle]]] = {}
         for i, sysid in enumerate(self.telemetry.pursuer_ids):
             if not members.is_streaming(sysid):
                 continue
             v = vehicles.get(sysid)
             if v is None or v.released:
                 continue
-            link = v.link
-            if fast:
-                frame = link.attitude_target.encode(
-                    boot_ms, sysid, v.compid, ATTITUDE_TYPE_MASK, q[i], 0.0, 0.0, 0.0, thrust[i]
+            batch = by_link.get(v.link)
+            if batch is None:
+                batch = by_link[v.link] = []
+            batch.append((i, v))
+        for link, batch in by_link.items():
+            if self.fast_encode:
+                rows = [i for i, _ in batch]
+                frames = link.attitude_target.encode_many(
+                    boot_ms,
+                    np.array([v.sysid for _, v in batch]),
+                    np.array([v.compid for _, v in batch]),
+                    ATTITUDE_TYPE_MASK,
+                    q[rows],
+                    thrust[rows],
                 )
-                batch = frames.get(link)
-                if batch is None:
-                    batch = frames[link] = []
-                batch.append((frame, v.addr))
-            else:  # pymavlink's message objects (bench_bridge_scale --compare)
-                msg = link.mav.set_attitude_target_encode(
-                    boot_ms, sysid, v.compid, ATTITUDE_TYPE_MASK, q[i], 0.0, 0.0, 0.0, thrust[i]
-                )
-                v.send(msg)
-            self.stats.setpoints_sent += 1
-        for link, batch in frames.items():
-            link.send_frames(batch)
+                link.send_frames([(f, v.addr) for f, (_, v) in zip(frames, batch, strict=True)])
+            else:  # pymavlink's message objects (the benches' --compare baseline)
+                ql, tl = q.tolist(), thrust.tolist()
+                for i, v in batch:
+                    msg = link.mav.set_attitude_target_encode(
+                        boot_ms, v.sysid, v.compid, ATTITUDE_TYPE_MASK, ql[i], 0.0, 0.0, 0.0, tl[i]
+                    )
+                    v.send(msg)
+            self.stats.setpoints_sent += len(batch)

@@ -37,7 +37,6 @@ is the one commanded. PX4 reads the thrust as body-z collective (no boost).
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -77,15 +76,15 @@ def q_ned_from_thrust_heading(
 
 def attitude_targets(
     act: np.ndarray, hover: np.ndarray, heading_rad: np.ndarray, angle_boost: np.ndarray
-) -> tuple[list[Any], list[float]]:
+) -> tuple[np.ndarray, np.ndarray]:
     """SET_ATTITUDE_TARGET's quaternions and thrusts of ``(Np, 3)`` actions
     ``(elevation, azimuth, a_n)``: thrust direction about ``heading_rad`` (ENU,
     :func:`q_ned_from_thrust_heading`); thrust ``a_n * hover``, times the cosine of the
     tilt (the sine of the elevation) where the autopilot boosts by its inverse
-    (``angle_boost``), clamped to 0..1."""
+    (``angle_boost``), clamped to 0..1: ``(Np, 4)`` and ``(Np,)`` float64."""
     theta, psi = act[:, 0], act[:, 1]
     c, s = np.cos(theta), np.sin(theta)
     thrust_dir = np.stack((c * np.cos(psi), c * np.sin(psi), s), -1)
-    q = q_ned_from_thrust_heading(thrust_dir, heading_rad).tolist()
+    q = q_ned_from_thrust_heading(thrust_dir, heading_rad)
     thrust = act[:, 2] * hover * np.where(angle_boost, s, 1.0)
-    return q, np.clip(thrust, 0.0, 1.0).tolist()
+    return q, np.clip(thrust, 0.0, 1.0)

@@ -10,7 +10,12 @@ the dialect's own precompiled ``struct.Struct`` (``MAVLink_set_attitude_target_m
 CRC with the dialect's ``x25crc`` and the message's ``crc_extra``, and the signature from
 a SHA-256 state keyed once.
 
-It is byte-for-byte ``msg.pack(mav)`` (what :meth:`swarmctl.link.MavLink.encode` does),
+:meth:`AttitudeTargetEncoder.encode_many` packs a whole tick's frames of one link at once:
+the headers and payloads of all pursuers as one numpy record array (the same
+little-endian layout, the floats cast to float32 as ``struct`` casts them), and per frame
+only a slice, the CRC and, signed, the signature.
+
+Both are byte-for-byte ``msg.pack(mav)`` (what :meth:`swarmctl.link.MavLink.encode` does),
 ``tests/test_fast_encode.py`` checks it on random values, signed and not, across the
 sequence wrap:
 
@@ -33,6 +38,7 @@ import struct
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmcore.signing import Signer
@@ -45,6 +51,16 @@ _CRC = struct.Struct("<H")
 _SIG_HEAD = struct.Struct("<BQ")  # link id, timestamp: the first 7 bytes go on the wire
 _MAGIC_V2 = 253
 _IFLAG_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+#: The MAVLink 2 header and SET_ATTITUDE_TARGET's payload (wire order), packed.
+_RECORD = np.dtype(
+    [
+        ("magic", "u1"), ("len", "u1"), ("incompat", "u1"), ("compat", "u1"), ("seq", "u1"),
+        ("sysid", "u1"), ("compid", "u1"), ("msgid", "<u2"), ("msgid_hi", "u1"),
+        ("time_boot_ms", "<u4"), ("q", "<f4", (4,)), ("rates", "<f4", (3,)), ("thrust", "<f4"),
+        ("target_system", "u1"), ("target_component", "u1"), ("type_mask", "u1"),
+    ]
+)  # fmt: skip
+assert _RECORD.itemsize == _HEADER.size + _MSG.unpacker.size
 
 
 class AttitudeTargetEncoder:
@@ -90,17 +106,86 @@ class AttitudeTargetEncoder:
             _MAGIC_V2, len(payload), _IFLAG_SIGNED if signed else 0, 0, seq,
             mav.srcSystem, mav.srcComponent, self._id_lo, self._id_hi,
         ) + payload  # fmt: skip
-        frame += _CRC.pack(mavlink2.x25crc(frame[1:] + self._crc_extra).crc)
-        if not signed:
-            return frame
+        frame += _CRC.pack(_crc16(frame[1:] + self._crc_extra))
+        return self._sign(frame) if signed else frame
+
+    def encode_many(
+        self,
+        time_boot_ms: int,
+        target_system: np.ndarray,
+        target_component: np.ndarray,
+        type_mask: int,
+        q: np.ndarray,
+        thrust: np.ndarray,
+    ) -> list[bytes]:
+        """The frames of ``len(target_system)`` setpoints, body rates zero, as many
+        :meth:`encode` calls would make them (the same sequence numbers, in order, and
+        signatures); ``q`` is ``(n, 4)``."""
+        n = len(target_system)
+        mav = self.mav
+        if type_mask == 0:  # a payload that may be cut short: frame by frame
+            out = []
+            for i in range(n):
+                qi, ts, tc = q[i].tolist(), int(target_system[i]), int(target_component[i])
+                out.append(
+                    self.encode(time_boot_ms, ts, tc, 0, qi, 0.0, 0.0, 0.0, float(thrust[i]))
+                )
+            return out
+        signer = self.signer
+        native = mav.signing.sign_outgoing and signer is None
+        signed = signer is not None or native
+        rec = np.zeros(n, _RECORD)
+        rec["magic"] = _MAGIC_V2
+        rec["len"] = _MSG.unpacker.size  # type_mask, the last byte, is not zero: no cut
+        rec["incompat"] = _IFLAG_SIGNED if signed else 0
+        rec["seq"] = (mav.seq + np.arange(n)) % 256
+        mav.seq = (mav.seq + n) % 256
+        rec["sysid"] = mav.srcSystem
+        rec["compid"] = mav.srcComponent
+        rec["msgid"] = self._id_lo
+        rec["msgid_hi"] = self._id_hi
+        rec["time_boot_ms"] = time_boot_ms
+        rec["q"] = q
+        rec["thrust"] = thrust
+        rec["target_system"] = target_system
+        rec["target_component"] = target_component
+        rec["type_mask"] = type_mask
+        buf = rec.tobytes()
+        size = _RECORD.itemsize
+        extra = self._crc_extra
+        crc16 = _crc16
+        pack_crc = _CRC.pack
+        frames = []
+        for i in range(0, n * size, size):
+            body = buf[i : i + size]
+            frames.append(body + pack_crc(crc16(body[1:] + extra)))
+        if signed:
+            frames = [self._sign(f) for f in frames]
+        return frames
+
+    def _sign(self, frame: bytes) -> bytes:
+        """``frame`` (its signed flag set) with its signature block, as :meth:`encode`."""
+        signer = self.signer
         if signer is not None:
             assert self._keyed is not None
             frame += _SIG_HEAD.pack(signer.config.link_id, signer.timestamp())[:7]
             h = self._keyed.copy()
-        else:  # pymavlink's own signing state, as its sign_packet uses it
-            s = mav.signing
+        else:
+            s = self.mav.signing
             frame += _SIG_HEAD.pack(s.link_id, s.timestamp)[:7]
             s.timestamp += 1
             h = hashlib.sha256(s.secret_key)
         h.update(frame)
         return frame + h.digest()[:6]
+
+
+def _crc16_fast(data: bytes) -> int:
+    return int(mavlink2.mcrf4xx(data, 0xFFFF))
+
+
+def _crc16_slow(data: bytes) -> int:
+    return int(mavlink2.x25crc(data).crc)
+
+
+#: pymavlink's CRC: its x25crc, or the fastcrc function that x25crc calls when installed
+_crc16 = _crc16_fast if mavlink2.mcrf4xx is not None else _crc16_slow

@@ -131,6 +131,41 @@ def test_frames_signed_by_pymavlinks_own_signing_state() -> None:
     assert fast.seq == ref.seq
 
 
+@pytest.mark.parametrize("signing", ["off", "signer", "pymavlink"])
+@pytest.mark.parametrize("type_mask", [ATTITUDE_TYPE_MASK, 0, 255])
+def test_a_batch_is_the_frames_one_by_one(signing: str, type_mask: int) -> None:
+    rng = np.random.default_rng(15)
+    ref, fast = _pair(seq=240)
+    sig_ref = sig_fast = None
+    if signing == "signer":
+        sig_ref = Signer(SigningConfig(KEY, 4), wall_clock=lambda: T0_UNIX_S)
+        sig_fast = Signer(SigningConfig(KEY, 4), wall_clock=lambda: T0_UNIX_S)
+    elif signing == "pymavlink":
+        for mav in (ref, fast):
+            mav.signing.secret_key, mav.signing.link_id = KEY, 6
+            mav.signing.sign_outgoing, mav.signing.timestamp = True, 42
+    enc = AttitudeTargetEncoder(fast, sig_fast)
+    for size in (0, 1, 7, 40, 200):
+        sysids = rng.integers(0, 256, size)
+        compids = rng.integers(0, 256, size)
+        sysids[::4] = compids[::2] = 0  # with type_mask 0, payloads cut short
+        q = rng.uniform(-1, 1, (size, 4))
+        q[::5] = 0.0  # zero floats inside the payload
+        thrust = rng.uniform(0, 1, size)
+        thrust[::3] = 0.0
+        boot_ms = int(rng.integers(0, 1 << 32))
+        got = enc.encode_many(boot_ms, sysids, compids, type_mask, q, thrust)
+        want = [
+            _pymavlink_frame(
+                ref, sig_ref, (boot_ms, int(s), int(c), type_mask, qi, 0.0, 0.0, 0.0, float(t))
+            )
+            for s, c, qi, t in zip(sysids, compids, q.tolist(), thrust, strict=True)
+        ]
+        assert got == want, f"batch of {size}"
+        assert _other_frame(fast, sig_fast, size) == _other_frame(ref, sig_ref, size)
+    assert fast.seq == ref.seq == (240 + 248 + 5) % 256
+
+
 def test_a_frame_differs_when_a_field_does() -> None:
     # The comparison above is not vacuous: each argument changes the bytes.
     args = (1000, 3, 1, ATTITUDE_TYPE_MASK, [0.9, 0.1, 0.2, 0.3], 0.0, 0.0, 0.0, 0.6)
