@@ -3,12 +3,14 @@
 The controller sends one SET_ATTITUDE_TARGET per streaming pursuer per tick; through
 pymavlink that is a message object, its generic ``MAVLink_message._pack`` (a header
 object, a ``bytearray`` grown field by field, the CRC and the signature) and the link's
-``encode``, about 0.1-0.2 ms a frame on this host: three quarters of a 200-pursuer tick.
+``encode``: about 20 us a frame on this loaded host, and with the send three quarters of
+a 200-pursuer tick in the profile that issue 11 quotes.
 :class:`AttitudeTargetEncoder` builds the same bytes in a few C calls: the payload with
 the dialect's own precompiled ``struct.Struct`` (``MAVLink_set_attitude_target_message
 .unpacker``, the one pymavlink packs with), the MAVLink 2 header with one ``Struct``, the
-CRC with the dialect's ``x25crc`` and the message's ``crc_extra``, and the signature from
-a SHA-256 state keyed once.
+CRC with the function the dialect's ``x25crc`` calls (``fastcrc``'s ``mcrf4xx`` when
+installed, else ``x25crc`` itself) and the message's ``crc_extra``, and the signature
+from a SHA-256 state keyed once.
 
 :meth:`AttitudeTargetEncoder.encode_many` packs a whole tick's frames of one link at once:
 the headers and payloads of all pursuers as one numpy record array (the same
