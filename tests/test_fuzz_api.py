@@ -34,6 +34,9 @@ TOKEN = "fuzz-token"
 AUTH = {"authorization": f"Bearer {TOKEN}"}
 SPECIFIC_4XX = {400, 401, 403, 404, 405, 409, 413, 415, 422}
 GOOD = checkpoint_bytes(SC)
+# One client for the module: httpx.get() builds a client, and with it an SSL context that
+# loads the whole CA bundle, per call (0.15 s each, 110 of this file's 150 s under load).
+HTTP = httpx.Client(timeout=10)
 
 # The schema the app publishes (building the app runs nothing: no lifespan, no plane).
 schema = schemathesis.openapi.from_dict(create_app(None).openapi())  # type: ignore[arg-type]
@@ -77,7 +80,7 @@ def server() -> Iterator[_Server]:
 
 
 def _policy_id(url: str) -> str:
-    return str(httpx.get(f"{url}/policy", timeout=10).json()["id"])
+    return str(HTTP.get(f"{url}/policy").json()["id"])
 
 
 def _specific(resp: Any) -> None:
@@ -149,7 +152,7 @@ def mutated_checkpoints(draw: Any) -> bytes:
 @settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_mutated_checkpoint_uploads(server: _Server, body: bytes) -> None:
     before = _policy_id(server.url)
-    resp = httpx.put(
+    resp = HTTP.put(
         f"{server.url}/policy",
         content=body,
         headers=AUTH | {"content-type": "application/octet-stream"},

@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Iterable, Mapping
-from typing import Any
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any, TypeVar
 
 import pydantic
 
 from sitl_mock.mavlink.errors import SitlConfigError
 from swarmcore.clock import Clock
 from swarmcore.faults import FaultConfig, GpsGlitch, KillWindow
+
+T = TypeVar("T")
 
 __all__ = [
     "FaultConfig",
@@ -96,6 +98,20 @@ class FaultInjector:
         """A dead-link window added while running (a bench's "lost at t = 10 s of the
         engagement", whose start the mock cannot know in advance)."""
         self._kills.setdefault(window.system_id, []).append(window)
+
+    def gated(
+        self, system_id: int, send: Callable[[T], None], instant_s: Callable[[], float]
+    ) -> Callable[[T], None]:
+        """``send``, silent (and counted) while ``system_id``'s link is dead at the
+        instant ``instant_s()`` (boot seconds) its output is stamped with."""
+
+        def out(item: T) -> None:
+            if self.dead(system_id, instant_s()):
+                self.counters.dead_tx += 1
+                return
+            send(item)
+
+        return out
 
     def dead(self, system_id: int, t_s: float) -> bool:
         windows = self._kills.get(system_id)

@@ -253,9 +253,8 @@ class MockSitl:
         self._link_vehicles: dict[int, dict[int, SimVehicle]] = {}
         self._task: asyncio.Task[None] | None = None
         self._t0_s = 0.0
-        # The instant (boot seconds) the pass now running acts at: one loop pass or one
-        # inbound message happens at one time, so a message stamped before a dead-link
-        # window closes is also judged by that stamp, however long the pass took.
+        # Boot seconds of the pass now running: a loop pass, or one inbound message, acts
+        # at one instant (dead links judge a message by the time it is stamped with).
         self._instant_s = 0.0
         self._next_step_s = 0.0
         self._prev_rpy: torch.Tensor | None = None
@@ -486,17 +485,9 @@ class MockSitl:
 
     def _gated(self, v: SimVehicle, send: Callable[[T], None]) -> Callable[[T], None]:
         """A vehicle's output (to a link, or a reply), silent while its link is dead."""
-        faults = self.faults
-        if faults is None or not any(w.system_id == v.system_id for w in faults.config.kill):
+        if self.faults is None:
             return send
-
-        def out(item: T) -> None:
-            if faults.dead(v.system_id, self._instant_s):
-                faults.counters.dead_tx += 1
-                return
-            send(item)
-
-        return out
+        return self.faults.gated(v.system_id, send, lambda: self._instant_s)
 
     # ------------------------------------------------------------ the loop
     async def _run(self) -> None:
