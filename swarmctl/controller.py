@@ -137,8 +137,8 @@ class Controller:
         self.bounds = limits_of(scenario.pursuer).bounds
         self._low = np.array(self.bounds.low())
         self._high = np.array(self.bounds.high())
-        self._low_t = torch.tensor(self.bounds.low()) - BOUND_TOLERANCE
-        self._high_t = torch.tensor(self.bounds.high()) + BOUND_TOLERANCE
+        self._low_tol = self._low - BOUND_TOLERANCE
+        self._high_tol = self._high + BOUND_TOLERANCE
         self.stats = ControllerStats(rate_hz=self.rate_hz)
         #: geofence and separation between policy and link (replaceable: tests, config)
         self.safety = SafetyLayer(scenario, self.bounds, safety)
@@ -324,17 +324,18 @@ class Controller:
         if self._pending is not None:
             log.info("policy swapped: %s -> %s", self.policy.name, self._pending.name)
             self.policy, self._pending = self._pending, None
-        why = None
+        why: str | None = None
+        a: np.ndarray | None = None
         try:
             with torch.inference_mode():
                 act = act_on_active(self.policy, state)
-            why = self._insane(act, state)
+            a, why = self._checked(act, state)
         except Exception as exc:
             self.stats.policy_exceptions += 1
             why = f"raised {type(exc).__name__}: {exc}"
             if self.stats.policy_exceptions <= 5:
                 log.exception("policy %s failed", self.policy.name)
-        if why is not None:
+        if why is not None or a is None:
             self.stats.policy_errors += 1
             n = self.stats.policy_errors
             if n <= 5 or n % 100 == 0:
@@ -348,21 +349,23 @@ class Controller:
                         f"this tick ({n} so far)",
                     )
             with torch.inference_mode():
-                act = self.fallback.act(state)
-        return np.clip(act[0].numpy().astype(np.float64), self._low, self._high)
+                a = self.fallback.act(state).numpy()
+        return np.clip(a[0].astype(np.float64), self._low, self._high)
 
-    def _insane(self, act: Any, state: TeamState) -> str | None:
-        """Why ``act`` must not fly (None: it may): shape, non-finite, out of bounds."""
+    def _checked(self, act: Any, state: TeamState) -> tuple[np.ndarray | None, str | None]:
+        """``act`` as numpy (one conversion; the checks in numpy, cheaper than torch ops
+        on a few rows), or why it must not fly: shape, non-finite, out of bounds."""
         if not isinstance(act, torch.Tensor) or tuple(act.shape) != tuple(state.p_pos.shape):
             self.stats.policy_exceptions += 1
-            return f"returned shape {tuple(getattr(act, 'shape', ()))}"
-        if not bool(torch.isfinite(act).all()):
+            return None, f"returned shape {tuple(getattr(act, 'shape', ()))}"
+        a = act.detach().cpu().numpy()
+        if not np.isfinite(a).all():
             self.stats.policy_nonfinite += 1
-            return "returned non-finite actions"
-        if bool(((act < self._low_t) | (act > self._high_t)).any()):
+            return None, "returned non-finite actions"
+        if ((a < self._low_tol) | (a > self._high_tol)).any():
             self.stats.policy_out_of_bounds += 1
-            return "returned out-of-bound actions"
-        return None
+            return None, "returned out-of-bound actions"
+        return a, None
 
     def tick(self) -> None:
         t_wall = time.perf_counter()
