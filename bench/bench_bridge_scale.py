@@ -15,7 +15,8 @@ temporary directory). Latency = snapshot to last send, wall clock.
 
 ``--compare`` adds, per fleet size, a ``bridge`` row with the old encoder
 (``Controller.fast_encode = False``: a pymavlink message object and ``pack`` per pursuer)
-right after the fast one: the same-run baseline of ``swarmctl.fast_encode``.
+between two with the fast one (a shared host's load drifts): the same-run baseline of
+``swarmctl.fast_encode``.
 ``--bridge-only`` leaves out the mock rows (no second process).
 
 Usage: ``.venv/bin/python bench/bench_bridge_scale.py [--sizes 7,50,200] [--seconds 15]
@@ -145,7 +146,8 @@ async def _bridge_only(sc: Scenario, seconds: float, fast: bool = True) -> dict[
 def _row(label: str, n: int, s: dict[str, Any]) -> str:
     return (
         f"{label:<7} {n:>5} {s['ticks']:>6} {s['latency_ms_p50']:>9.2f} "
-        f"{s['latency_ms_p99']:>9.2f} {s.get('jitter_ms_p99') or 0:>9.2f} "
+        f"{s['latency_ms_p99']:>9.2f} {s.get('cpu_ms_p50') or 0:>9.2f} "
+        f"{s.get('jitter_ms_p99') or 0:>9.2f} "
         f"{s['deadline_misses']:>6}  {s.get('outcome', '')}"
     )
 
@@ -161,10 +163,11 @@ def main() -> None:
     sizes = [int(x) for x in args.sizes.split(",")]
     print(
         f"10 Hz control loop, heuristic policy, {args.seconds:.0f} s per row; latency = "
-        "snapshot to last send (wall ms)"
+        "snapshot to last send (wall ms; cpu: the tick's thread CPU time)"
     )
     print(
-        f"{'mode':<7} {'fleet':>5} {'ticks':>6} {'p50 ms':>9} {'p99 ms':>9} {'jit99 ms':>9} "
+        f"{'mode':<7} {'fleet':>5} {'ticks':>6} {'p50 ms':>9} {'p99 ms':>9} {'cpu p50':>9} "
+        f"{'jit99 ms':>9} "
         f"{'misses':>6}"
     )
     with tempfile.TemporaryDirectory() as tmp:
@@ -176,6 +179,8 @@ def main() -> None:
             if args.compare:
                 s = asyncio.run(_bridge_only(sc, args.seconds, fast=False))
                 print(_row("bridge", n, s) + " (old encoder: pymavlink pack)", flush=True)
+                s = asyncio.run(_bridge_only(sc, args.seconds))
+                print(_row("bridge", n, s) + " (fast encoder again)", flush=True)
             if args.bridge_only:
                 continue
             if n <= MOCK_MAX_PURSUERS:

@@ -74,7 +74,8 @@ def _pct(values: list[float], q: float) -> float:
 
 @dataclass
 class ControllerStats:
-    """Loop figures; latencies and jitter in wall-clock milliseconds."""
+    """Loop figures; latencies and jitter in wall-clock milliseconds, and the tick's
+    CPU time (``time.thread_time``: what a loaded, shared host inflates least)."""
 
     rate_hz: float
     ticks: int = 0
@@ -88,10 +89,12 @@ class ControllerStats:
     safety: dict[str, Any] = field(default_factory=dict)
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     jitter_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    cpu_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def summary(self) -> dict[str, Any]:
         lat = list(self.latency_ms)
         jit = list(self.jitter_ms)
+        cpu = list(self.cpu_ms)
         return {
             "rate_hz": self.rate_hz,
             "ticks": self.ticks,
@@ -99,6 +102,8 @@ class ControllerStats:
             "latency_ms_p50": round(_pct(lat, 50), 3) if lat else None,
             "latency_ms_p99": round(_pct(lat, 99), 3) if lat else None,
             "jitter_ms_p99": round(_pct(jit, 99), 3) if jit else None,
+            "cpu_ms_p50": round(_pct(cpu, 50), 3) if cpu else None,
+            "cpu_ms_p99": round(_pct(cpu, 99), 3) if cpu else None,
             "policy_errors": self.policy_errors,
             "policy_exceptions": self.policy_exceptions,
             "policy_nonfinite": self.policy_nonfinite,
@@ -368,7 +373,7 @@ class Controller:
         return a, None
 
     def tick(self) -> None:
-        t_wall = time.perf_counter()
+        t_wall, t_cpu = time.perf_counter(), time.thread_time()
         now = self.clock.now()
         for check in self.checks:
             check(now)
@@ -394,6 +399,7 @@ class Controller:
             act = level
         self._send(act, heading)
         self.stats.latency_ms.append((time.perf_counter() - t_wall) * 1e3)
+        self.stats.cpu_ms.append((time.thread_time() - t_cpu) * 1e3)
         self.stats.ticks += 1
         if self.listeners:
             act_t = torch.from_numpy(act.astype(np.float32))
