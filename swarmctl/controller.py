@@ -432,8 +432,8 @@ class Controller:
                 rows = [i for i, _ in batch]
                 frames = link.attitude_target.encode_many(
                     boot_ms,
-                    np.array([v.sysid for _, v in batch]),
-                    np.array([v.compid for _, v in batch]),
+                    [v.sysid for _, v in batch],
+                    [v.compid for _, v in batch],
                     ATTITUDE_TYPE_MASK,
                     q[rows],
                     thrust[rows],

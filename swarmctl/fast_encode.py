@@ -45,7 +45,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmcore.signing import Signer
 
-__all__ = ["AttitudeTargetEncoder"]
+__all__ = ["BATCH_MIN", "AttitudeTargetEncoder"]
+
+#: Fewer frames than this go through :meth:`AttitudeTargetEncoder.encode` one by one
+#: (measured: the record array costs about 40 us fixed, a frame by itself about 5 us).
+BATCH_MIN = 16
 
 _MSG = mavlink2.MAVLink_set_attitude_target_message
 _HEADER = struct.Struct("<BBBBBBBHB")  # pymavlink's MAVLink_header.pack, MAVLink 2
@@ -114,8 +118,8 @@ class AttitudeTargetEncoder:
     def encode_many(
         self,
         time_boot_ms: int,
-        target_system: np.ndarray,
-        target_component: np.ndarray,
+        target_system: Sequence[int] | np.ndarray,
+        target_component: Sequence[int] | np.ndarray,
         type_mask: int,
         q: np.ndarray,
         thrust: np.ndarray,
@@ -125,14 +129,15 @@ class AttitudeTargetEncoder:
         signatures); ``q`` is ``(n, 4)``."""
         n = len(target_system)
         mav = self.mav
-        if type_mask == 0:  # a payload that may be cut short: frame by frame
-            out = []
-            for i in range(n):
-                qi, ts, tc = q[i].tolist(), int(target_system[i]), int(target_component[i])
-                out.append(
-                    self.encode(time_boot_ms, ts, tc, 0, qi, 0.0, 0.0, 0.0, float(thrust[i]))
-                )
-            return out
+        if type_mask == 0 or n < BATCH_MIN:
+            # A payload that may be cut short, or too few frames to repay the record
+            # array's fixed cost (tens of microseconds): frame by frame.
+            ql, tl = np.asarray(q).tolist(), np.asarray(thrust).tolist()
+            ts, tc = np.asarray(target_system).tolist(), np.asarray(target_component).tolist()
+            return [
+                self.encode(time_boot_ms, ts[i], tc[i], type_mask, ql[i], 0.0, 0.0, 0.0, tl[i])
+                for i in range(n)
+            ]
         signer = self.signer
         native = mav.signing.sign_outgoing and signer is None
         signed = signer is not None or native

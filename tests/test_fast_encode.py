@@ -23,7 +23,7 @@ from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmcore.world import TeamState
 from swarmctl.autopilots import Px4
 from swarmctl.controller import ATTITUDE_TYPE_MASK, Controller
-from swarmctl.fast_encode import AttitudeTargetEncoder
+from swarmctl.fast_encode import BATCH_MIN, AttitudeTargetEncoder
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry, Vehicle
 from swarmctl.safety import SafetyConfig, SafetyLayer
@@ -145,6 +145,7 @@ def test_a_batch_is_the_frames_one_by_one(signing: str, type_mask: int) -> None:
             mav.signing.secret_key, mav.signing.link_id = KEY, 6
             mav.signing.sign_outgoing, mav.signing.timestamp = True, 42
     enc = AttitudeTargetEncoder(fast, sig_fast)
+    assert BATCH_MIN <= 40  # both the record array and the frame-by-frame path are run
     for size in (0, 1, 7, 40, 200):
         sysids = rng.integers(0, 256, size)
         compids = rng.integers(0, 256, size)
