@@ -21,6 +21,17 @@ summarises (``--summary FILE`` prints the table of an existing file)::
     .venv/bin/python bench/bench_transfer.py --scenarios 3v1-fan --seeds 20 \\
         --out /tmp/transfer.jsonl
 
+``--autopilot ardupilot`` flies the mock's ArduPilot profile (streams on request, the
+2025 parameter names) instead of PX4's.
+
+``--in-process`` flies the same cells in the world model itself (``BatchedWorld``, the
+loop of ``policy.evaluate``: the same seeds give ``swarmctl eval``'s figures), all seeds of
+a cell in one batch: hundreds of episodes in minutes where the MAVLink loop takes about
+ten seconds an engagement. It measures the same tracking figures from the world's state,
+and the pursuers' speed (median and p95 of the steps flown) to show what drag costs.
+Policy ``heuristic-p`` is the rule-based pursuer's plain P velocity loop
+(``HeuristicPursuer(drag_ff=False)``, before its drag feed-forward).
+
 Targets (issue 14): on the multirotor the BRNN's success at least 95 % of its point-mass
 figure and its capture time within 15 %, the rule-based pursuer within 10 points of its
 own, the attitude tracking error p95 under 10 degrees.
@@ -42,12 +53,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from policy.base import Policy
 from policy.evaluate import wilson_interval
+from policy.heuristic import HeuristicPursuer
 from policy.learned import shipped_checkpoint
 from policy.registry import resolve_policy
 from swarmcore.evader import with_evader
 from swarmcore.kinematics import thrust_direction
 from swarmcore.scenario import Scenario, load_scenario
+from swarmcore.world import BatchedWorld, Outcome
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
 
@@ -109,10 +123,23 @@ class Probe:
         }
 
 
+def policy_of(name: str, sc: Scenario) -> Policy:
+    if name == "heuristic-p":
+        pol = HeuristicPursuer(sc, drag_ff=False)
+        pol.name = "heuristic-p"
+        return pol
+    return resolve_policy(name, sc)
+
+
 async def fly_one(
-    sc: Scenario, policy_name: str, seed: int, dynamics: str, v_top: float | None
+    sc: Scenario,
+    policy_name: str,
+    seed: int,
+    dynamics: str,
+    v_top: float | None,
+    autopilot: str = "px4",
 ) -> dict[str, Any]:
-    policy = resolve_policy(policy_name, sc)
+    policy = policy_of(policy_name, sc)
     probes: list[Probe] = []
     t0 = time.perf_counter()
     result = await fly_embedded(
@@ -120,6 +147,7 @@ async def fly_one(
         policy,
         seed=seed,
         speedup="max",
+        autopilot=autopilot,  # type: ignore[arg-type]
         dynamics=dynamics,  # type: ignore[arg-type]
         v_top_m_s=v_top if dynamics == "multirotor" else None,
         config=EngagementConfig(discover_timeout_s=10.0, position_timeout_s=10.0),
@@ -133,6 +161,7 @@ async def fly_one(
         "policy": policy_name,
         "dynamics": dynamics,
         "v_top_m_s": v_top,
+        "autopilot": autopilot,
         "seed": seed,
         "outcome": result.outcome,
         "captured": captured,
@@ -143,15 +172,94 @@ async def fly_one(
     }
 
 
+def fly_batch(
+    sc: Scenario, policy_name: str, episodes: int, seed: int, dynamics: str
+) -> list[dict[str, Any]]:
+    """``episodes`` episodes of one cell in the world model, one batch: rows as
+    :func:`fly_one`'s (``policy.evaluate``'s loop, so its seeds and figures)."""
+    policy = policy_of(policy_name, sc)
+    t0 = time.perf_counter()
+    world = BatchedWorld(sc, episodes, seed=seed, dynamics=dynamics)
+    limits = world.p_limits
+    b = episodes
+    errs: list[torch.Tensor] = []
+    tilts: list[torch.Tensor] = []
+    speeds: list[torch.Tensor] = []
+    masks: list[torch.Tensor] = []
+    at_limit = torch.zeros(b)
+    closest = torch.full((b, sc.n_evaders), math.inf)
+    with torch.inference_mode():
+        for _ in range(world.max_steps):
+            flying = world.running.view(-1, 1) & world.p_active  # (B, Np) before the step
+            action = policy.act(world.observed_state())
+            world.step(action)
+            a = limits.bounds.clamp(action)
+            z_sp = thrust_direction(a[..., 0], a[..., 1])
+            errs.append(torch.acos((z_sp * world.p_dir).sum(-1).clamp(-1.0, 1.0)))
+            tilt_cmd = math.pi / 2 - a[..., 0]
+            at_limit += ((tilt_cmd >= limits.tilt_max_rad - AT_LIMIT_RAD) & flying).sum(1)
+            tilts.append(tilt_cmd)
+            speeds.append(torch.linalg.vector_norm(world.p_vel, dim=-1))
+            masks.append(flying)
+            dist = torch.linalg.vector_norm(
+                world.e_pos.unsqueeze(2) - world.p_pos.unsqueeze(1), dim=-1
+            )
+            near = dist.masked_fill(~flying.unsqueeze(1), math.inf).min(dim=2).values
+            closest = torch.minimum(closest, near)
+            if not bool(world.running.any()):
+                break
+    err_t, speed_t, mask_t = torch.stack(errs), torch.stack(speeds), torch.stack(masks)
+    tilt_t = torch.stack(tilts)
+    steps = mask_t.sum((0, 2))
+    outcome = world.outcome
+    t_cap = world.capture_time_s()
+    wall = time.perf_counter() - t0
+    rows = []
+    for i in range(b):
+        te = err_t[:, i][mask_t[:, i]].double()
+        sp = speed_t[:, i][mask_t[:, i]].double()
+        tc = tilt_t[:, i][mask_t[:, i]].double()
+        captured = int(outcome[i]) == int(Outcome.CAPTURED)
+        rows.append(
+            {
+                "scenario": sc.name,
+                "evader": sc.evader.strategy,
+                "policy": policy_name,
+                "dynamics": dynamics,
+                "v_top_m_s": None,
+                "autopilot": "in-process",
+                "seed": seed,
+                "episode": i,
+                "outcome": Outcome(int(outcome[i])).name.lower(),
+                "captured": captured,
+                "capture_s": float(t_cap[i]) if captured else None,
+                "deadline_misses": None,
+                "wall_s": round(wall / b, 3),
+                "closest_m": float(closest[i].max()),
+                "at_limit_share": float(at_limit[i] / steps[i].clamp_min(1)),
+                "att_err_p95_deg": math.degrees(float(torch.quantile(te, 0.95))),
+                "yaw_err_p95_deg": None,
+                "att_err_samples": float(te.numel()),
+                "speed_median_m_s": float(sp.median()),
+                "speed_p95_m_s": float(torch.quantile(sp, 0.95)),
+                "tilt_cmd_median_deg": math.degrees(float(tc.median())),
+            }
+        )
+    return rows
+
+
 def summarise(rows: list[dict[str, Any]]) -> str:
     cells: dict[tuple[str, str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         cells[(r["scenario"], r["evader"], r["policy"], r["dynamics"])].append(r)
+    extra = any(r.get("speed_median_m_s") is not None for r in rows)
     lines = [
         "| scenario | evader | policy | dynamics | n | success (95 % CI) | capture time "
         "| closest (median) | at tilt limit | attitude err p95 | heading err p95 "
-        "| deadline misses |",
-        "|---|---|---|---|---:|---|---:|---:|---:|---:|---:|---:|",
+        "| deadline misses |"
+        + (" speed median / p95 | commanded tilt | attitude err p95, p95 |" if extra else ""),
+        "|---|---|---|---|---:|---|---:|---:|---:|---:|---:|---:|"
+        + ("---:|---:|---:|" if extra else ""),
     ]
     for key in sorted(cells):
         rs = cells[key]
@@ -178,8 +286,23 @@ def summarise(rows: list[dict[str, Any]]) -> str:
         lines[-1] += (
             f" {closest:.1f} m | {100 * share:.1f} % | {med(att)} | {med(yaw)} | {misses} |"
         )
+        sp = [r["speed_median_m_s"] for r in rs if r.get("speed_median_m_s") is not None]
+        if sp:
+            p95s = [r["speed_p95_m_s"] for r in rs]
+            tilt = sorted(r.get("tilt_cmd_median_deg", math.nan) for r in rs)
+            lines[-1] += (
+                f" {sorted(sp)[n // 2]:.1f} / {sorted(p95s)[n // 2]:.1f} m/s |"
+                f" {tilt[n // 2]:.1f}° |"
+                f" {sorted(att)[int(0.95 * (len(att) - 1))]:.1f}° |"
+            )
     lines.append("")
     lines.append("attitude / heading err: median over engagements of each one's p95.")
+    if extra:
+        lines.append(
+            "in-process rows add: pursuer speed (median over episodes of each one's median /"
+            " p95), commanded tilt (median over episodes of each one's median) and the p95"
+            " over episodes of each one's attitude err p95."
+        )
     return "\n".join(lines)
 
 
@@ -199,10 +322,10 @@ def targets(rows: list[dict[str, Any]]) -> list[str]:
             continue
         s_mr, t_mr = stat(rs)
         s_pm, t_pm = stat(cells[(sc, ev, pol, "pointmass")])
-        if pol == "heuristic":
+        if pol.startswith("heuristic"):
             ok = s_mr >= s_pm - 0.10
             out.append(
-                f"{sc}/{ev} heuristic: success {100 * s_mr:.0f} % vs {100 * s_pm:.0f} % "
+                f"{sc}/{ev} {pol}: success {100 * s_mr:.0f} % vs {100 * s_pm:.0f} % "
                 f"(within 10 points: {'MET' if ok else 'NOT MET'})"
             )
         elif s_pm == 0.0:
@@ -240,11 +363,20 @@ def main() -> None:
     ap.add_argument("--seed0", type=int, default=500)
     ap.add_argument("--v-top", type=float, default=None, help="multirotor top speed, m/s")
     ap.add_argument("--straight-speed", type=float, default=8.0)
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    ap.add_argument(
+        "--in-process",
+        action="store_true",
+        help="fly the world model (BatchedWorld), --seeds episodes per cell in one batch "
+        "from seed --seed0, instead of the MAVLink loop",
+    )
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_transfer.jsonl"))
     ap.add_argument("--summary", type=Path, default=None, help="only summarise this file")
     args = ap.parse_args()
     if args.summary is not None:
-        rows = [json.loads(x) for x in args.summary.read_text().splitlines() if x.strip()]
+        rows: list[dict[str, Any]] = [
+            json.loads(x) for x in args.summary.read_text().splitlines() if x.strip()
+        ]
         print(summarise(rows))
         print("\n".join(targets(rows)))
         return
@@ -265,9 +397,28 @@ def main() -> None:
                     update={"cruise_speed_m_s": args.straight_speed}
                 )})
             plan.append((sc, policies))
-    rows: list[dict[str, Any]] = []
+    rows = []
     args.out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    if args.in_process:
+        with args.out.open("a", encoding="utf-8") as f:
+            for sc, policies in plan:
+                for pol in policies:
+                    for dyn in args.dynamics.split(","):
+                        cell = fly_batch(sc, pol, args.seeds, args.seed0, dyn)
+                        rows.extend(cell)
+                        f.writelines(json.dumps(r) + "\n" for r in cell)
+                        f.flush()
+                        k = sum(r["captured"] for r in cell)
+                        print(
+                            f"[{time.perf_counter() - t0:7.0f} s] {sc.name}/"
+                            f"{sc.evader.strategy} {pol} {dyn}: {k}/{len(cell)} captured",
+                            file=sys.stderr,
+                            flush=True,
+                        )
+        print(summarise(rows))
+        print("\n".join(targets(rows)))
+        return
     with args.out.open("a", encoding="utf-8") as f:
         # Seed by seed, so a run cut short has every cell at nearly the same count.
         for k in range(args.seeds):
@@ -275,7 +426,9 @@ def main() -> None:
             for sc, policies in plan:
                 for pol in policies:
                     for dyn in args.dynamics.split(","):
-                        row = asyncio.run(fly_one(sc, pol, seed, dyn, args.v_top))
+                        row = asyncio.run(
+                            fly_one(sc, pol, seed, dyn, args.v_top, args.autopilot)
+                        )
                         rows.append(row)
                         f.write(json.dumps(row) + "\n")
                         f.flush()
