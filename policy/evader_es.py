@@ -213,7 +213,11 @@ def train_evader(
             "episodes": g * (cfg.population + 1) * e * len(pool),
             "wall_s": round(time.monotonic() - t0, 1),
             "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
-            "evaluation": {"probe": probe_res, "probe_episodes": cfg.probe_episodes},
+            # JSON has no NaN: a probe with no capture has no capture time (None).
+            "evaluation": {
+                "probe": {k: None if math.isnan(v) else v for k, v in probe_res.items()},
+                "probe_episodes": cfg.probe_episodes,
+            },
             **(meta_extra or {}),
         }
         save_evader(out / name, net, evader_meta(sc, net.hidden, training))

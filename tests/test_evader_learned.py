@@ -234,3 +234,21 @@ def test_eval_refuses_bad_learned_evader_options_by_name(tmp_path) -> None:
         assert r.exit_code == 2 and "no learned evader is shipped for scenario '5v2'" in _flat(
             r.output
         )
+
+
+def test_the_shipped_evader_loads_by_default_and_keeps_the_limits() -> None:
+    sc = _learned("3v1-fan")
+    ev = resolve_evader(None, sc)
+    assert ev.name == "learned" and ev.meta["algo"] == "evader-mlp"
+    assert (
+        ev.meta["scenario"] == "3v1-fan@v1" and sum(p.numel() for p in ev.net.parameters()) < 5000
+    )
+    world = BatchedWorld(sc, 16, seed=0, evader_policy=ev)
+    lo, hi = sc.arena.alt_min_m, sc.arena.alt_max_m
+    for pos, vel, _ in _fly(world, 300):
+        assert float(vel.norm(dim=-1).max()) <= sc.evader.v_max_m_s * (1 + 1e-5)
+        assert float(pos[..., 2].min()) >= lo and float(pos[..., 2].max()) <= hi
+    r = _invoke("--evader", "learned", "--json")
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(line) for line in r.output.splitlines() if line.startswith("{")]
+    assert [row["evader"] for row in rows] == ["learned"]
