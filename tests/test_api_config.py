@@ -68,3 +68,19 @@ def test_bad_config_names_the_problem(tmp_path: Path, text: str, words: str) -> 
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_an_error_keeps_a_long_path_on_one_line(tmp_path: Path) -> None:
+    """rich hard-wraps at the console's width (80 columns off a terminal): an error that
+    quotes a long path must not come out cut in two for whoever copies it."""
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    deep = tmp_path / ("d" * 70)
+    deep.mkdir()
+    bad = deep / "broken.toml"
+    bad.write_text("[api]\nport = \n")
+    r = CliRunner().invoke(app, ["serve", "--config", str(bad)])
+    assert r.exit_code != 0
+    assert str(bad) in r.output, r.output

@@ -22,7 +22,9 @@ def fail(message: str, code: int = 2) -> NoReturn:
     from rich.markup import escape
 
     # Escaped: a message quoting brackets (``swarmctl[cluster]``) is text, not markup.
-    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
+    # Soft-wrapped: the terminal folds long lines itself; rich's hard breaks would cut a
+    # path in the message in two (``broken.t\noml``) for whoever copies it.
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
