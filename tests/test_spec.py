@@ -152,12 +152,13 @@ async def test_a_start_request_names_its_policy_and_cannot_change_the_links() ->
             ({"vehicles": {"connect": ["udpin:0.0.0.0:14550"]}}, 422, "vehicles.connect"),
             ({"vehicles": {"live": True}}, 422, "vehicles.live"),
             ({"speed_up": 3}, 422, "speed_up"),
+            ({"speedup": "fast"}, 422, "got 'fast'"),
             ({"vehicles": {"autopilot": "inav"}}, 422, "autopilot"),
         ):
             r = await c.post("/engagements", json=body, headers=AUTH)
             assert r.status_code == code and words in r.text, (body, r.text)
         assert host.state == "idle" and plane.policies.current.id == "builtin:heuristic"
-        r = await c.post("/engagements", json={"policy": "brnn", "speedup": 4}, headers=AUTH)
+        r = await c.post("/engagements", json={"policy": "brnn", "speedup": "max"}, headers=AUTH)
         assert r.status_code == 202, r.text
         assert r.json()["policy"] == "brnn"
         pol = (await c.get("/policy")).json()

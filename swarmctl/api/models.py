@@ -8,7 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from swarmcore.faults import FaultConfig
 from swarmctl.safety import SafetyConfig
-from swarmctl.spec import EngagementSpec, VehiclesSpec
+from swarmctl.spec import EngagementSpec, Speedup, VehiclesSpec
 
 __all__ = [
     "EngagementInfo",
@@ -107,7 +107,7 @@ class StartEngagement(_Model):
     scenario: str | None = _spec_field("scenario")
     policy: str | None = _spec_field("policy")
     seed: int | None = Field(default=None, ge=0, description="deployment seed (and the mock's)")
-    speedup: float | None = _spec_field("speedup")
+    speedup: Speedup | None = _spec_field("speedup")
     rate_hz: float | None = _spec_field("rate_hz")
     vehicles: VehiclesOverrides | None = Field(
         default=None,

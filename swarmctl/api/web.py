@@ -311,7 +311,9 @@ class WebFeed:
             "overruns": st.overruns,
             "policy_errors": st.policy_errors,
             "latency_ms_p99": round(_p99(recent), 3) if recent else None,
-            "speedup": bridge.clock.speedup,
+            # The lockstep clock's speedup is inf, which json.dumps writes as Infinity:
+            # not JSON, and the page's JSON.parse would drop every frame.
+            "speedup": bridge.clock.speedup if math.isfinite(bridge.clock.speedup) else "max",
         }
 
     def _vehicles(self, bridge: Bridge, state: TeamState, now_s: float) -> list[dict[str, Any]]:

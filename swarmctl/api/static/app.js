@@ -142,7 +142,7 @@ function renderLoop(f) {
   $("loop").textContent =
     `tick ${l.tick_hz.toFixed(1)} Hz of ${l.rate_hz.toFixed(0)} · p99 ${p99} ms · ` +
     `misses ${l.deadline_misses} · overruns ${l.overruns} · fallback ticks ${l.policy_errors} · ` +
-    `setpoints ${l.setpoints_hz.toFixed(0)}/s` + (l.speedup !== 1 ? ` · speedup ${l.speedup}x` : "");
+    `setpoints ${l.setpoints_hz.toFixed(0)}/s` + (l.speedup === "max" ? " · lockstep (max speed)" : l.speedup !== 1 ? ` · speedup ${l.speedup}x` : "");
 }
 
 function renderEvents(f) {
