@@ -161,6 +161,14 @@ class SafetyStats:
         }
 
 
+def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Each row's ``np.dot(a[i], b[i])``, the same floats (numpy >= 2: ``np.vecdot``, which
+    takes the same BLAS dot; before: a stack of 1x3 by 3x1 products, which does too)."""
+    if hasattr(np, "vecdot"):
+        return np.vecdot(a, b)
+    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]  # pragma: no cover
+
+
 class SafetyLayer:
     """Corrects a team's actions for one tick; see the module doc."""
 
@@ -194,6 +202,7 @@ class SafetyLayer:
         self.stats = SafetyStats(settings=self.config.as_dict())
         self._low = np.array(bounds.low())
         self._high = np.array(bounds.high())
+        self._pairs_ws: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ public
     def apply(
@@ -262,29 +271,59 @@ class SafetyLayer:
         psi = np.where(h > 1e-6, np.arctan2(w_xy[:, 1], w_xy[:, 0]), psi_keep)
         return np.stack((theta, psi, n), -1)
 
+    def _pair_workspace(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Two ``(m, m)`` float buffers and a boolean one for :meth:`_separate`, kept while
+        the number of active pursuers stays ``m`` (no 300 KB allocations a tick at 200)."""
+        ws = self._pairs_ws
+        if ws is None or ws[0].shape[0] != m:
+            ws = (np.empty((m, m)), np.empty((m, m)), np.empty((m, m), dtype=bool))
+            self._pairs_ws = ws
+        return ws
+
     def _separate(
         self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
     ) -> None:
         d_min = self.config.min_separation_m
         idx = np.flatnonzero(on)
-        if len(idx) < 2:
+        m = len(idx)
+        if m < 2:
             return
         st = self.stats
-        # Every pair at once (numpy), not a Python double loop: 200 pursuers are 19,900
-        # pairs, and the tick must stay well inside its period.
         pi, vi = p[idx], v[idx]
-        first, second = np.triu_indices(len(idx), 1)
-        r = pi[first] - pi[second]
-        d = np.sqrt((r * r).sum(axis=-1))
-        st.min_separation_seen_m = min(st.min_separation_seen_m, float(d.min()))
+        # Every pair's squared distance at once: one broadcast per axis into reused
+        # buffers, not 19,900 fancy-indexed pair differences at 200 pursuers. The sum
+        # runs x, y, z in order, as ``(r * r).sum(-1)`` does: the same floats bit for bit.
+        d2, tmp, mask = self._pair_workspace(m)
+        for k in range(3):
+            c = pi[:, k]
+            out = d2 if k == 0 else tmp
+            np.subtract(c[:, None], c[None, :], out=out)
+            np.multiply(out, out, out=out)
+            if k:
+                np.add(d2, tmp, out=d2)
+        np.fill_diagonal(d2, np.inf)  # d2 is symmetric: its minimum is the closest pair's
+        st.min_separation_seen_m = min(st.min_separation_seen_m, math.sqrt(float(d2.min())))
         if d_min <= 0:
             return
         guard = 1.1 * d_min  # a 10 % buffer: the noise on a vehicle is not predicted
+        h = self.config.horizon_s
         # Only pairs that can come within the guard in the horizon (closing at most at the
         # sum of their speeds) need the closest approach: a conservative cut, the same
-        # answer, and at 200 pursuers a handful of the 19,900 pairs.
+        # answer, and at 200 pursuers a handful of the 19,900 pairs. A row's reach (its
+        # own speed plus the fastest other's, a relative 1e-9 over) is a cheap superset;
+        # the exact test below decides on the pairs it lets through, in the same order
+        # (row-major upper triangle) as ``np.triu_indices``.
         speed = np.sqrt((vi * vi).sum(axis=-1))
-        maybe = d - (speed[first] + speed[second]) * self.config.horizon_s < guard
+        reach = (guard + (speed + speed.max()) * h) * (1.0 + 1e-9)
+        reach = reach * reach * (1.0 + 1e-9)
+        reach[np.isnan(reach)] = np.inf  # an overflowing reach: every pair of the row
+        np.less(d2, reach[:, None], out=mask)
+        first, second = np.nonzero(mask)
+        upper = first < second
+        first, second = first[upper], second[upper]
+        r = pi[first] - pi[second]
+        d = np.sqrt((r * r).sum(axis=-1))
+        maybe = d - (speed[first] + speed[second]) * h < guard
         if not maybe.any():
             return
         first, second, r, d = first[maybe], second[maybe], r[maybe], d[maybe]
@@ -296,7 +335,7 @@ class SafetyLayer:
         # former and cut the rule-based pursuer's captures from 88 % to 10 %).
         w = vi[first] - vi[second]
         ww = (w * w).sum(axis=-1)
-        t_star = np.clip(-(r * w).sum(axis=-1) / np.maximum(ww, 1e-9), 0.0, self.config.horizon_s)
+        t_star = np.clip(-(r * w).sum(axis=-1) / np.maximum(ww, 1e-9), 0.0, h)
         miss = r + w * t_star[:, None]
         d_star = np.linalg.norm(miss, axis=-1)
         side = np.cross(w, up)  # dead head-on: sideways, opposite for the two
@@ -310,13 +349,21 @@ class SafetyLayer:
         push = np.zeros_like(acc)
         np.add.at(push, idx[first[near]], nrm[near])
         np.add.at(push, idx[second[near]], -nrm[near])
-        for i in idx[np.linalg.norm(push[idx], axis=-1) >= 1e-9]:
-            away = push[i] / float(np.linalg.norm(push[i]))
-            toward = float(np.dot(acc[i], away))
-            # Drop the part of the command that closes in, add full authority away.
-            acc[i] = acc[i] - min(toward, 0.0) * away + self.a_lat_m_s2 * away
-            touched[i] = True
-            st.separation_corrections += 1
+        pushed = idx[np.linalg.norm(push[idx], axis=-1) >= 1e-9]
+        if len(pushed) == 0:
+            return
+        # Each pushed pursuer at once: _row_dot is the dot (BLAS) a row's own np.dot and
+        # np.linalg.norm take, so the result is the per-pursuer loop's bit for bit
+        # (tests/test_safety_vectorised.py holds that loop and checks it).
+        pv = push[pushed]
+        away = pv / np.sqrt(_row_dot(pv, pv))[:, None]
+        a_i = acc[pushed]
+        toward = _row_dot(a_i, away)
+        closing = np.where(toward > 0.0, 0.0, toward)  # min(toward, 0.0), -0.0 and all
+        # Drop the part of the command that closes in, add full authority away.
+        acc[pushed] = a_i - closing[:, None] * away + self.a_lat_m_s2 * away
+        touched[pushed] = True
+        st.separation_corrections += len(pushed)
 
     def _fence(
         self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
