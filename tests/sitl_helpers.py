@@ -7,11 +7,12 @@ blocking so the mock, running in the same event loop, keeps flying while a test 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -20,6 +21,8 @@ from pymavlink import mavutil
 
 PX4_LOITER = (4 << 16) | (3 << 24)
 PX4_OFFBOARD = 6 << 16
+#: MAV_RESULT_TEMPORARILY_REJECTED
+TEMPORARILY_REJECTED = 1
 
 
 def free_udp_port() -> int:
@@ -86,6 +89,22 @@ class Gcs:
         )
         return int(ack.result)  # type: ignore[attr-defined]
 
+    async def command_retrying(
+        self, sysid: int, command: int, *params: float, tries: int = 20
+    ) -> int:
+        """``command``, sent again while it is answered MAV_RESULT_TEMPORARILY_REJECTED,
+        as a real ground station retries (PX4 refuses OFFBOARD until it has fresh
+        setpoints: this client streams them in wall time against a scaled clock, so a
+        loaded host can stall the stream past their 0.5 simulated seconds). Returns the
+        last result."""
+        result = -1
+        for _ in range(tries):
+            result = await self.command(sysid, command, *params)
+            if result != TEMPORARILY_REJECTED:
+                return result
+            await asyncio.sleep(0.05)
+        return result
+
     async def wait_heartbeat(self, sysid: int, timeout_s: float = 20.0) -> object:
         return await self.recv_until(
             lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == sysid, timeout_s
@@ -119,9 +138,54 @@ def q_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> list[
 
 
 async def stream_attitude(
-    gcs: Gcs, sysid: int, q: list[float], thrust: float, period_s: float = 0.02
+    gcs: Gcs, sysid: int, q: list[float], thrust: float, period_s: float = 0.02, clock: Any = None
 ) -> None:
-    """Send SET_ATTITUDE_TARGET (body rates ignored) until cancelled."""
+    """Send SET_ATTITUDE_TARGET (body rates ignored) until cancelled: every ``period_s``
+    wall seconds, or with ``clock`` (the mock's) every ``period_s`` simulated seconds, so
+    on a lockstep clock the stream keeps up with simulated time however slow the host."""
     while True:
         gcs.mav.set_attitude_target_send(0, sysid, 1, 0b0000_0111, q, 0.0, 0.0, 0.0, thrust)
-        await asyncio.sleep(period_s)
+        if clock is None:
+            await asyncio.sleep(period_s)
+        else:
+            await clock.sleep(period_s)
+
+
+#: simulated seconds between the setpoints a client streams on the mock's clock
+SIM_SETPOINT_PERIOD_S = 0.1
+
+
+@contextlib.asynccontextmanager
+async def lockstep_fleet(
+    scenario: Any, *, seed: int = 0, max_speedup: float = 5.0, **sitl_kw: Any
+) -> AsyncIterator[tuple[Any, Gcs]]:
+    """A mock fleet of ``scenario`` (a name or a Scenario) on a paced lockstep clock (at
+    most ``max_speedup`` times real time) sending to a fresh GCS, after pursuer 1's first
+    heartbeat: ``(sitl, gcs)``.
+
+    The pymavlink client is no lockstep endpoint, so simulated time does not wait for
+    it; what it must keep up with (a setpoint stream) it times on ``sitl.clock``
+    (:func:`stream_attitude`'s ``clock``). A slow host then slows simulated time down
+    instead of starving the stream or dropping telemetry slots."""
+    from sitl_mock.mavlink import MockSitl
+    from swarmcore import load_scenario
+    from swarmcore.clock import VirtualClock
+
+    clock = VirtualClock(max_speedup=max_speedup)
+    gcs = Gcs()
+    try:
+        async with MockSitl(
+            load_scenario(scenario) if isinstance(scenario, str) else scenario,
+            seed=seed,
+            clock=clock,
+            gcs=("127.0.0.1", gcs.port),
+            **sitl_kw,
+        ) as sitl:
+            clock.start()
+            try:
+                await gcs.wait_heartbeat(1)
+                yield sitl, gcs
+            finally:
+                await clock.stop()
+    finally:
+        gcs.close()
