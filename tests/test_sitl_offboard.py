@@ -13,18 +13,38 @@ import math
 from collections.abc import AsyncIterator
 
 import pytest
-from sitl_helpers import PX4_LOITER, PX4_OFFBOARD, Gcs, q_from_euler_ned, sim_sleep, stream_attitude
+from sitl_helpers import (
+    PX4_LOITER,
+    PX4_OFFBOARD,
+    SIM_SETPOINT_PERIOD_S,
+    Gcs,
+    lockstep_fleet,
+    q_from_euler_ned,
+    sim_sleep,
+    stream_attitude,
+)
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
 
-pytestmark = pytest.mark.fleet(scenario="3v1-fan", seed=1)
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
+@pytest.fixture
+async def fleet() -> AsyncIterator[tuple[MockSitl, Gcs]]:
+    """On a paced lockstep clock, the setpoints streamed in simulated time: a loaded
+    host cannot starve the stream into PX4's offboard-loss failsafe."""
+    async with lockstep_fleet("3v1-fan", seed=1) as pair:
+        yield pair
+
+
 @contextlib.asynccontextmanager
-async def streaming(gcs: Gcs, sysid: int, q: list[float], thrust: float) -> AsyncIterator[None]:
-    task = asyncio.create_task(stream_attitude(gcs, sysid, q, thrust))
+async def streaming(
+    sitl: MockSitl, gcs: Gcs, sysid: int, q: list[float], thrust: float
+) -> AsyncIterator[None]:
+    task = asyncio.create_task(
+        stream_attitude(gcs, sysid, q, thrust, SIM_SETPOINT_PERIOD_S, clock=sitl.clock)
+    )
     try:
         yield
     finally:
@@ -53,9 +73,9 @@ async def test_attitude_in_ned_moves_the_vehicle_in_enu(
     q = q_from_euler_ned(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
     tilt = math.radians(max(abs(roll_deg), abs(pitch_deg)))
     thrust = sitl.scenario.pursuer.hover_thrust / math.cos(tilt)  # level flight
-    async with streaming(gcs, 1, q, thrust):
+    async with streaming(sitl, gcs, 1, q, thrust):
         await asyncio.sleep(0.05)
-        assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
+        assert await gcs.command_retrying(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
         hb = await gcs.wait_heartbeat(1)
         assert hb.custom_mode == PX4_OFFBOARD
         start = sitl.truth().p_pos[0, 0].tolist()
@@ -80,7 +100,7 @@ async def test_setpoints_outside_offboard_do_not_steer(fleet: tuple[MockSitl, Gc
     sitl, gcs = fleet
     q = q_from_euler_ned(0.0, math.radians(-30.0), 0.0)
     start = sitl.truth().p_pos[0, 0].clone()
-    async with streaming(gcs, 1, q, 0.8):
+    async with streaming(sitl, gcs, 1, q, 0.8):
         await sim_sleep(sitl, 3.0)
     assert float((sitl.truth().p_pos[0, 0] - start).norm()) < 3.0  # still holding
 
@@ -88,9 +108,9 @@ async def test_setpoints_outside_offboard_do_not_steer(fleet: tuple[MockSitl, Gc
 async def test_offboard_loss_fails_safe_into_hold(fleet: tuple[MockSitl, Gcs]) -> None:
     sitl, gcs = fleet
     q = q_from_euler_ned(0.0, math.radians(-20.0), math.radians(90.0))
-    async with streaming(gcs, 2, q, 0.55):
+    async with streaming(sitl, gcs, 2, q, 0.55):
         await asyncio.sleep(0.05)
-        assert await gcs.command(2, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
+        assert await gcs.command_retrying(2, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
         await sim_sleep(sitl, 3.0)
     lost_at = sitl.sim_time_s
     assert sitl.vehicle(2).mode.name == "OFFBOARD"
