@@ -23,7 +23,7 @@ import pytest
 import torch
 from conftest import LOCKSTEP
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-from sitl_helpers import Gcs
+from sitl_helpers import SIM_SETPOINT_PERIOD_S, Gcs, lockstep_fleet
 
 from policy.registry import resolve_policy
 from sitl_mock.mavlink import MockSitl
@@ -60,21 +60,17 @@ def _config(**kw: Any) -> EngagementConfig:
 
 @contextlib.asynccontextmanager
 async def _grounded(autopilot: str) -> AsyncIterator[tuple[MockSitl, Gcs]]:
-    gcs = Gcs()
-    try:
-        async with MockSitl(
-            _scenario(),
-            seed=4,
-            speedup=SPEEDUP,
-            gcs=("127.0.0.1", gcs.port),
-            autopilot=autopilot,  # type: ignore[arg-type]
-            grounded=True,
-            streams="always",  # this GCS reads the streams without asking
-        ) as sitl:
-            await gcs.wait_heartbeat(1)
-            yield sitl, gcs
-    finally:
-        gcs.close()
+    # A paced lockstep clock: the GCS's setpoint stream is timed on it, so a loaded host
+    # slows simulated time down instead of starving the stream.
+    async with lockstep_fleet(
+        _scenario(),
+        seed=4,
+        max_speedup=SPEEDUP,
+        autopilot=autopilot,
+        grounded=True,
+        streams="always",  # this GCS reads the streams without asking
+    ) as pair:
+        yield pair
 
 
 async def _landed_state(gcs: Gcs, sysid: int) -> int:
@@ -141,7 +137,7 @@ async def test_px4_takeoff_then_position_setpoints_while_the_evaders_wait() -> N
                 and m.get_srcSystem() == 1
                 and m.custom_mode == PX4_LOITER
             ),
-            timeout_s=40.0,
+            timeout_s=120.0,
         )
         z = float(sitl.truth().p_pos[0, 0, 2])
         assert abs(z - climb_to) < 1.5, z
@@ -156,17 +152,19 @@ async def test_px4_takeoff_then_position_setpoints_while_the_evaders_wait() -> N
                     0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
                     goal[1], goal[0], -goal[2], 0, 0, 0, 0, 0, 0, 0, 0,
                 )  # fmt: skip
-                await asyncio.sleep(0.02)
+                await sitl.clock.sleep(SIM_SETPOINT_PERIOD_S)
 
         task = asyncio.create_task(stream())
         try:
             await asyncio.sleep(0.1)
-            assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
-            for _ in range(150):
-                p = sitl.truth().p_pos[0, 0].tolist()
-                if math.dist(p, goal) < 2.0:
-                    break
-                await asyncio.sleep(0.05)
+            assert await gcs.command_retrying(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
+            t0 = sitl.sim_time_s
+            async with asyncio.timeout(120):  # 40 m within 30 simulated seconds
+                while sitl.sim_time_s < t0 + 30.0:
+                    p = sitl.truth().p_pos[0, 0].tolist()
+                    if math.dist(p, goal) < 2.0:
+                        break
+                    await asyncio.sleep(0.05)
             assert math.dist(sitl.truth().p_pos[0, 0].tolist(), goal) < 2.0
             assert sitl.vehicle(1).mode.name == "OFFBOARD"
         finally:
