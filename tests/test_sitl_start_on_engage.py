@@ -36,7 +36,7 @@ async def test_world_is_paused_until_a_pursuer_is_flown_in_offboard() -> None:
             task = asyncio.create_task(stream_attitude(gcs, 1, q, 0.52))
             try:
                 await asyncio.sleep(0.05)
-                assert await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
+                assert await gcs.command_retrying(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0) == 0
                 await sim_sleep(sitl, 2.0)
             finally:
                 task.cancel()
