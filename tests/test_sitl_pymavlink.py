@@ -9,11 +9,12 @@ import statistics
 import struct
 
 import pytest
-from conftest import FLEET_SPEEDUP
+from conftest import FLEET_SPEEDUP, open_fleet
 from sitl_helpers import PX4_LOITER, Gcs, sim_sleep
 
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
+from swarmcore.clock import VirtualClock
 from swarmcore.frames import geodetic_to_enu
 
 pytestmark = pytest.mark.fleet(scenario="5v2", seed=3)
@@ -141,29 +142,45 @@ async def test_requested_messages_arrive(fleet: tuple[MockSitl, Gcs]) -> None:
     assert sitl.counters()["handler_errors"] == 0
 
 
-async def test_set_message_interval_changes_the_simulated_rate(
-    fleet: tuple[MockSitl, Gcs],
-) -> None:
-    _, gcs = fleet
-    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
-    gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-    assert await gcs.command(2, interval, gpi, 500_000) == 0  # 2 Hz
-    assert await gcs.command(3, interval, gpi, -1) == 0  # off
-    await asyncio.sleep(0.3)
-    stamps: dict[int, list[int]] = {1: [], 2: [], 3: []}
-    for msg in await gcs.collect(6.0 / FLEET_SPEEDUP):
-        if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() in stamps:
-            stamps[msg.get_srcSystem()].append(msg.time_boot_ms)
+async def test_set_message_interval_changes_the_simulated_rate() -> None:
+    """On a paced lockstep clock: the streams keep their schedule in simulated time
+    however slow the host (a scaled clock drops slots after a stall), and the rates are
+    measured in the messages' own time_boot_ms."""
+    clock = VirtualClock(max_speedup=FLEET_SPEEDUP)
+    async with open_fleet(
+        "5v2", seed=3, speedup=1.0, clock=clock, wait_heartbeat=False
+    ) as (sitl, gcs):
+        clock.start()
+        try:
+            await gcs.wait_heartbeat(1)
+            interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+            gpi = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+            assert await gcs.command(2, interval, gpi, 500_000) == 0  # 2 Hz
+            assert await gcs.command(3, interval, gpi, -1) == 0  # off
+            t0_ms = round(sitl.sim_time_s * 1000) + 300
+            stamps: dict[int, list[int]] = {1: [], 2: [], 3: []}
+            deadline_ms = t0_ms + 6000
+            while not stamps[1] or stamps[1][-1] < deadline_ms:
+                msg = await gcs.recv_until(lambda m: m.get_type() == "GLOBAL_POSITION_INT")
+                sid = msg.get_srcSystem()  # type: ignore[attr-defined]
+                t_ms = msg.time_boot_ms  # type: ignore[attr-defined]
+                if sid in stamps and t_ms >= t0_ms:
+                    stamps[sid].append(t_ms)
 
-    def mean_gap_ms(ts: list[int]) -> float:
-        # The median gap: robust to a datagram lost on a loaded machine.
-        return statistics.median(b - a for a, b in itertools.pairwise(ts))
+            def median_gap_ms(ts: list[int]) -> float:
+                return statistics.median(b - a for a, b in itertools.pairwise(ts))
 
-    assert mean_gap_ms(stamps[1]) == pytest.approx(100, abs=10)  # the 10 Hz default
-    assert mean_gap_ms(stamps[2]) == pytest.approx(500, abs=30)
-    assert stamps[3] == []
-    assert await gcs.command(3, interval, gpi, 0) == 0  # back to the default
-    await gcs.recv_until(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 3)
+            assert len(stamps[1]) >= 55  # 6 s at 10 Hz, none lost
+            assert median_gap_ms(stamps[1]) == pytest.approx(100, abs=10)  # the 10 Hz default
+            assert len(stamps[2]) >= 10
+            assert median_gap_ms(stamps[2]) == pytest.approx(500, abs=30)
+            assert stamps[3] == []
+            assert await gcs.command(3, interval, gpi, 0) == 0  # back to the default
+            await gcs.recv_until(
+                lambda m: m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == 3
+            )
+        finally:
+            await clock.stop()
 
 
 async def test_parameter_protocol(fleet: tuple[MockSitl, Gcs]) -> None:
