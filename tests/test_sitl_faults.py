@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 from conftest import open_fleet
-from sitl_helpers import Gcs, stream_attitude
+from sitl_helpers import Gcs, lockstep_fleet, stream_attitude
 from typer.testing import CliRunner
 
 from sitl_mock.mavlink import FaultConfig, GpsGlitch, KillWindow, MockSitl, SitlConfigError
@@ -162,16 +162,17 @@ async def test_latency_delays_every_answer_on_the_simulated_clock() -> None:
 
 
 async def test_telemetry_rate_drop_from_a_given_time() -> None:
-    async with fleet(telemetry_rate_factor=0.25, telemetry_rate_from_s=2.0) as (sitl, gcs):
+    # On a paced lockstep clock: no stream slot is dropped because the host stalled, so
+    # the counts in simulated time (time_boot_ms) are exact, whatever the load.
+    faults = FaultConfig(telemetry_rate_factor=0.25, telemetry_rate_from_s=2.0)
+    async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP, faults=faults) as (sitl, gcs):
         msgs = await _collect_until(gcs, sitl, 6.5)
     pos = [m.time_boot_ms / 1000 for m in msgs if _of("GLOBAL_POSITION_INT", 1)(m)]
     hb = [m for m in msgs if _of("HEARTBEAT", 1)(m)]
     before = sum(0.5 <= t < 1.5 for t in pos)  # 10 Hz
     after = sum(3.0 <= t < 6.0 for t in pos)  # 2.5 Hz
-    # Bounds wide enough for a descheduled process (slots are dropped, never added),
-    # narrow enough to tell 10 Hz from 2.5 Hz.
-    assert 6 <= before <= 12
-    assert 4 <= after <= 10
+    assert 9 <= before <= 11, pos
+    assert 6 <= after <= 9, pos
     assert len(hb) >= 5  # heartbeats keep their rate
 
 
