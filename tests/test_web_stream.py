@@ -12,7 +12,7 @@ import json
 import math
 import socket
 import statistics
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import httpx
@@ -77,8 +77,13 @@ def feed_of(plane: ControlPlane) -> WebFeed:
     return plane.server.config.app.state.web  # type: ignore[no-any-return]
 
 
-async def test_frames_show_the_engagement_and_keep_to_the_rate() -> None:
-    host = EngagementHost(SC, launcher=embedded_launcher(speedup=2.0, config=FAST))
+async def test_frames_show_the_engagement_and_keep_to_the_rate(
+    paced_lockstep: Callable[[float], None],
+) -> None:
+    # The paced lockstep clock (at most 2x real time): a loaded host slows the
+    # engagement down instead of making its telemetry stale.
+    paced_lockstep(2.0)
+    host = EngagementHost(SC, launcher=embedded_launcher(speedup="max", config=FAST))
     cfg = ControlPlaneConfig(api_port=0, token="T")
     async with ControlPlane(host, builtin_record("heuristic", SC), cfg) as plane:
         async with httpx.AsyncClient(base_url=plane.url, timeout=30) as c:
@@ -117,14 +122,21 @@ async def test_frames_show_the_engagement_and_keep_to_the_rate() -> None:
             # frames come no faster than the feed's rate.
             feed = feed_of(plane)
             seen: list[dict[str, Any]] = []
+
+            def moved_m(g: dict[str, Any]) -> dict[int, float]:
+                now = {v["sysid"]: v["pos_enu_m"] for v in g["vehicles"]}
+                return {s: math.dist(v["pos_enu_m"][:2], now[s][:2]) for s, v in by_id.items()}
+
             try:
-                async with asyncio.timeout(90):
+                async with asyncio.timeout(90):  # a condition: a slow host takes longer
                     async for g in frames(c):
                         seen.append(g)
-                        if len(seen) >= 12 and g["loop"]["tick_hz"] > 0:
+                        ready = len(seen) >= 12 and g["loop"]["tick_hz"] > 0
+                        if ready and min(moved_m(g).values()) > 1.0:
                             break
             except TimeoutError:
-                raise AssertionError(f"12 frames: only {len(seen)}") from None
+                moved = moved_m(seen[-1]) if seen else {}
+                raise AssertionError(f"{len(seen)} frames, moved {moved}") from None
             last = {v["sysid"]: v for v in seen[-1]["vehicles"]}
             for s, v in by_id.items():
                 moved = math.dist(v["pos_enu_m"][:2], last[s]["pos_enu_m"][:2])
