@@ -161,6 +161,11 @@ class SafetyStats:
         }
 
 
+#: From this many active pursuers on, :meth:`SafetyLayer._separate` takes the pairs'
+#: distances from a broadcast; below, from every pair's indices (cached): fewer calls.
+_BROADCAST_FROM = 32
+
+
 def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Each row's ``np.dot(a[i], b[i])``, the same floats (numpy >= 2: ``np.vecdot``, which
     takes the same BLAS dot; before: a stack of 1x3 by 3x1 products, which does too)."""
@@ -203,6 +208,7 @@ class SafetyLayer:
         self._low = np.array(bounds.low())
         self._high = np.array(bounds.high())
         self._pairs_ws: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._triu: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ public
     def apply(
@@ -280,16 +286,20 @@ class SafetyLayer:
             self._pairs_ws = ws
         return ws
 
-    def _separate(
-        self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
-    ) -> None:
-        d_min = self.config.min_separation_m
-        idx = np.flatnonzero(on)
-        m = len(idx)
-        if m < 2:
-            return
-        st = self.stats
-        pi, vi = p[idx], v[idx]
+    def _all_pairs(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every pair of ``m`` pursuers, ``np.triu_indices`` order, kept per fleet size."""
+        pairs = self._triu.get(m)
+        if pairs is None:
+            pairs = self._triu[m] = np.triu_indices(m, 1)
+        return pairs
+
+    def _near_pairs(
+        self, pi: np.ndarray, speed: np.ndarray, guard: float | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The closest pair into the stats, and ``(first, second, r, d)`` for a superset of
+        the pairs that can come within ``guard`` in the horizon (none if ``None``), in
+        ``np.triu_indices`` order, ``r``, ``d`` by the per-pair formula."""
+        m = len(pi)
         # Every pair's squared distance at once: one broadcast per axis into reused
         # buffers, not 19,900 fancy-indexed pair differences at 200 pursuers. The sum
         # runs x, y, z in order, as ``(r * r).sum(-1)`` does: the same floats bit for bit.
@@ -302,19 +312,17 @@ class SafetyLayer:
             if k:
                 np.add(d2, tmp, out=d2)
         np.fill_diagonal(d2, np.inf)  # d2 is symmetric: its minimum is the closest pair's
+        st = self.stats
         st.min_separation_seen_m = min(st.min_separation_seen_m, math.sqrt(float(d2.min())))
-        if d_min <= 0:
-            return
-        guard = 1.1 * d_min  # a 10 % buffer: the noise on a vehicle is not predicted
-        h = self.config.horizon_s
+        if guard is None:
+            none = np.zeros(0, dtype=np.intp)
+            return none, none, np.zeros((0, 3)), np.zeros(0)
         # Only pairs that can come within the guard in the horizon (closing at most at the
-        # sum of their speeds) need the closest approach: a conservative cut, the same
-        # answer, and at 200 pursuers a handful of the 19,900 pairs. A row's reach (its
-        # own speed plus the fastest other's, a relative 1e-9 over) is a cheap superset;
-        # the exact test below decides on the pairs it lets through, in the same order
-        # (row-major upper triangle) as ``np.triu_indices``.
-        speed = np.sqrt((vi * vi).sum(axis=-1))
-        reach = (guard + (speed + speed.max()) * h) * (1.0 + 1e-9)
+        # sum of their speeds) need the closest approach: at 200 pursuers a few hundred of
+        # the 19,900. A row's reach (its own speed plus the fastest one's, a relative 1e-9
+        # over) is a cheap superset; the caller's exact cut decides on what it lets
+        # through, in the order (row-major upper triangle) of ``np.triu_indices``.
+        reach = (guard + (speed + speed.max()) * self.config.horizon_s) * (1.0 + 1e-9)
         reach = reach * reach * (1.0 + 1e-9)
         reach[np.isnan(reach)] = np.inf  # an overflowing reach: every pair of the row
         np.less(d2, reach[:, None], out=mask)
@@ -322,7 +330,30 @@ class SafetyLayer:
         upper = first < second
         first, second = first[upper], second[upper]
         r = pi[first] - pi[second]
-        d = np.sqrt((r * r).sum(axis=-1))
+        return first, second, r, np.sqrt((r * r).sum(axis=-1))
+
+    def _separate(
+        self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
+    ) -> None:
+        d_min = self.config.min_separation_m
+        idx = np.flatnonzero(on)
+        m = len(idx)
+        if m < 2:
+            return
+        st = self.stats
+        pi, vi = p[idx], v[idx]
+        guard = 1.1 * d_min  # a 10 % buffer: the noise on a vehicle is not predicted
+        h = self.config.horizon_s
+        speed = np.sqrt((vi * vi).sum(axis=-1))
+        if m < _BROADCAST_FROM:  # every pair, the indices kept per fleet size
+            first, second = self._all_pairs(m)
+            r = pi[first] - pi[second]
+            d = np.sqrt((r * r).sum(axis=-1))
+            st.min_separation_seen_m = min(st.min_separation_seen_m, float(d.min()))
+        else:  # the closest pair, and a superset of those within reach of the guard
+            first, second, r, d = self._near_pairs(pi, speed, guard if d_min > 0 else None)
+        if d_min <= 0:
+            return
         maybe = d - (speed[first] + speed[second]) * h < guard
         if not maybe.any():
             return
