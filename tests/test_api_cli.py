@@ -53,7 +53,8 @@ def _cli(*args: str, token: str | None = "T", url: str) -> subprocess.CompletedP
     )
 
 
-def _wait_status(url: str, pred: Any, timeout_s: float = 60.0) -> dict[str, Any]:
+def _wait_status(url: str, pred: Any, timeout_s: float = 180.0) -> dict[str, Any]:
+    # Patient: the service's start-up (imports, torch) took over 60 s on a loaded host.
     deadline = time.monotonic() + timeout_s
     last: Any = None
     while time.monotonic() < deadline:
@@ -185,7 +186,9 @@ def test_engage_with_api_and_mqtt_push_mid_engagement(broker: Mosquitto, tmp_pat
             return proc.returncode or 0, json.loads(out), events
 
     code, result, events = asyncio.run(scenario())
-    assert result["held"] == [1, 2, 3] and result["reason"] == "stopped over REST"
+    holds = [e for e in result["events"] if e["kind"].startswith("hold")]
+    assert result["reason"] == "stopped over REST", result["events"]
+    assert result["held"] == [1, 2, 3], holds
     assert result["policy"].startswith("brnn:") and result["loop"]["policy_errors"] == 0
     kinds = [e["kind"] for e in events]
     assert kinds.index("engagement_started") < kinds.index("swap") < kinds.index("engagement_ended")
