@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 from conftest import open_fleet
+from sitl_helpers import SIM_SETPOINT_PERIOD_S as SIM_PERIOD_S
 from sitl_helpers import Gcs, lockstep_fleet, stream_attitude
 from typer.testing import CliRunner
 
@@ -197,9 +198,12 @@ async def test_a_dead_vehicle_goes_silent_deaf_and_comes_back() -> None:
 
 async def test_a_dead_link_in_offboard_trips_the_vehicles_own_failsafe() -> None:
     """PX4's COM_OF_LOSS_T: setpoints stop arriving, the vehicle holds by itself."""
-    async with fleet(speedup=2.0, kill=["1@4.0"]) as (sitl, gcs):
-        await gcs.wait_heartbeat(1)
-        stream = asyncio.create_task(stream_attitude(gcs, 1, [1.0, 0.0, 0.0, 0.0], 0.5))
+    # Lockstep, the setpoints timed on its clock: only the dead link can starve them.
+    faults = FaultConfig(kill=["1@4.0"])
+    async with lockstep_fleet("3v1-triangle", max_speedup=2.0, faults=faults) as (sitl, gcs):
+        stream = asyncio.create_task(
+            stream_attitude(gcs, 1, [1.0, 0.0, 0.0, 0.0], 0.5, SIM_PERIOD_S, clock=sitl.clock)
+        )
         try:
             await asyncio.sleep(0.1)
             result = await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, CUSTOM, 6, 0)
@@ -215,10 +219,15 @@ async def test_a_dead_link_in_offboard_trips_the_vehicles_own_failsafe() -> None
 
 
 async def test_a_vehicle_that_refuses_mode_changes() -> None:
-    async with fleet(refuse_modes=[2]) as (sitl, gcs):
+    # Lockstep, the setpoints timed on its clock: a refusal is the fault's, never a
+    # stream a loaded host let go stale.
+    faults = FaultConfig(refuse_modes=[2])
+    async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP, faults=faults) as (sitl, gcs):
         await gcs.wait_heartbeat(2)
         streams = [
-            asyncio.create_task(stream_attitude(gcs, sid, [1.0, 0.0, 0.0, 0.0], 0.5))
+            asyncio.create_task(
+                stream_attitude(gcs, sid, [1.0, 0.0, 0.0, 0.0], 0.5, SIM_PERIOD_S, clock=sitl.clock)
+            )
             for sid in (1, 2)
         ]
         try:
