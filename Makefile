@@ -5,6 +5,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 ENGAGE_ARGS ?=
+# pytest-xdist workers for make test: most tests wait on sockets, engagements and child
+# processes, so two workers on CI's two cores halve the suite's wall time. TEST_WORKERS=0
+# runs it in one process.
+TEST_WORKERS ?= 2
 
 .PHONY: install engage mosquitto chromium test test-fast lint calibration results robustness clean
 
@@ -40,11 +44,11 @@ lint: install
 	$(VENV)/bin/mypy
 
 test: install mosquitto chromium lint
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS)
 
 # The suite without the tests marked slow (long end-to-end runs): a quick check.
 test-fast: install mosquitto chromium lint
-	$(VENV)/bin/pytest -q -m "not slow"
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) -m "not slow"
 
 # The calibration table of docs/calibration.md (1000 episodes per scenario, seed 0).
 calibration: install
