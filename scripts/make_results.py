@@ -9,6 +9,8 @@ One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
   the runs that produced the shipped checkpoints.
 - The robustness matrix and the team-size transfer table: ``docs/results/robustness.md``,
   written by ``scripts/robustness.py`` (``make robustness``), put in as it is.
+- The learned evader against every pursuer: ``docs/results/learned-evader.md``, written by
+  ``scripts/learned_evader_results.py``, put in as it is.
 - 3D trajectories (paper Figs. 8, 10, 12): episode 0 of the evaluation seeds flown by
   the shipped BRNN checkpoint, in 3D and the XY, XZ and YZ projections.
 """
@@ -351,6 +353,12 @@ def main() -> None:
         robust.read_text(encoding="utf-8")
         if robust.exists()
         else "## Robustness: evaders, dynamics, team loss\n\nNot flown yet: `make robustness`.\n"
+    )
+    learned = SECTIONS / "learned-evader.md"  # scripts/learned_evader_results.py
+    lines.append(
+        learned.read_text(encoding="utf-8")
+        if learned.exists()
+        else "## The learned evader\n\nNot flown yet: `scripts/learned_evader_results.py`.\n"
     )
     lines.append(METHOD)
     sens = ROOT / "docs" / "sensitivity.md"

@@ -174,7 +174,10 @@ def _missing() -> str:
         "flown with `--dynamics multirotor`; a table not flown yet says so."
     )
     if "learned" not in EVADER_STRATEGIES:
-        out.append("No learned-evader column: no learned evader is shipped yet.")
+        out.append(
+            "The learned evader is not a column here: it has its own table, against the "
+            "threat evader, in the section on it (`scripts/learned_evader_results.py`)."
+        )
     return " ".join(out)
 
 
