@@ -204,6 +204,13 @@ def _check_header(data: bytes) -> dict[str, Any]:
 
 
 def _check_meta(raw: dict[str, Any], scenario: Scenario, period_s: float) -> CheckpointMeta:
+    algo = raw.get("algo")
+    if isinstance(algo, str) and algo.startswith("evader"):
+        # Shipped beside the pursuers' (policy/checkpoints/evader-*): say what it is.
+        raise UnknownArchitecture(
+            f"{algo!r} is an evader network (swarmctl eval --evader learned "
+            f"--evader-checkpoint PATH); the pursuers fly {', '.join(KNOWN_ALGOS)}"
+        )
     try:
         meta = CheckpointMeta.model_validate(raw)
     except ValidationError as exc:

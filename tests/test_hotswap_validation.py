@@ -202,9 +202,14 @@ def test_every_shipped_checkpoint_passes_the_upload_checks() -> None:
     import policy
 
     shipped = sorted((Path(policy.__file__).parent / "checkpoints").glob("*.safetensors"))
+    assert len(shipped) >= 6
     for path in shipped:
         algo, scenario = path.stem.split("-", 1)
         sc = load_scenario(scenario)
+        if algo == "evader":  # the learned evaders ship beside them: refused, by name
+            with pytest.raises(UnknownArchitecture, match="is an evader network"):
+                validate_checkpoint(path.read_bytes(), sc, source=path.name)
+            continue
         validate_checkpoint(path.read_bytes(), sc, source=path.name)
         rec = builtin_record(algo, sc)
         assert rec.source == "file" and len(rec.id) == 64
