@@ -44,11 +44,11 @@ lint: install
 	$(VENV)/bin/mypy
 
 test: install mosquitto chromium lint
-	$(VENV)/bin/pytest -q -n $(TEST_WORKERS)
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 # The suite without the tests marked slow (long end-to-end runs): a quick check.
 test-fast: install mosquitto chromium lint
-	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) -m "not slow"
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist worksteal -m "not slow"
 
 # The calibration table of docs/calibration.md (1000 episodes per scenario, seed 0).
 calibration: install

@@ -49,7 +49,8 @@ def test_the_batched_forward_flies_each_candidate_its_own_weights() -> None:
 
 
 def test_an_evader_round_and_a_pursuer_round_write_loadable_checkpoints(tmp_path) -> None:
-    sc = load_scenario("3v1-fan")
+    base = load_scenario("3v1-fan")  # 15 s episodes: what is tested is the plumbing
+    sc = base.model_copy(update={"timing": base.timing.model_copy(update={"max_time_s": 15.0})})
     cfg = ESSettings(population=2, episodes=2, generations=1, probe_every=1, probe_episodes=2)
     best = train_evader(sc, [HeuristicPursuer(sc)], cfg, tmp_path / "ev")
     ev = load_evader(best)
