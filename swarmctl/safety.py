@@ -167,11 +167,9 @@ _BROADCAST_FROM = 32
 
 
 def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Each row's ``np.dot(a[i], b[i])``, the same floats (numpy >= 2: ``np.vecdot``, which
-    takes the same BLAS dot; before: a stack of 1x3 by 3x1 products, which does too)."""
-    if hasattr(np, "vecdot"):
-        return np.vecdot(a, b)
-    return np.matmul(a[:, None, :], b[:, :, None])[:, 0, 0]  # pragma: no cover
+    """Each row's ``np.dot(a[i], b[i])``, the same floats: ``np.vecdot`` (numpy >= 2, which
+    pyproject requires) takes the same BLAS dot."""
+    return np.vecdot(a, b)
 
 
 class SafetyLayer:
