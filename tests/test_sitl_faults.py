@@ -178,7 +178,8 @@ async def test_telemetry_rate_drop_from_a_given_time() -> None:
 
 
 async def test_a_dead_vehicle_goes_silent_deaf_and_comes_back() -> None:
-    async with fleet(kill=["2@1.0-3.0"]) as (sitl, gcs):
+    faults = FaultConfig(kill=["2@1.0-3.0"])  # lockstep: the windows exact in sim time
+    async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP, faults=faults) as (sitl, gcs):
         await gcs.wait_heartbeat(2)
         msgs = await _collect_until(gcs, sitl, 1.5)
         # Dead: a command gets no answer, while pursuer 1 still answers.
