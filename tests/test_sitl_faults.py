@@ -247,7 +247,8 @@ async def test_a_vehicle_that_refuses_mode_changes() -> None:
 
 
 async def test_a_gps_glitch_moves_the_reported_position_not_the_vehicle() -> None:
-    async with fleet(gps_glitch=["1@1.0-3.0:50"]) as (sitl, gcs):
+    faults = FaultConfig(gps_glitch=["1@1.0-3.0:50"])  # lockstep: no slot lost to a stall
+    async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP, faults=faults) as (sitl, gcs):
         msgs = await _collect_until(gcs, sitl, 2.0)
         truth_e, truth_n, _ = sitl.truth().p_pos[0, 0].tolist()
         msgs += await _collect_until(gcs, sitl, 4.0)

@@ -13,11 +13,12 @@ import struct
 from collections.abc import AsyncIterator
 
 import pytest
-from sitl_helpers import PX4_OFFBOARD, Gcs, stream_attitude
+from sitl_helpers import PX4_OFFBOARD, SIM_SETPOINT_PERIOD_S, Gcs, stream_attitude
 
 from sitl_mock.mavlink import MockSitl, SitlConfigError
 from sitl_mock.mavlink.dialect import mavlink
 from swarmcore import load_scenario
+from swarmcore.clock import VirtualClock
 from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 
 KEY = bytes(range(7, 39))
@@ -111,33 +112,44 @@ async def test_a_forged_future_timestamp_does_not_lock_out_the_genuine_client(
 
 
 async def test_a_signed_client_is_obeyed_and_everything_it_hears_is_signed() -> None:
+    """On a paced lockstep clock with the setpoints timed on it: a wall-time stream against
+    a scaled clock went stale under load, and PX4 refused OFFBOARD (1, CI at load 6)."""
     gcs = Gcs()
     gcs.conn.setup_signing(KEY, sign_outgoing=True, link_id=1)
+    clock = VirtualClock(max_speedup=SPEEDUP)
     try:
         async with MockSitl(
             load_scenario("3v1-triangle"),
-            speedup=SPEEDUP,
+            clock=clock,
             gcs=("127.0.0.1", gcs.port),
             signing_key=KEY,
         ) as sitl:
-            await gcs.wait_heartbeat(1)
-            assert gcs.conn.mav.signing.goodsig_count > 0
-            stream = asyncio.create_task(stream_attitude(gcs, 1, [0.966, 0.0, 0.259, 0.0], 0.6))
+            clock.start()
             try:
-                await asyncio.sleep(0.2)
-                custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                result = await gcs.command(1, mavlink.MAV_CMD_DO_SET_MODE, custom, 6, 0)
-                assert result == mavlink.MAV_RESULT_ACCEPTED
-                hb = await gcs.recv_until(
-                    lambda m: (
-                        m.get_type() == "HEARTBEAT"
-                        and m.get_srcSystem() == 1
-                        and m.custom_mode == PX4_OFFBOARD
-                    )
+                await gcs.wait_heartbeat(1)
+                assert gcs.conn.mav.signing.goodsig_count > 0
+                q = [0.966, 0.0, 0.259, 0.0]
+                stream = asyncio.create_task(
+                    stream_attitude(gcs, 1, q, 0.6, SIM_SETPOINT_PERIOD_S, clock=sitl.clock)
                 )
-                assert hb.get_signed()  # type: ignore[attr-defined]
+                try:
+                    await clock.sleep(0.3)
+                    custom = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                    set_mode = mavlink.MAV_CMD_DO_SET_MODE
+                    result = await gcs.command_retrying(1, set_mode, custom, 6, 0)
+                    assert result == mavlink.MAV_RESULT_ACCEPTED
+                    hb = await gcs.recv_until(
+                        lambda m: (
+                            m.get_type() == "HEARTBEAT"
+                            and m.get_srcSystem() == 1
+                            and m.custom_mode == PX4_OFFBOARD
+                        )
+                    )
+                    assert hb.get_signed()  # type: ignore[attr-defined]
+                finally:
+                    stream.cancel()
             finally:
-                stream.cancel()
+                await clock.stop()
             assert sitl.vehicle(1).counters.setpoints > 0
             c = sitl.counters()
             assert c["signing"]["accepted"] > 0
