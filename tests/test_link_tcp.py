@@ -267,14 +267,17 @@ class _TcpToMock:
 async def test_engagement_over_tcp_survives_a_dropped_connection() -> None:
     from policy.registry import resolve_policy
     from sitl_mock.mavlink import MockSitl
-    from swarmcore.clock import ScaledClock
+    from swarmcore.clock import VirtualClock
     from swarmcore.scenario import load_scenario
     from swarmctl.bridge import Bridge
     from swarmctl.engagement import EngagementConfig, run_engagement
 
     sc = load_scenario("3v1-fan")
     sc = sc.model_copy(update={"capture": sc.capture.model_copy(update={"radius_m": 150.0})})
-    clock = ScaledClock(2.0)  # the proxy's extra hop in Python: keep a loaded host ahead
+    # Paced lockstep (at most 2x real time): a loaded host slows simulated time instead of
+    # starving the telemetry behind the proxy's Python hop (at load 10 on a 2x scaled clock
+    # the reconnect came after PX4's offboard-loss failsafe and the run aborted).
+    clock = VirtualClock(max_speedup=2.0)
     proxy = _TcpToMock()
     udp_addr = await proxy.open()
     server = await asyncio.start_server(proxy.serve, "127.0.0.1", 0)
@@ -296,9 +299,13 @@ async def test_engagement_over_tcp_survives_a_dropped_connection() -> None:
             MockSitl(sc, seed=3, clock=clock, gcs=udp_addr, start_on_engage=True) as sitl,
         ):
             proxy.mock_addr = ("127.0.0.1", sitl.gcs_local_port)
+            clock.start()
             dropper = asyncio.create_task(drop_once_engaged())
-            result = await run_engagement(bridge, cfg)
-            dropper.cancel()
+            try:
+                result = await run_engagement(bridge, cfg)
+            finally:
+                dropper.cancel()
+                await clock.stop()
     finally:
         proxy.close()
     assert result.outcome == "captured", "\n".join(
