@@ -25,7 +25,7 @@ import math
 
 import torch
 
-from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, velocity_to_action
+from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, body_z_of, velocity_to_action
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 
@@ -41,15 +41,6 @@ DRAG_MEMORY_S = 3.0
 CLIP_MARGIN = 0.01
 #: Observation gaps longer than this [s] give no sample (a stale telemetry tick).
 MAX_SAMPLE_DT_S = 1.0
-
-
-def body_z_of(rpy: torch.Tensor) -> torch.Tensor:
-    """Body z (the thrust axis, ENU) of ZYX Euler angles ``(roll, pitch, yaw)`` in
-    ENU/FLU (``swarmcore.kinematics.attitude_rpy``'s convention), ``(..., 3)``."""
-    r, p, y = rpy.unbind(-1)
-    cr, sr, cp, sp = torch.cos(r), torch.sin(r), torch.cos(p), torch.sin(p)
-    cy, sy = torch.cos(y), torch.sin(y)
-    return torch.stack((cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr), dim=-1)
 
 
 class DragObserver:

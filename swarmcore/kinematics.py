@@ -27,6 +27,7 @@ __all__ = [
     "VehicleLimits",
     "attitude_rpy",
     "body_axes",
+    "body_z_of",
     "step_point_mass",
     "thrust_direction",
     "velocity_to_action",
@@ -207,3 +208,12 @@ def attitude_rpy(thrust_dir: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     roll = torch.atan2(rot[..., 2, 1], rot[..., 2, 2])
     yaw_out = torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
     return torch.stack((roll, pitch, yaw_out), dim=-1)
+
+
+def body_z_of(rpy: torch.Tensor) -> torch.Tensor:
+    """Body z (the thrust axis, ENU) of ZYX Euler angles ``(roll, pitch, yaw)`` in
+    ENU/FLU (:func:`attitude_rpy`'s convention, its inverse for the thrust axis), ``(..., 3)``."""
+    r, p, y = rpy.unbind(-1)
+    cr, sr, cp, sp = torch.cos(r), torch.sin(r), torch.cos(p), torch.sin(p)
+    cy, sy = torch.cos(y), torch.sin(y)
+    return torch.stack((cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr), dim=-1)
