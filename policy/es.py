@@ -20,6 +20,13 @@ One generation, every step batched:
    ``probe_every`` generations; the best probe's actor is ``best.safetensors`` (the
    fastest probe at or above ``min_success``, as in ``policy.train``).
 
+A mixture of evaders (``evaders``, the ``[evaders]`` table of a config: scripted
+strategy -> weight): every candidate flies ``episodes`` episodes against each evader,
+the same episodes for every candidate (each evader its own seeds), and its score is the
+weighted mean of its per-evader scores. The probe flies every evader too; its success is
+the *worst* evader's (a policy is as good as its weakest cell), its capture time the
+weighted mean of the per-evader means; ``metrics.csv`` has each evader's figures beside.
+
 All candidates are flown through one world of ``(population + 1) × episodes`` episodes
 and one vectorised actor call per step (``torch.func.vmap`` over the candidates'
 parameters); the BRNN's GRU runs as plain tensor operations here because ``nn.GRU`` has
@@ -45,7 +52,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import nn
 from torch.func import functional_call, vmap
 
@@ -57,12 +64,16 @@ from policy.learned import LearnedPolicy, load_policy
 from policy.networks import BRNNActor
 from policy.obs import build_observations
 from policy.probe import _probe_key, probe
+from swarmcore.evader import EVADER_STRATEGIES, with_evader
 from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
 from swarmcore.team_loss import TeamDropout
 from swarmcore.world import BatchedWorld, Outcome
 
 __all__ = ["ESConfig", "ESProgress", "brnn_actor_forward", "es_finetune", "es_gradient"]
+
+#: Seed offset of the ``k``-th evader of a mixture (its episodes are not the others').
+EVADER_SEED_STRIDE = 100_000
 
 
 class ESConfig(BaseModel):
@@ -91,6 +102,38 @@ class ESConfig(BaseModel):
     dropout: TeamDropout | None = Field(
         None, description="[dropout]: random pursuers leave the episodes at random times"
     )
+    evaders: dict[str, float] | None = Field(
+        None,
+        description="[evaders]: scripted evader strategy -> weight; each candidate flies "
+        "`episodes` episodes against each, its score the weighted mean; None: the "
+        "scenario's own evader",
+    )
+    save_probes: bool = Field(
+        False, description="keep every probe's actor as probe-gNNNN.safetensors"
+    )
+
+    @field_validator("evaders")
+    @classmethod
+    def _check_evaders(cls, v: dict[str, float] | None) -> dict[str, float] | None:
+        if v is None:
+            return v
+        known = ", ".join(EVADER_STRATEGIES)
+        if not v:
+            raise ValueError(f"no evader named: give at least one of {known}")
+        bad = [k for k in v if k not in EVADER_STRATEGIES]
+        if bad:
+            raise ValueError(
+                f"unknown evader(s) {', '.join(map(repr, bad))}: expected some of {known}"
+                + (
+                    " (the learned evader needs its network: scripts/train_evader.py)"
+                    if "learned" in bad
+                    else ""
+                )
+            )
+        for k, w in v.items():
+            if not (math.isfinite(w) and w > 0):
+                raise ValueError(f"the weight of {k!r} must be a positive number, got {w}")
+        return v
 
     @model_validator(mode="after")
     def _check(self) -> ESConfig:
@@ -297,6 +340,17 @@ def fly_population(
     )
 
 
+def _mixture(
+    scenario: Scenario, evaders: dict[str, float] | None
+) -> list[tuple[str, float, Scenario]]:
+    """``(name, normalised weight, scenario flying it)`` per evader of the mixture (the
+    scenario's own evader, weight 1, without one)."""
+    if evaders is None:
+        return [(scenario.evader.strategy, 1.0, scenario)]
+    total = sum(evaders.values())
+    return [(k, w / total, with_evader(scenario, k)) for k, w in evaders.items()]
+
+
 def _centred_ranks(x: torch.Tensor) -> torch.Tensor:
     """Ranks of ``x`` scaled to ``[-0.5, 0.5]``; tied values share their mean rank (so a
     population whose scores all tie, none captured for instance, takes no step)."""
@@ -346,18 +400,35 @@ def es_finetune(
     best_key: tuple[float, ...] = (-math.inf,)
     t0 = time.monotonic()
     probe_last = (math.nan, math.nan)
+    probe_each: dict[str, tuple[float, float]] = {}
     init_meta = lp.meta
     init_bytes = Path(cfg.init).read_bytes()
-    scenario_json = scenario.model_dump_json()
-    flight = _Flight(
-        content_key(init_bytes, scenario_json),
-        init_bytes,
-        scenario_json,
-        cfg.episodes,
-        fail_cost,
-        cfg.randomization,
-        cfg.dropout,
-    )
+    mixture = _mixture(scenario, cfg.evaders)
+    flights = []
+    for _name, w, sc in mixture:
+        sc_json = sc.model_dump_json()
+        flights.append(
+            (
+                w,
+                _Flight(
+                    content_key(init_bytes, sc_json),
+                    init_bytes,
+                    sc_json,
+                    cfg.episodes,
+                    fail_cost,
+                    cfg.randomization,
+                    cfg.dropout,
+                ),
+            )
+        )
+    per_gen = (cfg.population + 1) * cfg.episodes * len(mixture)
+    fields = list(_CSV_FIELDS)
+    if cfg.evaders is not None:
+        fields += [
+            f"{n}_{k}"
+            for n, _w, _sc in mixture
+            for k in ("score_s", "success", "probe_success", "probe_capture_time_s")
+        ]
 
     def fraction(g: int) -> float:
         fr = 0.0
@@ -376,7 +447,7 @@ def es_finetune(
             "init_training": init_meta.get("training", {}),
             "config": cfg.model_dump(),
             "generations": g,
-            "episodes": g * (cfg.population + 1) * cfg.episodes,
+            "episodes": g * per_gen,
             "wall_s": round(time.monotonic() - t0, 1),
         }
         meta["git_commit"] = git_commit()
@@ -387,27 +458,40 @@ def es_finetune(
     def do_probe(g: int) -> None:
         nonlocal best_key, probe_last
         flat.load(opt_param.detach())
-        sr, ct = probe(
-            actor,
-            scenario,
-            lp.spec,
-            lp.head,
-            cfg.probe_episodes,
-            seed=10_000_000 + cfg.seed,
-            device=torch.device("cpu"),
-            randomization=cfg.randomization,
-            dropout=cfg.dropout,
-        )
+        for k, (name, _w, sc) in enumerate(mixture):
+            probe_each[name] = probe(
+                actor,
+                sc,
+                lp.spec,
+                lp.head,
+                cfg.probe_episodes,
+                seed=10_000_000 + cfg.seed + EVADER_SEED_STRIDE * k,
+                device=torch.device("cpu"),
+                randomization=cfg.randomization,
+                dropout=cfg.dropout,
+            )
+        # The worst evader's success; the weighted mean of the per-evader capture times.
+        sr = min(s for s, _t in probe_each.values())
+        ct = sum(w * probe_each[n][1] for n, w, _sc in mixture)
         probe_last = (sr, ct)
+        ev: dict[str, Any] = {"probe_success": sr, "probe_capture_time_s": ct}
+        ev["probe_episodes"] = cfg.probe_episodes
+        if cfg.evaders is not None:
+            ev["probe_by_evader"] = {
+                n: {"success": s, "capture_time_s": None if math.isnan(t) else t}
+                for n, (s, t) in probe_each.items()
+            }
+            if math.isnan(ct):
+                ev["probe_capture_time_s"] = None
+        if cfg.save_probes:
+            save(f"probe-g{g:04d}.safetensors", opt_param.detach(), ev, g)
         key = _probe_key(sr, ct, cfg.min_success)
         if key > best_key:
             best_key = key
-            ev = {"probe_success": sr, "probe_capture_time_s": ct}
-            ev["probe_episodes"] = cfg.probe_episodes
             save("best.safetensors", opt_param.detach(), ev, g)
 
     with (out / "metrics.csv").open("w", newline="", encoding="utf-8") as fh:
-        writer = csv.DictWriter(fh, fieldnames=_CSV_FIELDS)
+        writer = csv.DictWriter(fh, fieldnames=fields)
         writer.writeheader()
         do_probe(0)
         g = 0
@@ -418,16 +502,24 @@ def es_finetune(
             flats = torch.cat(
                 (centre.unsqueeze(0), centre + cfg.sigma * eps, centre - cfg.sigma * eps)
             )
-            score, success, ct = fly_population(executor, flight, flats, cfg.seed * 1_000_003 + g)
+            seed = cfg.seed * 1_000_003 + g
+            each = [
+                fly_population(executor, flight, flats, seed + EVADER_SEED_STRIDE * k)
+                for k, (_w, flight) in enumerate(flights)
+            ]
+            weights = torch.tensor([w for w, _f in flights]).unsqueeze(1)
+            score, success, ct = (
+                (weights * torch.stack([e[i] for e in each])).sum(0) for i in range(3)
+            )
             opt.zero_grad(set_to_none=True)
             opt_param.grad = es_gradient(score[1 : 1 + half], score[1 + half :], eps, cfg.sigma)
             opt.step()
             if g % cfg.probe_every == 0:
                 do_probe(g)
-            row = {
+            row: dict[str, Any] = {
                 "wall_s": round(time.monotonic() - t0, 2),
                 "generation": g,
-                "episodes": g * (cfg.population + 1) * cfg.episodes,
+                "episodes": g * per_gen,
                 "score_s": float(score[0]),
                 "success": float(success[0]),
                 "capture_time_s": float(ct[0]),
@@ -435,6 +527,12 @@ def es_finetune(
                 "probe_success": probe_last[0],
                 "probe_capture_time_s": probe_last[1],
             }
+            if cfg.evaders is not None:
+                for (name, _w, _sc), e in zip(mixture, each, strict=True):
+                    row[f"{name}_score_s"] = float(e[0][0])
+                    row[f"{name}_success"] = float(e[1][0])
+                    row[f"{name}_probe_success"] = probe_each[name][0]
+                    row[f"{name}_probe_capture_time_s"] = probe_each[name][1]
             writer.writerow(row)
             fh.flush()
             if on_progress is not None:

@@ -103,14 +103,15 @@ def _close_fan(tmp: Path) -> Path:
     return path
 
 
-def _finetune(tmp: Path, out: Path, *extra: str) -> list[dict[str, str]]:
+def _finetune(tmp: Path, out: Path, *extra: str, toml: str = "") -> list[dict[str, str]]:
     sc = load_scenario("3v1-fan")
     init = tmp / "init.safetensors"
     init.write_bytes(checkpoint_bytes(sc, hidden=8))
-    (tmp / "es.toml").write_text("probe_episodes = 8\nprobe_every = 2\nsigma = 0.05\n")
+    conf = tmp / f"{out.name}.toml"
+    conf.write_text("probe_episodes = 8\nprobe_every = 2\nsigma = 0.05\n" + toml)
     args = ["finetune", "--scenario", str(_close_fan(tmp)), "--init", str(init)]
     args += ["--out", str(out), "--generations", "3", "--population", "6", "--episodes", "6"]
-    result = runner.invoke(app, [*args, "--config", str(tmp / "es.toml"), "--quiet", *extra])
+    result = runner.invoke(app, [*args, "--config", str(conf), "--quiet", *extra])
     assert result.exit_code == 0, result.output
     return list(csv.DictReader((out / "metrics.csv").open()))
 
@@ -166,3 +167,85 @@ def test_finetune_refuses_bad_inputs(tmp_path: Path) -> None:
     (tmp_path / "broken.toml").write_text("sigma = \n")
     r = runner.invoke(app, [*base, "--init", str(three), "--config", str(tmp_path / "broken.toml")])
     assert r.exit_code != 0 and "broken.toml" in r.output
+
+
+MIXTURE = "[evaders]\nthreat = 1.0\nstraight = 1.0\nzigzag = 2.0\n"
+
+
+def test_evader_mixture_is_validated() -> None:
+    ok = ESConfig(init="x", generations=1, evaders={"threat": 1, "zigzag": 0.5})
+    assert ok.evaders == {"threat": 1.0, "zigzag": 0.5}
+    for evaders, words in (
+        ({"zigzog": 1.0}, ["zigzog", "threat, straight, hover, zigzag"]),
+        ({"threat": 1.0, "learned": 1.0}, ["'learned'", "its network"]),
+        ({}, ["at least one"]),
+        ({"zigzag": 0.0}, ["'zigzag'", "positive", "0.0"]),
+        ({"straight": -1.0}, ["'straight'", "-1.0"]),
+        ({"hover": float("nan")}, ["'hover'", "nan"]),
+        ({"threat": float("inf")}, ["'threat'", "inf"]),
+    ):
+        with pytest.raises(ValidationError) as info:
+            ESConfig(init="x", generations=1, evaders=evaders)
+        for word in words:
+            assert word in str(info.value), (evaders, str(info.value))
+
+
+def test_finetune_refuses_a_bad_mixture(tmp_path: Path) -> None:
+    init = tmp_path / "init.safetensors"
+    init.write_bytes(checkpoint_bytes(load_scenario("3v1-fan"), hidden=8))
+    base = ["finetune", "--scenario", "3v1-fan", "--init", str(init), "--generations", "1"]
+    for text, words in (
+        ("[evaders]\nthreat = 1.0\nzigzog = 1.0\n", ["evaders", "zigzog"]),
+        ("[evaders]\nzigzag = -2.0\n", ["evaders", "'zigzag'", "-2.0"]),
+        ("[evaders]\nzigzag = 'a lot'\n", ["evaders.zigzag", "number"]),
+        ("evaders = ['threat', 'zigzag']\n", ["evaders"]),
+    ):
+        conf = tmp_path / "mix.toml"
+        conf.write_text(text)
+        out = tmp_path / "never"
+        r = runner.invoke(app, [*base, "--out", str(out), "--config", str(conf), "--quiet"])
+        assert r.exit_code != 0 and "invalid fine-tuning options" in r.output, r.output
+        for word in words:
+            assert word in r.output, (text, r.output)
+        assert not out.exists()  # refused before anything was written
+
+
+def test_mixture_run_is_deterministic_and_scores_the_weighted_mean(tmp_path: Path) -> None:
+    sc = load_scenario("3v1-fan")
+    rows = _finetune(tmp_path, tmp_path / "mix", toml=MIXTURE)
+    again = _finetune(tmp_path, tmp_path / "mix2", toml=MIXTURE)
+    assert rows == [{**r, "wall_s": a["wall_s"]} for r, a in zip(again, rows, strict=True)]
+    moved = _Flat(load_policy(tmp_path / "mix" / "final.safetensors", sc).actor).vector()
+    twin = _Flat(load_policy(tmp_path / "mix2" / "final.safetensors", sc).actor).vector()
+    assert torch.equal(moved, twin)
+    for r in rows:
+        mean = (
+            float(r["threat_score_s"])
+            + float(r["straight_score_s"])
+            + 2 * float(r["zigzag_score_s"])
+        ) / 4
+        assert float(r["score_s"]) == pytest.approx(mean, rel=1e-6)
+        probed = [float(r[f"{e}_probe_success"]) for e in ("threat", "straight", "zigzag")]
+        assert float(r["probe_success"]) == min(probed)  # the worst evader's
+    # The evaders are flown: their scores differ, and the step is not the threat-only one.
+    assert len({r["threat_score_s"] for r in rows} | {r["zigzag_score_s"] for r in rows}) > 1
+    plain = _Flat(load_policy(_finetune_again(tmp_path), sc).actor).vector()
+    assert not torch.equal(plain, moved)
+    best = read_checkpoint(tmp_path / "mix" / "best.safetensors")
+    assert best.meta["training"]["config"]["evaders"] == {
+        "threat": 1.0,
+        "straight": 1.0,
+        "zigzag": 2.0,
+    }
+    assert set(best.meta["evaluation"]["probe_by_evader"]) == {"threat", "straight", "zigzag"}
+    assert best.meta["training"]["episodes"] % (3 * 7 * 6) == 0  # 3 evaders x 7 candidates x 6
+
+
+def test_a_mixture_of_the_scenarios_own_evader_is_the_plain_run(tmp_path: Path) -> None:
+    sc = load_scenario("3v1-fan")
+    rows = _finetune(tmp_path, tmp_path / "own", "--seed", "3", toml="[evaders]\nthreat = 2.0\n")
+    plain = _finetune(tmp_path, tmp_path / "plain", "--seed", "3")
+    assert [r["score_s"] for r in rows] == [r["score_s"] for r in plain]
+    a = _Flat(load_policy(tmp_path / "own" / "final.safetensors", sc).actor).vector()
+    b = _Flat(load_policy(tmp_path / "plain" / "final.safetensors", sc).actor).vector()
+    assert torch.equal(a, b)
