@@ -16,10 +16,12 @@ One :class:`MavLink` per connection URL, written as mavutil writes them:
   counted in ``send_errors`` (a setpoint stream must never queue up stale setpoints).
 
 No thread per vehicle and no blocking call: frames are decoded in the endpoint's
-``datagram_received`` / ``data_received`` callbacks with pymavlink's ``parse_buffer`` and
-handed to one synchronous ``handler(msg, link, addr)``. A failing handler is logged and
-counted; it never kills the loop. Encoding uses one ``MAVLink`` object carrying the
-ground station's identity (system 255, component 190 by default), MAVLink 2 only.
+``datagram_received`` / ``data_received`` callbacks with pymavlink's ``parse_buffer`` (a
+datagram of whole, valid MAVLink 2 frames with :mod:`swarmctl.fast_decode`: the same
+messages, fewer microseconds) and handed to one synchronous ``handler(msg, link, addr)``.
+A failing handler is logged and counted; it never kills the loop. Encoding uses one
+``MAVLink`` object carrying the ground station's identity (system 255, component 190 by
+default), MAVLink 2 only.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from swarmcore.clock import DatagramTally
 from swarmcore.signing import Signer, SigningConfig, Verdict, Verifier
 from swarmctl.errors import LinkError
+from swarmctl.fast_decode import DecodeError, decode_datagram
 from swarmctl.fast_encode import AttitudeTargetEncoder
 from swarmctl.link_url import DEFAULT_RECONNECT, LinkUrl, Reconnect, parse_link_url
 from swarmctl.mavtypes import MavMessage
@@ -148,6 +151,10 @@ def new_parser() -> Any:
 
 class MavLink:
     """One MAVLink connection; an async context manager (not reentrant)."""
+
+    #: datagrams of whole, valid MAVLink 2 frames through :mod:`swarmctl.fast_decode`
+    #: (False: every datagram through pymavlink's parser, the benches' baseline)
+    fast_decode = True
 
     def __init__(
         self,
@@ -378,11 +385,9 @@ class MavLink:
             p = self._parsers[addr] = new_parser()
         return p
 
-    def feed(self, data: bytes, addr: Address, *, datagram: bool) -> None:
-        """Decode ``data`` from ``addr`` and dispatch every message (the receive path)."""
+    def _parse(self, data: bytes, addr: Address, datagram: bool) -> Any:
+        """pymavlink's robust parser on ``data``: its messages, BAD_DATA included."""
         st = self.stats
-        st.bytes_received += len(data)
-        self._peers[addr] = time.monotonic()
         parser = self._parser_for(addr)
         try:
             msgs = parser.parse_buffer(data) or ()
@@ -396,6 +401,21 @@ class MavLink:
             parser.buf = bytearray()
             parser.buf_index = 0
             parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        return msgs
+
+    def feed(self, data: bytes, addr: Address, *, datagram: bool) -> None:
+        """Decode ``data`` from ``addr`` and dispatch every message (the receive path)."""
+        st = self.stats
+        st.bytes_received += len(data)
+        self._peers[addr] = time.monotonic()
+        msgs: Any = None
+        if datagram and self.fast_decode:
+            # Whole, valid MAVLink 2 frames (all a healthy link carries) without
+            # pymavlink's parser; anything else goes to it below and is counted there.
+            with contextlib.suppress(DecodeError):
+                msgs = decode_datagram(data)
+        if msgs is None:
+            msgs = self._parse(data, addr, datagram)
         for msg in msgs:
             mid = msg.get_msgId()
             if mid == mavlink2.MAVLINK_MSG_ID_BAD_DATA:
