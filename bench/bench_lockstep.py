@@ -9,13 +9,18 @@ time, their ratios, and the clock's counters. The baseline, in the same run, is 
 world: the same number of batch-1 world steps with the rule-based pursuer's actions, the
 part of a lockstep step no MAVLink exchange can remove.
 
+``--digest`` flies it once more with a .tlog recorded on the virtual clock and prints
+the SHA-256 of that file beside the outcome, capture times and tick count: two builds
+(this tree and a worktree of the commit before a change, ``PYTHONPATH`` choosing which
+one runs) that print the same digest flew the same engagement, frame for frame.
+
 ``--profile`` attributes the engagement's CPU time (cProfile on the process clock, which
 a loaded machine inflates less than the wall clock) to the mock's step, its telemetry
 and setpoint handling, the bridge's MAVLink decoding, the control tick and the rest (the
 event loop, the clock).
 
 Usage: ``.venv/bin/python bench/bench_lockstep.py [--scenario 5v2] [--seed 3]
-[--policy brnn] [--profile] [--cli]``
+[--policy brnn] [--profile] [--cli] [--digest]``
 """
 
 from __future__ import annotations
@@ -23,11 +28,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import cProfile
+import hashlib
 import os
 import pstats
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -37,6 +45,7 @@ from swarmcore import BatchedWorld
 from swarmcore import clock as clock_mod
 from swarmcore.scenario import load_scenario
 from swarmctl.embedded import fly_embedded
+from swarmctl.record import TlogWriter
 
 #: (label, function name, file suffix): cumulative CPU time of these frames (disjoint)
 STAGES = [
@@ -89,6 +98,26 @@ async def _engagement(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+async def _digest(args: argparse.Namespace) -> str:
+    """The engagement again, recorded: its outcome, captures, ticks and the tlog's hash."""
+    sc = load_scenario(args.scenario)
+    with tempfile.TemporaryDirectory() as tmp:
+        tlog = TlogWriter(Path(tmp) / "run.tlog")
+        try:
+            r = await fly_embedded(
+                sc, resolve_policy(args.policy, sc), seed=args.seed, speedup="max", recorder=tlog
+            )
+        finally:
+            tlog.close()
+        digest = hashlib.sha256(tlog.path.read_bytes()).hexdigest()
+    d = r.as_dict()
+    return (
+        f"digest: {d['outcome']}, evaders {d['evaders']}, {d['duration_s']} s, "
+        f"{d['loop']['ticks']} ticks, {d['loop']['setpoints_sent']} setpoints, "
+        f"{tlog.frames} tlog frames, sha256 {digest}"
+    )
+
+
 def _stages(stats: pstats.Stats) -> list[tuple[str, float]]:
     total = max(v[3] for v in stats.stats.values())  # type: ignore[attr-defined]
     rows = []
@@ -111,6 +140,7 @@ def main() -> None:
     ap.add_argument("--policy", default="brnn")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--cli", action="store_true", help="also time the whole engage command")
+    ap.add_argument("--digest", action="store_true", help="also print the tlog's SHA-256")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
@@ -141,6 +171,8 @@ def main() -> None:
         print(f"CPU time by stage (profiled, {total:.2f} s):")
         for label, cum in rows:
             print(f"  {label:52s} {cum:6.2f} s {100 * cum / total:5.1f} %")
+    if args.digest:
+        print(asyncio.run(_digest(args)))
     if args.cli:
         argv = [sys.executable, "-m", "swarmctl.cli", "engage", "--scenario", args.scenario,
                 "--speedup", "max", "--seed", str(args.seed), "--policy", args.policy,
