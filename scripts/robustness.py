@@ -4,7 +4,10 @@
 checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_results.py``
 (``make results``) puts into RESULTS.md. Each part's figures are kept in
 ``docs/results/robustness/<part>.json``, so one part can be re-run alone
-(``--part 5v2``) and the page re-rendered without flying (``--assemble``).
+(``--part 5v2``), one policy's rows re-flown beside the saved others (``--policy brnn``,
+after a new checkpoint ships: every policy flies its own episodes of the same seeds, so a
+row does not depend on which others were flown with it) and the page re-rendered without
+flying (``--assemble``).
 
 - Matrix, per built-in scenario: every policy (rule-based, intercept, MADDPG, BRNN) x
   evader (threat, straight, hover, zigzag) x dynamics (point mass, randomized, multirotor) x team
@@ -66,15 +69,16 @@ ORDER = (0, 4, 5, 9, 10, 14, 1, 2, 3, 6, 7, 8, 11, 12, 13)
 Row = dict[str, Any]
 
 
-def _cell(args: tuple[str, int, int, int]) -> tuple[float, list[Row]]:
-    """One scenario and column, every policy on the same episodes (a worker's job)."""
-    name, idx, episodes, seed = args
+def _cell(args: tuple[str, int, int, int, tuple[str, ...]]) -> tuple[float, list[Row]]:
+    """One scenario and column, every policy of ``policies`` on the same episodes (a
+    worker's job)."""
+    name, idx, episodes, seed, policies = args
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     label, evader, dyn, loss = CELLS[idx]
     sc = with_evader(load_scenario(name), evader)
     pols = []
-    for spec in POLICIES:
+    for spec in policies:
         try:
             pols.append(resolve_policy(spec, sc))
         except PolicySpecError as exc:  # a checkpoint not shipped: the row stays empty
@@ -93,30 +97,51 @@ def _cell(args: tuple[str, int, int, int]) -> tuple[float, list[Row]]:
     return time.perf_counter() - t0, rows
 
 
-def _transfer(args: tuple[str, str, int, int]) -> tuple[float, list[Row]]:
-    variant, source, episodes, seed = args
+def _transfer(args: tuple[str, str, int, int, tuple[str, ...]]) -> tuple[float, list[Row]]:
+    variant, source, episodes, seed, policies = args
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     sc = load_scenario(VARIANTS / f"{variant}.toml")
-    pols = [resolve_policy("heuristic", sc), resolve_policy("intercept", sc)]
+    pols = [resolve_policy(p, sc) for p in ("heuristic", "intercept") if p in policies]
     ckpt = shipped_checkpoint("brnn", source)
-    if ckpt is not None:
+    if ckpt is not None and "brnn" in policies:
         pols.append(load_policy(ckpt, sc, name=f"brnn ({source})"))
     rows = [r.to_json() for r in evaluate(sc, pols, episodes=episodes, seed=seed)]
     return time.perf_counter() - t0, rows
 
 
-def fly(parts: list[str], episodes: int, seed: int, jobs: int, dynamics: str | None = None) -> None:
+def _policy_of(row: Row) -> str:
+    """A row's policy as ``--policy`` names it (the transfer's ``brnn (3v1-fan)``: brnn)."""
+    return str(row["policy"]).split(" ", 1)[0]
+
+
+def fly(
+    parts: list[str],
+    episodes: int,
+    seed: int,
+    jobs: int,
+    dynamics: str | None = None,
+    policies: tuple[str, ...] = POLICIES,
+) -> None:
     """Fly ``parts`` (scenario names and/or ``transfer``) and save each one's figures;
-    ``dynamics``: only that dynamics' columns, merged into a part's saved figures."""
+    ``dynamics``: only that dynamics' columns, ``policies``: only their rows, merged into a
+    part's saved figures (which must be of the same episodes and seed)."""
     PARTS.mkdir(parents=True, exist_ok=True)
     jobs_of: dict[str, list[Any]] = {}
+    partial = dynamics is not None or set(policies) != set(POLICIES)
     for part in parts:
         if part == "transfer":
-            jobs_of[part] = [("t", (v, s, episodes, seed)) for v, s in TRANSFER]
+            jobs_of[part] = [("t", (v, s, episodes, seed, policies)) for v, s in TRANSFER]
         else:
             cols = [i for i in ORDER if dynamics is None or CELLS[i][2] == dynamics]
-            jobs_of[part] = [("m", (part, i, episodes, seed)) for i in cols]
+            jobs_of[part] = [("m", (part, i, episodes, seed, policies)) for i in cols]
+        old = _load(part) if partial else None
+        matches = old is not None and (old["episodes"], old["seed"]) == (episodes, seed)
+        if set(policies) != set(POLICIES) and not matches:
+            raise SystemExit(
+                f"--part {part}: the saved figures are not of {episodes} episodes and seed "
+                f"{seed} (or none are saved): fly the whole part before re-flying some of it"
+            )
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         futs = {
@@ -125,10 +150,22 @@ def fly(parts: list[str], episodes: int, seed: int, jobs: int, dynamics: str | N
         }
         for part, fs in futs.items():
             done: list[tuple[float, list[Row]]] = []
-            old = _load(part) if dynamics is not None else None
+            old = _load(part) if partial else None
             if old is not None and old["episodes"] == episodes and old["seed"] == seed:
-                mine = {a[1] for _k, a in jobs_of[part]}
-                kept = [r for r in old["rows"] if r["cell"] not in mine]
+                if part == "transfer":
+                    mine = {a[0] for _k, a in jobs_of[part]}
+                    kept = [
+                        r
+                        for r in old["rows"]
+                        if r["scenario"] not in mine or _policy_of(r) not in policies
+                    ]
+                else:
+                    mine = {a[1] for _k, a in jobs_of[part]}
+                    kept = [
+                        r
+                        for r in old["rows"]
+                        if r["cell"] not in mine or _policy_of(r) not in policies
+                    ]
                 done.append((old["cpu_s"], kept))
                 fs = [None, *fs]  # type: ignore[list-item]
             for f in fs:
@@ -304,13 +341,20 @@ def main() -> None:
         choices=[d for d, _ in DYNAMICS],
         help="fly only this dynamics' columns, kept beside the saved others",
     )
+    ap.add_argument(
+        "--policy",
+        action="append",
+        choices=POLICIES,
+        help="fly only this policy's rows (repeatable), kept beside the saved others",
+    )
     args = ap.parse_args()
     known = [*builtin_scenarios(), "transfer"]
     for part in args.part or []:
         if part not in known:
             ap.error(f"--part {part!r}: expected one of {', '.join(known)}")
     if not args.assemble:
-        fly(args.part or known, args.episodes, args.seed, args.jobs, args.dynamics)
+        policies = tuple(p for p in POLICIES if p in (args.policy or POLICIES))
+        fly(args.part or known, args.episodes, args.seed, args.jobs, args.dynamics, policies)
     OUT.write_text(render(), encoding="utf-8")
     print(f"wrote {OUT}")
 

@@ -1,0 +1,69 @@
+"""``scripts/robustness.py --policy``: one policy's rows re-flown beside the saved others
+(the rows of a policy do not depend on which others were flown with it)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def robustness(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):  # type: ignore[no-untyped-def]
+    spec = importlib.util.spec_from_file_location("robustness", ROOT / "scripts" / "robustness.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "robustness", mod)  # the pool's workers pickle by name
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(mod, "PARTS", tmp_path)
+    # The transfer variants cut to 6 s episodes (what is tested is the bookkeeping).
+    variants = tmp_path / "variants"
+    variants.mkdir()
+    for v, _src in mod.TRANSFER:
+        text = (mod.VARIANTS / f"{v}.toml").read_text()
+        short = re.sub(r"(?m)^max_time_s = .*$", "max_time_s = 6.0", text)
+        assert short != text
+        (variants / f"{v}.toml").write_text(short)
+    monkeypatch.setattr(mod, "VARIANTS", variants)
+    return mod
+
+
+def test_one_policy_is_reflown_beside_the_saved_rows(robustness, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    robustness.fly(["transfer"], 3, 5, 1)
+    path = tmp_path / "transfer.json"
+    first = json.loads(path.read_text())
+    assert {r["policy"] for r in first["rows"]} == {
+        "heuristic",
+        "intercept",
+        "brnn (3v1-fan)",
+        "brnn (5v2)",
+    }
+    # Mark the saved intercept rows: a --policy heuristic run must keep them as they are.
+    for r in first["rows"]:
+        if r["policy"] == "intercept":
+            r["success_rate"] = -1.0
+    path.write_text(json.dumps(first))
+    robustness.fly(["transfer"], 3, 5, 1, policies=("heuristic", "brnn"))
+    again = json.loads(path.read_text())
+    inter = [r for r in again["rows"] if r["policy"] == "intercept"]
+    heur = [r for r in again["rows"] if r["policy"] == "heuristic"]
+    assert len(inter) == len(heur) == 3 and all(r["success_rate"] == -1.0 for r in inter)
+    # The re-flown rows are the first run's (same seed, same episodes).
+    old_heur = {
+        r["scenario"]: r["success_rate"] for r in first["rows"] if r["policy"] == "heuristic"
+    }
+    assert {r["scenario"]: r["success_rate"] for r in heur} == old_heur
+    brnn = [r for r in again["rows"] if r["policy"].startswith("brnn")]
+    assert [r["policy"] for r in brnn] == ["brnn (3v1-fan)", "brnn (5v2)", "brnn (5v2)"]
+    assert again["complete"]
+    # Re-flying some rows needs saved figures of the same episodes and seed.
+    with pytest.raises(SystemExit, match="4 episodes and seed 5"):
+        robustness.fly(["transfer"], 4, 5, 1, policies=("heuristic",))
+    with pytest.raises(SystemExit, match="3v1-fan"):
+        robustness.fly(["3v1-fan"], 3, 5, 1, policies=("heuristic",))
