@@ -143,6 +143,10 @@ class Viewer:
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-c", VIEWER, url,
             stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+            # Its own session, so its own scheduling group (Linux autogroup): a browser
+            # runs on another machine or in another desktop session, not in the CPU
+            # share of the ground station's process group.
+            start_new_session=True,
         )
         return cls(proc)
 
