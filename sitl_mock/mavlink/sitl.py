@@ -76,6 +76,9 @@ STREAM_CATCHUP_S = 0.5  # simulated  # after a stall, run at most this many worl
 class MockSitl:
     """The whole simulated fleet of one scenario; an async context manager (not reentrant)."""
 
+    #: lockstep: a vehicle's telemetry of one pass in one datagram (False: one each)
+    pack_datagrams = True
+
     def __init__(
         self,
         scenario: Scenario,
@@ -252,6 +255,7 @@ class MockSitl:
         self._api: dict[int, UdpLink] = {}
         self._link_vehicles: dict[int, dict[int, SimVehicle]] = {}
         self._task: asyncio.Task[None] | None = None
+        self._lockstep = bool(getattr(self.clock, "lockstep", False))
         self._t0_s = 0.0
         # Boot seconds of the pass now running: a loop pass, or one inbound message, acts
         # at one instant (dead links judge a message by the time it is stamped with).
@@ -510,27 +514,13 @@ class MockSitl:
             t = clock.now()
             boot_s = self._instant_s = t - self._t0_s
             factor = self.faults.rate_factor(boot_s) if self.faults is not None else 1.0
+            # In lockstep (no faults: they lose and delay datagram by datagram) a
+            # vehicle's messages of one pass leave in one datagram, as PX4 packs them.
+            together = self._lockstep and self.faults is None and self.pack_datagrams
             for v in self.vehicles:
-                for s in v.streams.values():
-                    period = s.period_s
-                    if period is None:
-                        continue
-                    if factor != 1.0 and s.msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT:
-                        period /= factor  # the rate-drop fault: fewer messages per second
-                    if s.next_due_s <= t:
-                        msg = v.stream_message(s.msg_id, boot_s)
-                        if msg is not None:
-                            v.emit(msg)
-                            s.sent += 1
-                        s.next_due_s += period
-                        # Late by a little (the process was descheduled): catch up one
-                        # message per pass, keeping the average rate. Late by more than
-                        # STREAM_CATCHUP_S (a stall): drop those slots, count them.
-                        if t - s.next_due_s > STREAM_CATCHUP_S:
-                            missed = int((t - s.next_due_s) / period) + 1
-                            self.missed_stream_slots += missed
-                            s.next_due_s += missed * period
-                    wake = min(wake, s.next_due_s)
+                due, missed = v.send_due(t, boot_s, factor, STREAM_CATCHUP_S, together)
+                wake = min(wake, due)
+                self.missed_stream_slots += missed
             if wake > clock.now():
                 await clock.sleep_until(wake)
             else:

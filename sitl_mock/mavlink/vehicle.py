@@ -131,6 +131,54 @@ class SimVehicle:
         for out in self.outputs:
             out(buf)
 
+    def send_due(
+        self, t_s: float, boot_s: float, factor: float, catchup_s: float, together: bool
+    ) -> tuple[float, int]:
+        """Send every stream message due at ``t_s`` (the clock's time; ``boot_s`` since
+        boot), each in its own datagram or, ``together``, all but the heartbeat in one
+        (several MAVLink frames back to back, as PX4 fills a UDP packet); ``factor``: the rate-drop
+        fault's (streams but HEARTBEAT run that much slower). Returns when the next is
+        due and how many slots a stall longer than ``catchup_s`` dropped."""
+        wake = math.inf
+        missed_total = 0
+        frames: list[bytes] = []
+        for s in self.streams.values():
+            period = s.period_s
+            if period is None:
+                continue
+            if factor != 1.0 and s.msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                period /= factor  # the rate-drop fault: fewer messages per second
+            if s.next_due_s <= t_s:
+                msg = self.stream_message(s.msg_id, boot_s)
+                if msg is not None:
+                    if together and s.msg_id != mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                        frames.append(self.encoder.pack(msg))
+                    else:
+                        # A heartbeat goes alone, in order: what a ground station does
+                        # on one (bind, wake its waiters) comes before the telemetry.
+                        self._send_frames(frames)
+                        self.emit(msg)
+                    s.sent += 1
+                s.next_due_s += period
+                # Late by a little (the process was descheduled): catch up one message
+                # per pass, keeping the average rate. Late by more than ``catchup_s``
+                # (a stall): drop those slots, count them.
+                if t_s - s.next_due_s > catchup_s:
+                    missed = int((t_s - s.next_due_s) / period) + 1
+                    missed_total += missed
+                    s.next_due_s += missed * period
+            wake = min(wake, s.next_due_s)
+        self._send_frames(frames)
+        return wake, missed_total
+
+    def _send_frames(self, frames: list[bytes]) -> None:
+        """``frames`` (emptied) in one datagram on every link of this vehicle."""
+        if frames:
+            buf = b"".join(frames)
+            frames.clear()
+            for out in self.outputs:
+                out(buf)
+
     def heartbeat(self) -> mavlink.MAVLink_message:
         raise NotImplementedError
 
