@@ -12,6 +12,7 @@ step (one vectorised geodetic conversion for the fleet).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +22,7 @@ import pymap3d
 import torch
 
 from sitl_mock.mavlink.dialect import mavlink
+from sitl_mock.mavlink.geodetic import EnuToGeodetic
 from swarmcore.frames import euler_ned_from_q, q_ned_from_thrust_dir
 from swarmcore.scenario import OriginConfig
 from swarmcore.world import BatchedWorld
@@ -203,6 +205,11 @@ def build_stream_message(msg_id: int, s: Snapshot, t_s: float) -> mavlink.MAVLin
     return STREAMABLE[msg_id](s, t_s)
 
 
+@functools.lru_cache(maxsize=16)
+def _to_geodetic(lat0_deg: float, lon0_deg: float, h0_m: float) -> EnuToGeodetic:
+    return EnuToGeodetic(lat0_deg, lon0_deg, h0_m)
+
+
 def world_snapshots(
     w: BatchedWorld,
     origin: OriginConfig,
@@ -230,10 +237,10 @@ def world_snapshots(
             (w.multirotor.rates_rad_s[0].to(rates.dtype) * flip, rates[len(w.p_pos[0]) :])
         )
     pos_t = torch.cat((w.p_pos[0], w.e_pos[0])).double().numpy()
-    # pymap3d on arrays: one vectorised WGS-84 conversion per step, not one per vehicle.
-    lat_a, lon_a, alt_a = pymap3d.enu2geodetic(
-        pos_t[:, 0], pos_t[:, 1], pos_t[:, 2], origin.lat_deg, origin.lon_deg, origin.alt_m
-    )
+    # pymap3d's arithmetic on arrays: one vectorised WGS-84 conversion per step, not one
+    # per vehicle, the origin's part kept (``geodetic``: bit for bit pymap3d's).
+    to_geodetic = _to_geodetic(origin.lat_deg, origin.lon_deg, origin.alt_m)
+    lat_a, lon_a, alt_a = to_geodetic(pos_t[:, 0], pos_t[:, 1], pos_t[:, 2])
     geo = np.stack((lat_a, lon_a, alt_a), axis=-1).tolist()
     pos = pos_t.tolist()
     vel = torch.cat((w.p_vel[0], w.e_vel[0])).tolist()
