@@ -2,7 +2,8 @@
 
 GLOBAL_POSITION_INT (geodetic, NED velocities in cm/s) and ATTITUDE (NED/FRD Euler
 angles) are converted once, on receipt, into the world frame the policy was trained in:
-ENU positions relative to the scenario's geodetic origin (``swarmcore.frames``, pymap3d),
+ENU positions relative to the scenario's geodetic origin (``swarmcore.frames``' pymap3d
+conversion, its origin's part kept: :class:`GeodeticToEnu`),
 ENU velocities and ENU/FLU roll-pitch-yaw. Values that are not finite or not physically
 plausible are rejected and counted, never stored. A vehicle whose position is older
 than ``stale_after_s`` (simulated seconds) is stale and leaves the team.
@@ -20,14 +21,15 @@ from dataclasses import dataclass
 from typing import cast
 
 import numpy as np
+import pymap3d
 import torch
+from pymap3d.ellipsoid import Ellipsoid
 
-from swarmcore.frames import geodetic_to_enu
 from swarmcore.scenario import OriginConfig
 from swarmcore.world import TeamState
 from swarmctl.mavtypes import Attitude, GlobalPositionInt, MavMessage
 
-__all__ = ["TelemetryStats", "TelemetryStore", "rpy_enu_from_ned"]
+__all__ = ["GeodeticToEnu", "TelemetryStats", "TelemetryStore", "rpy_enu_from_ned"]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +37,32 @@ log = logging.getLogger(__name__)
 MAX_RANGE_M = 100_000.0
 MAX_SPEED_M_S = 150.0
 ALT_RANGE_M = (-1_000.0, 20_000.0)
+
+
+class GeodeticToEnu:
+    """:func:`swarmcore.frames.geodetic_to_enu` (``pymap3d.geodetic2enu``, WGS-84) for
+    one origin, bit for bit: the target through pymap3d's own ``geodetic2ecef``, then
+    ``uvw2enu``'s numpy expressions in its order; the origin's ECEF position and
+    trigonometry, which pymap3d computes again on every call, are kept."""
+
+    def __init__(self, origin: OriginConfig) -> None:
+        self.origin = origin
+        self._ell = Ellipsoid.from_name("wgs84")
+        self._x0, self._y0, self._z0 = pymap3d.geodetic2ecef(
+            origin.lat_deg, origin.lon_deg, origin.alt_m, self._ell
+        )
+        lat0, lon0 = np.radians(origin.lat_deg), np.radians(origin.lon_deg)
+        self._cos_lat0, self._sin_lat0 = np.cos(lat0), np.sin(lat0)
+        self._cos_lon0, self._sin_lon0 = np.cos(lon0), np.sin(lon0)
+
+    def __call__(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
+        x1, y1, z1 = pymap3d.geodetic2ecef(lat_deg, lon_deg, alt_m, self._ell)
+        u, v, w = x1 - self._x0, y1 - self._y0, z1 - self._z0
+        t = self._cos_lon0 * u + self._sin_lon0 * v
+        east = -self._sin_lon0 * u + self._cos_lon0 * v
+        up = self._cos_lat0 * t + self._sin_lat0 * w
+        north = -self._sin_lat0 * t + self._cos_lat0 * w
+        return float(east), float(north), float(up)
 
 
 def _wrap_pi(a: float) -> float:
@@ -72,6 +100,7 @@ class TelemetryStore:
         stale_after_s: float = 1.0,
     ) -> None:
         self.origin = origin
+        self._to_enu = GeodeticToEnu(origin)
         self.pursuer_ids = list(pursuer_ids)
         self.target_ids = list(target_ids)
         self.stale_after_s = stale_after_s
@@ -128,7 +157,10 @@ class TelemetryStore:
             return self._reject(sysid, f"lat/lon {lat_deg}, {lon_deg} out of range")
         if msg.lat == 0 and msg.lon == 0:
             return self._reject(sysid, "no position fix (0, 0)")
-        enu = geodetic_to_enu(lat_deg, lon_deg, alt_m, self.origin)
+        to_enu = self._to_enu
+        if to_enu.origin is not self.origin:  # a store moved to another origin
+            to_enu = self._to_enu = GeodeticToEnu(self.origin)
+        enu = to_enu(lat_deg, lon_deg, alt_m)
         # NED cm/s -> ENU m/s.
         why = self.set_position(sysid, enu, (msg.vy * 0.01, msg.vx * 0.01, -msg.vz * 0.01), now_s)
         return True if why is None else self._reject(sysid, why)

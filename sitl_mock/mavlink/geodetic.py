@@ -67,7 +67,7 @@ class EnuToGeodetic:
             and not inside.any()
         ):
             lat0, lon0, h0 = self.origin
-            return pymap3d.enu2geodetic(east, north, up, lat0, lon0, h0)  # type: ignore[no-any-return]
+            return pymap3d.enu2geodetic(east, north, up, lat0, lon0, h0)
         huE = hypot(u, E)
         Beta = atan(huE / u * z / hxy)
         Beta = Beta + ((b * u - a * huE + E**2) * sin(Beta)) / (
