@@ -14,13 +14,18 @@ the SHA-256 of that file beside the outcome, capture times and tick count: two b
 (this tree and a worktree of the commit before a change, ``PYTHONPATH`` choosing which
 one runs) that print the same digest flew the same engagement, frame for frame.
 
+``--compare N`` flies it ``2 N`` times more, alternating the issue 11 fast paths off
+(the same-run baseline: every datagram through pymavlink's parser, every message
+through pymavlink's ``pack``, one datagram a message; :data:`FAST_PATHS`) and on, and
+prints each run's wall and CPU time and the ratios of the medians.
+
 ``--profile`` attributes the engagement's CPU time (cProfile on the process clock, which
 a loaded machine inflates less than the wall clock) to the mock's step, its telemetry
 and setpoint handling, the bridge's MAVLink decoding, the control tick and the rest (the
 event loop, the clock).
 
 Usage: ``.venv/bin/python bench/bench_lockstep.py [--scenario 5v2] [--seed 3]
-[--policy brnn] [--profile] [--cli] [--digest]``
+[--policy brnn] [--profile] [--cli] [--digest] [--compare N]``
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import cProfile
 import hashlib
 import os
 import pstats
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -56,6 +62,50 @@ STAGES = [
     ("bridge: control tick (policy, safety, sends)", "tick", "swarmctl/controller.py"),
     ("lockstep clock: quiescence and timers", "_quiescent", "swarmcore/clock.py"),
 ]
+
+
+def _fast_paths() -> list[tuple[Any, str]]:
+    """(owner, attribute): the switches of the fast paths (True: on), where they exist
+    (a tree from before them has none: ``--compare`` then says so)."""
+    from sitl_mock.mavlink import MockSitl
+    from sitl_mock.mavlink.dialect import Encoder
+    from swarmctl.link import MavLink
+
+    switches = [(MavLink, "fast_decode"), (Encoder, "fast"), (MockSitl, "pack_datagrams")]
+    return [(owner, name) for owner, name in switches if hasattr(owner, name)]
+
+
+def _set_fast(on: bool) -> None:
+    for owner, name in _fast_paths():
+        setattr(owner, name, on)
+
+
+def _compare(args: argparse.Namespace) -> None:
+    paths = _fast_paths()
+    if not paths:
+        print("compare: this tree has no fast-path switches")
+        return
+    print("compare: off/on", ", ".join(f"{o.__name__}.{n}" for o, n in paths))
+    runs: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    for k in range(args.compare):
+        for on in (False, True) if k % 2 == 0 else (True, False):
+            _set_fast(on)
+            run = asyncio.run(_engagement(args))
+            runs[on].append((run["wall_s"], run["cpu_s"]))
+            r = run["result"]
+            print(
+                f"  round {k + 1} fast {'on ' if on else 'off'}: {r.outcome}, "
+                f"{r.duration_s:.1f} s, {r.loop['ticks']} ticks, wall {run['wall_s']:.2f} s, "
+                f"CPU {run['cpu_s']:.2f} s (sim/CPU {r.duration_s / run['cpu_s']:.1f}x), "
+                f"load {os.getloadavg()[0]:.1f}"
+            )
+    _set_fast(True)
+    med = {on: [statistics.median(x[i] for x in runs[on]) for i in (0, 1)] for on in runs}
+    print(
+        f"compare: medians off wall {med[False][0]:.2f} s / CPU {med[False][1]:.2f} s, "
+        f"on {med[True][0]:.2f} s / {med[True][1]:.2f} s: "
+        f"off/on wall {med[False][0] / med[True][0]:.2f}x, CPU {med[False][1] / med[True][1]:.2f}x"
+    )
 
 
 def _bare_world_s(sc: Any, steps: int) -> float:
@@ -141,6 +191,8 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--cli", action="store_true", help="also time the whole engage command")
     ap.add_argument("--digest", action="store_true", help="also print the tlog's SHA-256")
+    ap.add_argument("--compare", type=int, default=0, metavar="N",
+                    help="N rounds of fast paths off and on, alternating")  # fmt: skip
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
@@ -171,6 +223,8 @@ def main() -> None:
         print(f"CPU time by stage (profiled, {total:.2f} s):")
         for label, cum in rows:
             print(f"  {label:52s} {cum:6.2f} s {100 * cum / total:5.1f} %")
+    if args.compare:
+        _compare(args)
     if args.digest:
         print(asyncio.run(_digest(args)))
     if args.cli:
