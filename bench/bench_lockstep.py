@@ -16,31 +16,37 @@ one runs) that print the same digest flew the same engagement, frame for frame.
 
 ``--compare N`` flies it ``2 N`` times more, alternating the issue 11 fast paths off
 (the same-run baseline: every datagram through pymavlink's parser, every message
-through pymavlink's ``pack``, one datagram a message; :data:`FAST_PATHS`) and on, and
+through pymavlink's ``pack``, one datagram a message; ``_fast_paths``) and on, and
 prints each run's wall and CPU time and the ratios of the medians.
 
-``--profile`` attributes the engagement's CPU time (cProfile on the process clock, which
-a loaded machine inflates less than the wall clock) to the mock's step, its telemetry
-and setpoint handling, the bridge's MAVLink decoding, the control tick and the rest (the
-event loop, the clock).
+``--stages`` times the engagement's stages with the process clock around each call
+(:data:`TIMED`: a microsecond or so a call, so the shares are what a run without it
+spends). ``--profile`` attributes the CPU time with cProfile instead, which charges
+every Python call and so inflates pure-Python code (pymavlink's parser most) several
+times against C-heavy code (torch): its shares are not the run's (issue 11's first
+profile put 23 % in MAVLink decoding; timed, decoding and registry were 10 %).
 
 Usage: ``.venv/bin/python bench/bench_lockstep.py [--scenario 5v2] [--seed 3]
-[--policy brnn] [--profile] [--cli] [--digest] [--compare N]``
+[--policy brnn] [--stages] [--profile] [--cli] [--digest] [--compare N]``
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import cProfile
 import hashlib
+import importlib
 import os
 import pstats
+import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +68,52 @@ STAGES = [
     ("bridge: control tick (policy, safety, sends)", "tick", "swarmctl/controller.py"),
     ("lockstep clock: quiescence and timers", "_quiescent", "swarmcore/clock.py"),
 ]
+
+
+#: (label, module, class, method): the stages ``--stages`` times (the mock's step
+#: holds the world step, its snapshot and actions; the control tick holds the policy)
+TIMED = [
+    ("mock: world step, actions, snapshot (all)", "sitl_mock.mavlink.sitl", "MockSitl", "_step"),
+    ("  world step (swarmcore.world, torch)", "swarmcore.world", "BatchedWorld", "step"),
+    ("  snapshot after the step", "sitl_mock.mavlink.sitl", "MockSitl", "_snapshot"),
+    ("  autopilot actions", "sitl_mock.mavlink.sitl", "MockSitl", "_actions"),
+    ("mock: telemetry built, encoded, sent", "sitl_mock.mavlink.vehicle", "SimVehicle", "send_due"),
+    ("mock: datagrams received", "sitl_mock.mavlink.endpoints", "UdpLink", "datagram_received"),
+    ("bridge: datagrams received (decode, registry)", "swarmctl.link", "_DatagramProtocol",
+     "datagram_received"),
+    ("  registry and telemetry store", "swarmctl.registry", "Registry", "handle"),
+    ("bridge: control tick (all)", "swarmctl.controller", "Controller", "tick"),
+    ("  policy act", "policy.learned", "LearnedPolicy", "act"),
+]  # fmt: skip
+
+
+@contextlib.contextmanager
+def _timed() -> Iterator[dict[str, list[float]]]:
+    """Process time and calls of each :data:`TIMED` stage while inside."""
+    acc: dict[str, list[float]] = {}
+    saved = []
+    for label, module, cls_name, name in TIMED:
+        owner = getattr(importlib.import_module(module), cls_name, None)
+        if owner is None or not hasattr(owner, name):
+            continue  # a tree without this stage (send_due is new)
+        real = getattr(owner, name)
+        cell = acc.setdefault(label, [0.0, 0])
+
+        def timed(*a: Any, _real: Any = real, _cell: list[float] = cell, **kw: Any) -> Any:
+            t = time.process_time()
+            try:
+                return _real(*a, **kw)
+            finally:
+                _cell[0] += time.process_time() - t
+                _cell[1] += 1
+
+        saved.append((owner, name, real))
+        setattr(owner, name, timed)
+    try:
+        yield acc
+    finally:
+        for owner, name, real in saved:
+            setattr(owner, name, real)
 
 
 def _fast_paths() -> list[tuple[Any, str]]:
@@ -132,17 +184,20 @@ async def _engagement(args: argparse.Namespace) -> dict[str, Any]:
 
     clock_mod.VirtualClock.__init__ = init  # type: ignore[method-assign]
     prof = cProfile.Profile(time.process_time) if args.profile else None
+    timing = _timed() if getattr(args, "stages", False) else contextlib.nullcontext({})
     t0, c0 = time.perf_counter(), time.process_time()
     if prof is not None:
         prof.enable()
     try:
-        result = await fly_embedded(sc, policy, seed=args.seed, speedup="max")
+        with timing as stages:
+            result = await fly_embedded(sc, policy, seed=args.seed, speedup="max")
     finally:
         if prof is not None:
             prof.disable()
         clock_mod.VirtualClock.__init__ = real_init  # type: ignore[method-assign]
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     out = {"result": result, "wall_s": wall, "cpu_s": cpu, "clock": made[-1], "sc": sc}
+    out["stages"] = stages
     if prof is not None:
         out["stats"] = pstats.Stats(prof)
     return out
@@ -189,6 +244,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--policy", default="brnn")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--stages", action="store_true", help="time the stages (process clock)")
     ap.add_argument("--cli", action="store_true", help="also time the whole engage command")
     ap.add_argument("--digest", action="store_true", help="also print the tlog's SHA-256")
     ap.add_argument("--compare", type=int, default=0, metavar="N",
@@ -223,7 +279,13 @@ def main() -> None:
         print(f"CPU time by stage (profiled, {total:.2f} s):")
         for label, cum in rows:
             print(f"  {label:52s} {cum:6.2f} s {100 * cum / total:5.1f} %")
+    if run["stages"]:
+        print(f"CPU time by stage (timed around each call, of {run['cpu_s']:.2f} s):")
+        for label, (cpu_s, calls) in run["stages"].items():
+            share = 100 * cpu_s / run["cpu_s"]
+            print(f"  {label:48s} {cpu_s:6.2f} s {share:5.1f} %  {int(calls):6d} calls")
     if args.compare:
+        args.stages = False
         _compare(args)
     if args.digest:
         print(asyncio.run(_digest(args)))
@@ -231,11 +293,15 @@ def main() -> None:
         argv = [sys.executable, "-m", "swarmctl.cli", "engage", "--scenario", args.scenario,
                 "--speedup", "max", "--seed", str(args.seed), "--policy", args.policy,
                 "--json"]  # fmt: skip
-        t0 = time.perf_counter()
+        t0, ru0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
         subprocess.run(argv, check=True, capture_output=True)
         wall = time.perf_counter() - t0
-        print(f"whole command (interpreter, imports, engagement): {wall:.2f} s "
-              f"(sim/wall {sim / wall:.1f}x)")
+        ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = ru1.ru_utime - ru0.ru_utime + ru1.ru_stime - ru0.ru_stime
+        print(
+            f"whole command (interpreter, imports, engagement): wall {wall:.2f} s "
+            f"(sim/wall {sim / wall:.1f}x), CPU {cpu:.2f} s (sim/CPU {sim / cpu:.1f}x)"
+        )
 
 
 if __name__ == "__main__":
