@@ -10,7 +10,9 @@ world: the same number of batch-1 world steps with the rule-based pursuer's acti
 part of a lockstep step no MAVLink exchange can remove.
 
 ``--digest`` flies it once more with a .tlog recorded on the virtual clock and prints
-the SHA-256 of that file beside the outcome, capture times and tick count: two builds
+the SHA-256 of that file beside the outcome, capture times and tick count (and times
+the codecs on the frames the mock sent: pymavlink's parser and ``pack`` against the fast
+decoder and the mock's encoder, per frame): two builds
 (this tree and a worktree of the commit before a change, ``PYTHONPATH`` choosing which
 one runs) that print the same digest flew the same engagement, frame for frame.
 
@@ -38,6 +40,7 @@ import contextlib
 import cProfile
 import hashlib
 import importlib
+import math
 import os
 import pstats
 import resource
@@ -214,12 +217,53 @@ async def _digest(args: argparse.Namespace) -> str:
             )
         finally:
             tlog.close()
-        digest = hashlib.sha256(tlog.path.read_bytes()).hexdigest()
+        data = tlog.path.read_bytes()
+        digest = hashlib.sha256(data).hexdigest()
     d = r.as_dict()
     return (
         f"digest: {d['outcome']}, evaders {d['evaders']}, {d['duration_s']} s, "
         f"{d['loop']['ticks']} ticks, {d['loop']['setpoints_sent']} setpoints, "
-        f"{tlog.frames} tlog frames, sha256 {digest}"
+        f"{tlog.frames} tlog frames, sha256 {digest}\n" + _codec(data)
+    )
+
+
+def _codec(tlog: bytes) -> str:
+    """Per frame, on the frames the mock sent in the recorded engagement: pymavlink's
+    parser against ``decode_datagram``, pymavlink's ``pack`` against the mock's encoder
+    (best of three passes each; a tree without them says so)."""
+    try:
+        from sitl_mock.mavlink.dialect import Encoder
+        from swarmctl.fast_decode import decode_datagram
+    except ImportError:
+        return "codec: this tree has no fast decoder"
+    from swarmctl.link import new_parser
+
+    frames, i = [], 0
+    while i < len(tlog):
+        i += 8  # the tlog's timestamp
+        n = 12 + tlog[i + 1] + (13 if tlog[i + 2] & 1 else 0)
+        if tlog[i + 5] != 255:  # not the ground station's own
+            frames.append(tlog[i : i + n])
+        i += n
+    parser = new_parser()
+    msgs = [parser.parse_buffer(f)[0] for f in frames]
+    fast, slow = Encoder(1), Encoder(1)
+    slow.fast = False
+
+    def per_frame_us(fn: Any, items: list[Any]) -> float:
+        best = math.inf
+        for _ in range(3):
+            t = time.process_time()
+            for x in items:
+                fn(x)
+            best = min(best, time.process_time() - t)
+        return 1e6 * best / len(items)
+
+    a, b = per_frame_us(parser.parse_buffer, frames), per_frame_us(decode_datagram, frames)
+    c, e = per_frame_us(slow.pack, msgs), per_frame_us(fast.pack, msgs)
+    return (
+        f"codec on the mock's {len(frames)} frames: decode pymavlink {a:.1f} us, fast {b:.1f} us "
+        f"({a / b:.1f}x); pack pymavlink {c:.1f} us, fast {e:.1f} us ({c / e:.1f}x) a frame"
     )
 
 
