@@ -73,6 +73,14 @@ class Gcs:
                 out.append(msg)
         return out
 
+    def drain(self) -> list[object]:
+        """Every message already in the socket (read until it is empty, no waiting)."""
+        out = []
+        while (msg := self.conn.recv_match(blocking=False)) is not None:
+            if msg.get_type() != "BAD_DATA":
+                out.append(msg)
+        return out
+
     async def command(
         self, sysid: int, command: int, *params: float, timeout_s: float = 20.0
     ) -> int:

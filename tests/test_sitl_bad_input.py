@@ -8,8 +8,7 @@ import socket
 from collections.abc import AsyncIterator
 
 import pytest
-from conftest import open_fleet
-from sitl_helpers import Gcs
+from sitl_helpers import Gcs, lockstep_fleet
 
 from sitl_mock.mavlink import MockSitl, SitlConfigError
 from sitl_mock.mavlink.dialect import mavlink
@@ -20,9 +19,10 @@ SPEEDUP = 5.0
 
 @pytest.fixture
 async def fleet() -> AsyncIterator[tuple[MockSitl, Gcs, socket.socket]]:
-    """The shared fleet (conftest's ``open_fleet``) and a raw socket to send garbage from."""
+    """A fleet on the paced lockstep clock (a slow host slows simulated time down instead
+    of starving the mock) and a raw socket to send garbage from."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
-        async with open_fleet("3v1-triangle") as (sitl, gcs):
+        async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP) as (sitl, gcs):
             yield sitl, gcs, raw
 
 
@@ -34,8 +34,12 @@ def _valid_command() -> bytes:
     return _packet(mavlink.MAVLink_command_long_message(1, 1, 31010, 0, 0, 0, 0, 0, 0, 0, 0))
 
 
-async def _settle() -> None:
-    await asyncio.sleep(0.1)
+async def _settle(sitl: MockSitl, datagrams: int) -> None:
+    """Wait until the mock has taken in ``datagrams`` in all (its ``datagrams_rx``): a
+    condition, not a sleep, so a slow host only waits longer."""
+    async with asyncio.timeout(30):
+        while sitl.counters()["datagrams_rx"] < datagrams:
+            await asyncio.sleep(0.005)
 
 
 async def test_each_kind_of_bad_datagram_is_counted(
@@ -44,36 +48,37 @@ async def test_each_kind_of_bad_datagram_is_counted(
     sitl, gcs, raw = fleet
     addr = ("127.0.0.1", sitl.gcs_local_port)
     good = _valid_command()
+    n = sitl.counters()["datagrams_rx"]
 
     raw.sendto(b"\x00\x01hello, not mavlink\xff" * 5, addr)
-    await _settle()
+    await _settle(sitl, n := n + 1)
     assert sitl.counters()["garbage"] >= 1
 
     bad_crc = bytearray(good)
     bad_crc[-1] ^= 0xFF
     raw.sendto(bytes(bad_crc), addr)
-    await _settle()
+    await _settle(sitl, n := n + 1)
     assert sitl.counters()["bad_crc"] == 1
 
     # A well-framed MAVLink 2 packet with an id no dialect knows (0xABCDE).
     unknown = bytearray(good)
     unknown[7:10] = bytes((0xDE, 0xBC, 0x0A))
     raw.sendto(bytes(unknown), addr)
-    await _settle()
+    await _settle(sitl, n := n + 1)
     assert sitl.counters()["unknown_msgid"] == 1
 
     raw.sendto(good[: len(good) // 2], addr)  # truncated
-    await _settle()
+    await _settle(sitl, n := n + 1)
     assert sitl.counters()["truncated"] == 1
 
     flags = bytearray(good)
     flags[2] = 0x80  # an incompat flag nobody defines
     raw.sendto(bytes(flags), addr)
-    await _settle()
+    await _settle(sitl, n := n + 1)
 
     raw.sendto(b"", addr)
     raw.sendto(bytes(range(256)) * 4, addr)
-    await _settle()
+    await _settle(sitl, n := n + 2)
 
     # Targeted at a system that does not exist: dropped, not answered.
     raw.sendto(
@@ -88,7 +93,7 @@ async def test_each_kind_of_bad_datagram_is_counted(
         ),
         addr,
     )
-    await _settle()
+    await _settle(sitl, n := n + 3)
     c = sitl.counters()
     assert c["not_for_us"] == 1
     assert c["unhandled"].get("VISION_POSITION_ESTIMATE") == sitl.scenario.n_pursuers
@@ -100,7 +105,7 @@ async def test_each_kind_of_bad_datagram_is_counted(
     raw.setblocking(False)
     loop = asyncio.get_running_loop()
     raw.sendto(good, addr)
-    async with asyncio.timeout(5.0):
+    async with asyncio.timeout(30.0):  # a condition: a slow host only waits longer
         while True:  # the raw socket is now a peer: telemetry arrives too
             reply, _ = await loop.sock_recvfrom(raw, 2048)
             acks = [
@@ -116,11 +121,12 @@ async def test_each_kind_of_bad_datagram_is_counted(
 
 async def test_bad_setpoints_are_dropped(fleet: tuple[MockSitl, Gcs, socket.socket]) -> None:
     sitl, gcs, _ = fleet
+    n = sitl.counters()["datagrams_rx"]
     nan = float("nan")
     gcs.mav.set_attitude_target_send(0, 1, 1, 7, [nan, 0, 0, 0], 0, 0, 0, 0.5)
     gcs.mav.set_attitude_target_send(0, 1, 1, 7, [0.0, 0, 0, 0], 0, 0, 0, 0.5)  # not a rotation
     gcs.mav.set_attitude_target_send(0, 1, 1, 7, [1.0, 0, 0, 0], 0, 0, 0, float("inf"))
-    await _settle()
+    await _settle(sitl, n + 3)
     assert sitl.vehicle(1).counters.setpoints_invalid == 3
     assert sitl.vehicle(1).setpoint_t_s is None
     # No valid stream, so OFFBOARD is still refused.
@@ -206,7 +212,7 @@ async def test_several_packets_in_one_datagram_are_all_handled(
     raw.sendto(b"".join(bufs), ("127.0.0.1", sitl.gcs_local_port))
     loop = asyncio.get_running_loop()
     acked: set[int] = set()
-    async with asyncio.timeout(5.0):
+    async with asyncio.timeout(30.0):
         while acked != {1, 2, 3}:
             data, _ = await loop.sock_recvfrom(raw, 2048)
             for m in mavlink.MAVLink(None).parse_buffer(data) or []:

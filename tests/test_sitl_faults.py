@@ -13,7 +13,6 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from conftest import open_fleet
 from sitl_helpers import SIM_SETPOINT_PERIOD_S as SIM_PERIOD_S
 from sitl_helpers import Gcs, lockstep_fleet, stream_attitude
 from typer.testing import CliRunner
@@ -27,13 +26,6 @@ from swarmctl.cli import app
 
 SPEEDUP = 5.0
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-
-
-def fleet(speedup: float = SPEEDUP, **faults: Any) -> Any:
-    """The shared fleet (conftest's ``open_fleet``) of 3v1-triangle with these faults."""
-    return open_fleet(
-        "3v1-triangle", speedup=speedup, wait_heartbeat=False, faults=FaultConfig(**faults)
-    )
 
 
 def _of(kind: str, sysid: int) -> Callable[[Any], bool]:
@@ -124,14 +116,19 @@ def test_the_injector_is_seeded_and_draws_in_simulated_time() -> None:
 
 # ------------------------------------------------------------ faults on real sockets
 async def test_packet_loss_in_both_directions() -> None:
-    async with fleet(loss_pct=50, seed=3) as (sitl, gcs):
-        await gcs.wait_heartbeat(1)
-        acks = 0
+    # Paced lockstep, every wait a condition: the counts are the fault's, never a loaded
+    # host's late reads (a 0.3 s wall-clock read once caught 5 answers of about 30).
+    faults = FaultConfig(loss_pct=50, seed=3)
+    async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP, faults=faults) as (sitl, gcs):
+        rx0 = sitl.link_counters()["gcs"].datagrams_rx
         for _ in range(120):
             gcs.mav.command_long_send(1, 1, 31010, 0, 0, 0, 0, 0, 0, 0, 0)
             await asyncio.sleep(0.002)
-        for m in await gcs.collect(0.3):
-            acks += m.get_type() == "COMMAND_ACK"
+        async with asyncio.timeout(30):  # every request taken in (lost ones too)
+            while sitl.link_counters()["gcs"].datagrams_rx < rx0 + 120:
+                await asyncio.sleep(0.005)
+        # Answered as they came in: every surviving answer is in the GCS's socket now.
+        acks = sum(m.get_type() == "COMMAND_ACK" for m in gcs.drain())
         # Each request and each answer survives with probability 1/2: about 30 of 120.
         assert 8 <= acks <= 60
         c = sitl.link_counters()["gcs"]
@@ -142,8 +139,8 @@ async def test_packet_loss_in_both_directions() -> None:
 
 
 async def test_latency_delays_every_answer_on_the_simulated_clock() -> None:
-    async with fleet(latency_ms=300, jitter_ms=50) as (sitl, gcs):
-        await gcs.wait_heartbeat(1)
+    faults = FaultConfig(latency_ms=300, jitter_ms=50)
+    async with lockstep_fleet("3v1-triangle", max_speedup=SPEEDUP, faults=faults) as (sitl, gcs):
         rtts = []
         for _ in range(3):
             t0 = sitl.clock.now()
@@ -153,8 +150,9 @@ async def test_latency_delays_every_answer_on_the_simulated_clock() -> None:
         assert min(rtts) >= 2 * 0.250
         f = sitl.counters()["faults"]
         assert f["delayed_rx"] >= 3 and f["delayed_tx"] > 0
-        # Jitter without reordering: each vehicle's telemetry arrives in order.
-        msgs = await gcs.collect(0.3)
+        # Jitter without reordering: each vehicle's telemetry arrives in order (read over
+        # 1.5 simulated seconds: a condition on the mock's clock, not a wall-clock read).
+        msgs = await _collect_until(gcs, sitl, sitl.sim_time_s + 1.5)
         for sid in (1, 2, 3, 101):
             t = [m.time_boot_ms for m in msgs if _of("GLOBAL_POSITION_INT", sid)(m)]
             assert len(t) >= 3 and t == sorted(t)

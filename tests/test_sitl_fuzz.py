@@ -4,7 +4,9 @@ Valid frames of many message types (commands with arbitrary parameters, setpoint
 parameter and stream requests, FTP, MAVLink 1 and 2, signed with the right key, the
 wrong key or not at all) are mutated (bits flipped, truncated, length and id bytes
 changed, bytes inserted or deleted, frames glued together) and sent over a real UDP
-socket to a mock running in its own thread's event loop. After every datagram:
+socket to a mock running in its own thread's event loop, on a paced lockstep clock (a slow
+host slows its simulated time down instead of making it catch up in bursts that starve
+the fuzzer's thread). After every datagram:
 
 - the mock is alive and no handler, dispatcher or world step has raised;
 - every datagram is counted exactly once: accepted, ignored (well framed, nothing
@@ -33,12 +35,15 @@ from hypothesis import strategies as st
 from sitl_mock.mavlink import MockSitl
 from sitl_mock.mavlink.dialect import mavlink
 from swarmcore import load_scenario
+from swarmcore.clock import VirtualClock
 from swarmcore.signing import Signer, SigningConfig
 
 KEY = bytes(range(200, 232))
 WRONG_KEY = bytes(range(10, 42))
 SIGNER = Signer(SigningConfig(KEY, 1))
 WRONG = Signer(SigningConfig(WRONG_KEY, 1))
+#: the mock's simulated seconds per wall second at most (its world steps while fuzzed)
+MAX_SPEEDUP = 2.0
 
 
 class RunningMock:
@@ -70,17 +75,22 @@ class RunningMock:
 
     async def _serve(self) -> None:
         self._stop = asyncio.Event()
+        clock = VirtualClock(max_speedup=MAX_SPEEDUP)
         async with MockSitl(
             load_scenario("3v1-triangle"),
-            speedup=5.0,
+            clock=clock,
             gcs=None,
             signing_key=self._key,
             faults=self._faults,
         ) as sitl:
+            clock.start()
             self.sitl = sitl
             self.port = sitl.gcs_local_port
             self._ready.set()
-            await self._stop.wait()
+            try:
+                await self._stop.wait()
+            finally:
+                await clock.stop()
 
     def call(self, fn: Any) -> Any:
         async def run() -> Any:

@@ -195,8 +195,13 @@ async def small_buffer_server(
         sock.close()
 
 
-async def test_a_stalled_viewer_is_skipped_then_dropped_and_stalls_nothing() -> None:
-    host = EngagementHost(SC, launcher=embedded_launcher(speedup=2.0, config=FAST))
+async def test_a_stalled_viewer_is_skipped_then_dropped_and_stalls_nothing(
+    paced_lockstep: Callable[[float], None],
+) -> None:
+    # Paced lockstep (2x at most), not a 2x scaled clock: under load the scaled engagement
+    # starved before it ran (no COMMAND_ACK for its mode switches, heartbeats 160 s old).
+    paced_lockstep(2.0)
+    host = EngagementHost(SC, launcher=embedded_launcher(speedup="max", config=FAST))
     cfg = ControlPlaneConfig(api_port=None)  # the app runs under our own uvicorn below
     async with ControlPlane(host, builtin_record("heuristic", SC), cfg) as plane, \
             small_buffer_server(plane, rate_hz=20.0) as (url, feed), \
