@@ -1,6 +1,13 @@
 """The CLI of the control plane as users run it, in subprocesses: ``swarmctl serve``
 (config file, SIGTERM holds every pursuer), ``swarmctl policy push|show|rollback``, and
-``swarmctl engage --api --token --mqtt`` with a push mid-engagement."""
+``swarmctl engage --api --token --mqtt`` with a push mid-engagement.
+
+The engagements fly in lockstep (``--speedup max``, ``speedup = "max"``) paced at real
+time (``paced_swarmctl.py``): the test talks to them in real time, and a loaded host must
+not starve them. At speedup 1 on the wall clock, under load, the embedded mock and bridge
+starved and the engagement ended on its own before the test spoke (the service was gone
+when the push came: "connection refused", and earlier "held []").
+"""
 
 from __future__ import annotations
 
@@ -24,6 +31,8 @@ from swarmcore import load_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))
+#: ``swarmctl`` with its lockstep clock paced at real time (1 simulated second a second)
+PACED = [sys.executable, str(Path(__file__).with_name("paced_swarmctl.py")), "1"]
 _BASE = load_scenario("3v1-fan")
 # A wide arena: no escape while the tests push random-weight policies.
 SC = _BASE.model_copy(update={"arena": _BASE.arena.model_copy(update={"radius_m": 6000.0})})
@@ -74,7 +83,7 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     cfg = tmp_path / "swarmctl.toml"
     cfg.write_text(
         f'[api]\nport = {port}\n[engagement]\nscenario = "{_scenario_file(tmp_path)}"\n'
-        'speedup = 1.0\npolicy = "heuristic"\n'
+        'speedup = "max"\npolicy = "heuristic"\n'
         "autostart = true\n"
     )
     good, bad = tmp_path / "good.safetensors", tmp_path / "bad.safetensors"
@@ -83,7 +92,7 @@ def test_serve_push_show_rollback_and_sigterm(tmp_path: Path) -> None:
     env = _env() | {"SWARMCTL_TOKEN": "T"}
     records = tmp_path / "records"
     proc = subprocess.Popen(
-        [SWARMCTL, "serve", "--config", str(cfg), "--record", str(records)],
+        [*PACED, "serve", "--config", str(cfg), "--record", str(records)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
     )
     try:
@@ -161,9 +170,9 @@ def test_engage_with_api_and_mqtt_push_mid_engagement(broker: Mosquitto, tmp_pat
     async def scenario() -> tuple[int, dict[str, Any], list[dict[str, Any]]]:
         async with recording(broker, fleet="default") as rec:
             proc = await asyncio.create_subprocess_exec(
-                SWARMCTL, "engage", "--scenario", str(_scenario_file(tmp_path)),
+                *PACED, "engage", "--scenario", str(_scenario_file(tmp_path)),
                 "--policy", "heuristic",
-                "--speedup", "1", "--api", f"127.0.0.1:{port}", "--token", "T",
+                "--speedup", "max", "--api", f"127.0.0.1:{port}", "--token", "T",
                 "--mqtt", broker.url, "--json",
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
             )
@@ -199,8 +208,8 @@ def test_engage_with_api_holds_every_pursuer_on_ctrl_c(tmp_path: Path) -> None:
     port = free_tcp_port()
     url = f"http://127.0.0.1:{port}"
     proc = subprocess.Popen(
-        [SWARMCTL, "engage", "--scenario", str(_scenario_file(tmp_path)), "--policy",
-         "heuristic", "--speedup", "1", "--api", f"127.0.0.1:{port}", "--json"],
+        [*PACED, "engage", "--scenario", str(_scenario_file(tmp_path)), "--policy",
+         "heuristic", "--speedup", "max", "--api", f"127.0.0.1:{port}", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
     )
     try:
@@ -211,4 +220,6 @@ def test_engage_with_api_holds_every_pursuer_on_ctrl_c(tmp_path: Path) -> None:
         proc.kill()
         proc.wait()
     result = json.loads(out)
-    assert result["held"] == [1, 2, 3] and result["outcome"] == "aborted", err
+    holds = [e for e in result["events"] if e["kind"].startswith("hold")]
+    assert result["outcome"] == "aborted", (result["reason"], result["events"], err[-2000:])
+    assert result["held"] == [1, 2, 3], (holds, result["events"], err[-2000:])

@@ -32,7 +32,9 @@ from swarmcore import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "swarmctl.json"
-SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))
+#: ``swarmctl`` with its lockstep clock paced at real time: the scrapes come in real time,
+#: and a loaded host must not starve the engagement (tests/paced_swarmctl.py)
+PACED = [sys.executable, str(Path(__file__).with_name("paced_swarmctl.py")), "1"]
 # Names in PromQL that are functions or keywords, not metrics or labels.
 _PROMQL_WORDS = {"sum", "max", "min", "avg", "rate", "increase", "by", "without"}
 
@@ -179,11 +181,11 @@ def test_every_metric_the_dashboard_queries_is_served(tmp_path: Path) -> None:
         cfg.write_text(
             f'[api]\nport = {port}\n[mqtt]\nurl = "{broker.url}"\n'
             f'[vehicles]\nforward = ["udp:127.0.0.1:{other_gcs.getsockname()[1]}"]\n'
-            f'[engagement]\nscenario = "{scenario}"\nspeedup = 1.0\nautostart = true\n'
+            f'[engagement]\nscenario = "{scenario}"\nspeedup = "max"\nautostart = true\n'
         )
         env = {k: v for k, v in os.environ.items() if not k.startswith("SWARMCTL_")}
         proc = subprocess.Popen(
-            [SWARMCTL, "serve", "--config", str(cfg)],
+            [*PACED, "serve", "--config", str(cfg)],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
