@@ -63,29 +63,18 @@ def test_eval_command_json() -> None:
 
 
 def test_eval_command_errors_are_clear() -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "swarmctl.cli", "eval", "--scenario", "nope", "--episodes", "2"],
-        capture_output=True,
-        text=True,
-    )
-    assert out.returncode == 2 and "no built-in scenario" in out.stderr
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "swarmctl.cli",
-            "eval",
-            "--scenario",
-            "5v2",
-            "--policy",
-            "magic",
-            "--episodes",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert out.returncode == 2 and "unknown policy" in out.stderr
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    # in this process (the command's own app): a refusal needs no interpreter start
+    def refused(*argv: str) -> str:
+        r = CliRunner().invoke(app, ["eval", *argv], env={"COLUMNS": "200"})
+        assert r.exit_code == 2, r.output
+        return " ".join(r.output.split())
+
+    assert "no built-in scenario" in refused("--scenario", "nope", "--episodes", "2")
+    assert "unknown policy" in refused("--scenario", "5v2", "--policy", "magic", "--episodes", "2")
 
 
 def test_scenarios_command_lists_builtins() -> None:

@@ -29,12 +29,16 @@ def _flat(text: str) -> str:
 
 
 def test_options_change_the_world_and_are_reported() -> None:
+    # 8 episodes of at most 60 s: a batch flies until its longest episode ends, so the
+    # episodes' length is the cost (12 s of CPU here against 25 s for 24 of 120 s), and
+    # every option still changes the seeded outcomes.
     sc = load_scenario("5v2")
+    sc = sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": 60.0})})
     pol = [HeuristicPursuer(sc)]
-    (base,) = evaluate(sc, pol, episodes=24, seed=3)
-    (rz,) = evaluate(sc, pol, episodes=24, seed=3, randomization=RandomizationConfig())
-    (lost,) = evaluate(sc, pol, episodes=24, seed=3, team_loss=TeamLoss(count=3, at_s=0.0))
-    (hov,) = evaluate(with_evader(sc, "hover"), pol, episodes=24, seed=3)
+    (base,) = evaluate(sc, pol, episodes=8, seed=3)
+    (rz,) = evaluate(sc, pol, episodes=8, seed=3, randomization=RandomizationConfig())
+    (lost,) = evaluate(sc, pol, episodes=8, seed=3, team_loss=TeamLoss(count=3, at_s=0.0))
+    (hov,) = evaluate(with_evader(sc, "hover"), pol, episodes=8, seed=3)
     assert (base.evader, base.dynamics, base.team_loss) == ("threat", "pointmass", None)
     assert (rz.dynamics, lost.team_loss, hov.evader) == ("randomized", "3@0", "hover")
     assert rz.capture_times_s != base.capture_times_s

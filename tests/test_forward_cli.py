@@ -16,6 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from typer.testing import CliRunner
 
+from swarmcore import load_scenario
 from swarmctl.cli import app
 
 SWARMCTL = str(Path(sys.executable).with_name("swarmctl"))
@@ -62,14 +63,19 @@ def _refused(*argv: str) -> tuple[int, str]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_engage_forwards_every_vehicle_to_the_other_gcs() -> None:
+def test_engage_forwards_every_vehicle_to_the_other_gcs(tmp_path: Path) -> None:
+    # 20 simulated seconds are enough to see every vehicle forwarded; any end will do.
+    sc = load_scenario("3v1-fan")
+    sc = sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": 20.0})})
+    scenario = tmp_path / "short-3v1.toml"
+    scenario.write_text(sc.to_toml())
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # where QGroundControl listens
     gcs.bind(("127.0.0.1", 0))
     gcs.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     port = gcs.getsockname()[1]
     try:
         r = subprocess.run(
-            [SWARMCTL, "engage", "--scenario", "3v1-fan", "--policy", "heuristic",
+            [SWARMCTL, "engage", "--scenario", str(scenario), "--policy", "heuristic",
              "--speedup", "max", "--seed", "1", "--forward", f"udp:127.0.0.1:{port}", "--json"],
             capture_output=True, text=True, timeout=240, env=_env(),
         )
