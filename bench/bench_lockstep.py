@@ -65,7 +65,8 @@ from swarmctl.record import TlogWriter
 #: (label, function name, file suffix): cumulative CPU time of these frames (disjoint)
 STAGES = [
     ("mock: world step, vehicles, snapshots", "_step", "sitl_mock/mavlink/sitl.py"),
-    ("mock: telemetry encoding and sends", "emit", "sitl_mock/mavlink/vehicle.py"),
+    # send_due (which calls emit for heartbeats) where it exists, emit before it
+    ("mock: telemetry encoding and sends", "send_due|emit", "sitl_mock/mavlink/vehicle.py"),
     ("mock: setpoints and commands received", "datagram_received", "mavlink/endpoints.py"),
     ("bridge: MAVLink decoding and registry", "datagram_received", "swarmctl/link.py"),
     ("bridge: control tick (policy, safety, sends)", "tick", "swarmctl/controller.py"),
@@ -270,12 +271,15 @@ def _codec(tlog: bytes) -> str:
 def _stages(stats: pstats.Stats) -> list[tuple[str, float]]:
     total = max(v[3] for v in stats.stats.values())  # type: ignore[attr-defined]
     rows = []
-    for label, name, suffix in STAGES:
-        cum = sum(
-            v[3]
-            for (f, _, n), v in stats.stats.items()  # type: ignore[attr-defined]
-            if n == name and f.endswith(suffix)
-        )
+    for label, names, suffix in STAGES:
+        for name in names.split("|"):  # the first that ran
+            cum = sum(
+                v[3]
+                for (f, _, n), v in stats.stats.items()  # type: ignore[attr-defined]
+                if n == name and f.endswith(suffix)
+            )
+            if cum > 0:
+                break
         rows.append((label, cum))
     rest = total - sum(c for _, c in rows)
     rows.append(("everything else (event loop, sockets, engagement)", rest))
