@@ -125,7 +125,7 @@ class AutopilotProfile:
             # ATC_ANGLE_MAX (degrees, 10-80; QGroundControl's 4.7 remap table pairs them).
             ParamSpec("MOT_THST_EXPO", 0.65, -1.0, 1.0),
             ParamSpec("ATC_ANGLE_MAX", tilt_max_deg, 10.0, 80.0),
-            # GUIDED's attitude control boosts its thrust by 1 / cos(target tilt) while
+            # GUIDED's attitude control boosts its thrust by 1 / cos(current lean) while
             # this is on (AC_AttitudeControl_Multi::get_throttle_boosted; default 1).
             ParamSpec("ATC_ANGLE_BOOST", 1, 0, 1, INT8),
             ParamSpec("GUID_TIMEOUT", 3.0, 0.1, 5.0),

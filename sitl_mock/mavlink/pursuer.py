@@ -34,7 +34,7 @@ from sitl_mock.mavlink.vehicle import CommandResult, Reply, SimVehicle
 from swarmcore.frames import geodetic_to_enu
 from swarmcore.scenario import OriginConfig
 
-__all__ = ["PursuerVehicle", "boot_options"]
+__all__ = ["PursuerVehicle", "angle_boost", "boot_options"]
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +84,17 @@ def boot_options(
     if not (isinstance(ekf_boot_s, int | float) and 0.0 <= ekf_boot_s < 3600.0):
         raise SitlConfigError("ekf_boot_s", ekf_boot_s, "must be seconds in [0, 3600)")
     return policy, float(ekf_boot_s)  # type: ignore[return-value]
+
+
+def angle_boost(q_body_ned: tuple[float, float, float, float]) -> float:
+    """ArduPilot's angle boost factor for a vehicle whose attitude is now ``q_body_ned``
+    (AC_AttitudeControl_Multi::get_throttle_boosted): ``1 / cos(lean)``, the cosine at
+    least 0.1, times an inverted factor ``clamp(10 cos(lean), 0, 1)``. The lean is the
+    vehicle's current one (``_thrust_angle_rad``, set by thrust_vector_rotation_angles
+    from the body attitude), not the setpoint's: a tilt step is boosted as it is flown."""
+    _, x, y, _ = q_body_ned
+    cos_lean = 1.0 - 2.0 * (x * x + y * y)  # body z . world down
+    return min(1.0, max(0.0, 10.0 * cos_lean)) / min(1.0, max(0.1, cos_lean))
 
 
 class PursuerVehicle(SimVehicle):
@@ -309,10 +320,7 @@ class PursuerVehicle(SimVehicle):
             return Demand("attitude_climb", q_ned=q, climb_m_s=up * speed)
         load_factor = thrust / self.hover_thrust
         if self.profile.name == "ardupilot" and int(self.params.get("ATC_ANGLE_BOOST")):
-            # get_throttle_boosted: thrust / cos(target tilt), the cosine at least 0.1.
-            _, x, y, _ = q
-            cos_tilt = 1.0 - 2.0 * (x * x + y * y)  # body z . world down of q
-            load_factor /= min(1.0, max(0.1, cos_tilt))
+            load_factor *= angle_boost(self.snapshot.q_ned if self.snapshot else (1, 0, 0, 0))
         return Demand("attitude", q_ned=q, load_factor=load_factor)
 
     # ------------------------------------------------------------ messages out
