@@ -121,6 +121,30 @@ METHOD = """## How the learned policies were trained
   its first generation ended (4 minutes). The shipped ES stage took 60 generations of 2.6
   times as many episodes each; a team-loss stage of that size is a retraining job, not
   run here.
+- Scripted evaders (issue 12), a candidate not shipped yet: evolution strategies from the
+  shipped 3v1-fan BRNN scored on a mixture of evaders (`[evaders]` threat, straight and
+  zigzag at equal weights: every candidate flies 32 episodes against each, the same for
+  every candidate; population 32, σ 0.01, step 0.002, seed 21; the probe's success is the
+  worst evader's; config and command in `docs/training/brnn-3v1-fan-evaders-es.toml`,
+  metrics in `docs/training/brnn-3v1-fan-evaders-es.csv`). 4 generations (12,672
+  episodes) in 17 minutes; the run was then starved of CPU on this 2-core machine (its
+  fifth generation did not end in 55 minutes) and stopped. Its greedy probe (200 episodes
+  per evader, seeds disjoint from the evaluation's) went from threat 100 % and 35.3 s,
+  straight 93.5 %, zigzag 90.5 % to 100 % and 35.3 s, 95.0 %, 94.5 %. On the evaluation
+  seeds (seed 0; `swarmctl eval -p CANDIDATE`): threat, 1000 episodes, 100.0 %
+  (99.6-100.0) and 35.4 s (35.2-35.5), the shipped one 100.0 % and 35.3 s; zigzag, 200
+  episodes, 94.5 % (90-97) and 25.0 s against 90.0 % and 25.4 s; straight, 200 episodes,
+  95.0 % (91-97) and 23.9 s against 91.0 % and 24.3 s. It meets the shipping bar on these
+  figures (within 0.1 s on the frozen table, both scripted cells 4-4.5 points up; the
+  intervals still overlap) but is not shipped: the RESULTS parts flown with the 3v1-fan
+  BRNN (its table, its rows of the robustness matrix in three dynamics, the 4v1-fan
+  transfer, the learned-evader table) were not re-flown before the session's stop (about
+  an estimated 20 minutes of CPU, which this load did not leave). It is kept as
+  `policy/checkpoints/candidates/brnn-3v1-fan-evaders.safetensors`; shipping it is a copy
+  to `policy/checkpoints/brnn-3v1-fan.safetensors`, then `scripts/robustness.py --part
+  3v1-fan --policy brnn`, `scripts/robustness.py --part transfer --policy brnn`,
+  `scripts/learned_evader_results.py --scenario 3v1-fan` and `scripts/make_results.py
+  --scenario 3v1-fan`.
 """
 
 
