@@ -344,11 +344,13 @@ def _mixture(
     scenario: Scenario, evaders: dict[str, float] | None
 ) -> list[tuple[str, float, Scenario]]:
     """``(name, normalised weight, scenario flying it)`` per evader of the mixture (the
-    scenario's own evader, weight 1, without one)."""
+    scenario's own evader, weight 1, without one), in the library's order whatever the
+    config's (so a checkpoint's recorded config, its keys sorted, reproduces the run)."""
     if evaders is None:
         return [(scenario.evader.strategy, 1.0, scenario)]
-    total = sum(evaders.values())
-    return [(k, w / total, with_evader(scenario, k)) for k, w in evaders.items()]
+    names = [k for k in EVADER_STRATEGIES if k in evaders]
+    total = sum(evaders[k] for k in names)
+    return [(k, evaders[k] / total, with_evader(scenario, k)) for k in names]
 
 
 def _centred_ranks(x: torch.Tensor) -> torch.Tensor:

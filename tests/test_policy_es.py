@@ -213,7 +213,9 @@ def test_finetune_refuses_a_bad_mixture(tmp_path: Path) -> None:
 def test_mixture_run_is_deterministic_and_scores_the_weighted_mean(tmp_path: Path) -> None:
     sc = load_scenario("3v1-fan")
     rows = _finetune(tmp_path, tmp_path / "mix", toml=MIXTURE)
-    again = _finetune(tmp_path, tmp_path / "mix2", toml=MIXTURE)
+    # The same mixture written in another order: the same run (the library's order).
+    shuffled = "[evaders]\nzigzag = 2.0\nthreat = 1.0\nstraight = 1.0\n"
+    again = _finetune(tmp_path, tmp_path / "mix2", toml=shuffled)
     assert rows == [{**r, "wall_s": a["wall_s"]} for r, a in zip(again, rows, strict=True)]
     moved = _Flat(load_policy(tmp_path / "mix" / "final.safetensors", sc).actor).vector()
     twin = _Flat(load_policy(tmp_path / "mix2" / "final.safetensors", sc).actor).vector()
