@@ -195,10 +195,28 @@ class Controller:
 
     def set_tilt_limit(self, sysid: int, tilt_max_deg: float) -> None:
         """The vehicle's own tilt limit: its commanded tilt is clipped to the smaller of
-        that and the scenario's (the thrust elevation to at least 90 deg minus it)."""
+        that and the scenario's (the thrust elevation to at least 90 deg minus it), with
+        the vertical thrust kept (:meth:`_clip_tilt`)."""
         i = self.telemetry.pursuer_ids.index(sysid)
         elev_rad = math.pi / 2 - math.radians(tilt_max_deg)
         self._min_elev_rad[i] = max(self._min_elev_default, elev_rad)
+
+    def _clip_tilt(self, act: np.ndarray) -> None:
+        """Clip each action's tilt to its vehicle's limit, in place, vertical thrust first.
+
+        The thrust elevation rises to at least ``_min_elev_rad`` and the load factor
+        falls by ``sin(elevation) / sin(clipped)``, so the vertical thrust is the one the
+        policy asked for and only the horizontal thrust is given up, as PX4's and
+        ArduPilot's position controllers limit a tilt (altitude has priority). The same
+        load factor at the steeper elevation would climb: a 50 degree demand clipped to
+        ArduCopter's stock 30 degrees has 1.35 times the vertical thrust, and stock SITL
+        pursuers climbed to the arena's ceiling with it.
+        """
+        elev = act[:, 0]
+        clipped = np.maximum(elev, self._min_elev_rad)
+        ratio = np.sin(elev) / np.sin(clipped)
+        act[:, 2] *= np.where(clipped > elev, np.clip(ratio, 0.0, 1.0), 1.0)
+        act[:, 0] = clipped
 
     def tilt_limit_deg(self, sysid: int) -> float:
         """The tilt the controller commands ``sysid`` at most, degrees."""
@@ -394,7 +412,7 @@ class Controller:
             )
             self.stats.safety = self.safety.stats.as_dict()
             act = np.where(active[:, None], safe, level)
-            act[:, 0] = np.maximum(act[:, 0], self._min_elev_rad)
+            self._clip_tilt(act)
         else:
             act = level
         self._send(act, heading)

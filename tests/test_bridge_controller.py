@@ -218,6 +218,14 @@ async def test_the_vehicles_tilt_limit_clips_the_commanded_tilt() -> None:
         for sysid, want in ((1, 25.0), (2, SC.pursuer.tilt_max_deg)):
             d, _ = thrust_dir_yaw_from_q_ned(torch.tensor(by_id[sysid].q))
             assert math.degrees(math.acos(float(d[2]))) == pytest.approx(want, abs=0.05)
+        # Vertical thrust first: the clipped pursuer's thrust times the cosine of its tilt
+        # is the unclipped one's (the same vertical thrust); only the horizontal is lost.
+        vertical = {
+            s: by_id[s].thrust * math.cos(math.radians(t))
+            for s, t in ((1, 25.0), (2, SC.pursuer.tilt_max_deg))
+        }
+        assert by_id[1].thrust < by_id[2].thrust
+        assert vertical[1] == pytest.approx(vertical[2], rel=1e-5)
     finally:
         sock.close()
         await link.__aexit__(None, None, None)
