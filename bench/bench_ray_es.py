@@ -16,7 +16,13 @@ the ratio within a round, the load average at each round, and whether the interl
 run wrote the same metrics and final weights as a run flown in this process alone (the
 claim that the executor changes nothing; ``--no-check`` skips that run).
 
+``--paired`` flies every timed generation on all three configurations instead, one
+after the other (the order rotated), and hands the ES one of the three results, which
+must be the same bits: the generations of a run differ in work (episodes end at a
+capture), so ratios within a generation compare the same episodes.
+
     .venv/bin/python bench/bench_ray_es.py --rounds 3
+    .venv/bin/python bench/bench_ray_es.py --paired --rounds 4
 """
 
 from __future__ import annotations
@@ -87,6 +93,116 @@ class Rotating:
         pass
 
 
+class Paired:
+    """An executor flying each generation's tasks on every configuration, one after the
+    other (the order rotated each generation), and handing the ES one result: the three
+    fly the same work, so their ratio within a generation is not a ratio of different
+    generations' episodes. Their results must be the same, bit for bit. Generation 1
+    (imports, the first build of the policy) flies in this process alone, untimed."""
+
+    def __init__(self, execs: dict[str, Executor]) -> None:
+        self.execs, self.g = execs, 0
+        self.workers = execs["ray x2"].workers  # the ES cuts a generation into 2 slices
+        self.walls: list[dict[str, float]] = []
+        self.cpu: list[dict[str, list[float]]] = []
+        self.loads: list[float] = []
+        self.same = True
+
+    def map(
+        self,
+        fn: Callable[[Any, Any], Any],
+        shared: Any,
+        tasks: Sequence[Any],
+        *,
+        on_done: Callable[[int], None] | None = None,
+    ) -> list[Any]:
+        self.g += 1
+        if self.g == 1:
+            return LocalExecutor().map(fn, shared, tasks, on_done=on_done)
+        k = (self.g - 2) % len(CONFIGS)
+        order = CONFIGS[k:] + CONFIGS[:k]
+        wall: dict[str, float] = {}
+        cpu: dict[str, list[float]] = {}
+        results = []
+        for c in order:
+            t = time.monotonic()
+            done = self.execs[c].map(_timed, (fn, shared), tasks)
+            wall[c] = time.monotonic() - t
+            cpu[c] = [x for _, x in done]
+            results.append([r for r, _ in done])
+        first = results[0]
+        for other in results[1:]:
+            self.same &= all(_equal(a, b) for a, b in zip(first, other, strict=True))
+        self.walls.append(wall)
+        self.cpu.append(cpu)
+        self.loads.append(os.getloadavg()[0])
+        if on_done is not None:
+            for i in range(len(tasks)):
+                on_done(i)
+        return first
+
+    def close(self) -> None:
+        pass
+
+
+def _equal(a: Any, b: Any) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, (tuple, list)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(_equal, a, b))
+    if hasattr(a, "shape"):  # numpy
+        import numpy as np
+
+        return bool(np.array_equal(a, b))
+    return bool(a == b)
+
+
+def paired(args: argparse.Namespace) -> None:
+    """``--paired``: every timed generation flown by all three configurations."""
+    cfg = ESConfig(
+        init=str(shipped_checkpoint("brnn", "3v1-fan")),
+        seed=args.seed,
+        threads=1,
+        population=args.population,
+        episodes=args.episodes,
+        generations=1 + args.rounds,
+        probe_every=10 * (1 + args.rounds),
+        probe_episodes=8,
+    )
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory() as tmp, RayExecutor(workers=2, threads=1) as two:
+        two.map(_warm, None, [2.0, 2.0])
+        one = RayExecutor(workers=1, threads=1)
+        pair = Paired({"single": LocalExecutor(), "ray x1": one, "ray x2": two})
+        es_finetune(cfg, load_scenario("3v1-fan"), Path(tmp) / "paired", executor=pair)
+    print(f"\n3v1-fan ES, population {args.population} (+1 centre) x {args.episodes} "
+          f"episodes, 1 torch thread per process; {args.rounds} generations, each flown by "
+          f"all three configurations in turn (order rotated); generation 1 untimed")
+    print("| generation | order | single s | ray x1 s | ray x2 s | x1 / single | x2 speed-up "
+          "over x1 | CPU s single / x1 (both slices) / x2 (larger slice) |")
+    print("|---:|---|---:|---:|---:|---:|---:|---|")
+    r1, r2 = [], []
+    for g, (w, c) in enumerate(zip(pair.walls, pair.cpu, strict=True), start=2):
+        k = (g - 2) % len(CONFIGS)
+        order = CONFIGS[k:] + CONFIGS[:k]
+        r1.append(w["ray x1"] / w["single"])
+        r2.append(w["ray x1"] / w["ray x2"])
+        print(f"| {g} | {', '.join(order)} | {w['single']:.2f} | {w['ray x1']:.2f} | "
+              f"{w['ray x2']:.2f} | {r1[-1]:.3f} | {r2[-1]:.2f}x | {sum(c['single']):.2f} / "
+              f"{sum(c['ray x1']):.2f} / {max(c['ray x2']):.2f} |")
+    q1, q2 = statistics.median(r1), statistics.median(r2)
+    print(f"ray x1 / single, median over generations of the same work: {q1:.3f}; target "
+          f"<= 1.10: {'met' if q1 <= 1.10 else 'NOT met'}")
+    print(f"ray x2 speed-up over ray x1, median: {q2:.2f}x; target >= 1.6: "
+          f"{'met' if q2 >= 1.6 else 'NOT met'}")
+    print(f"the three configurations returned the same results, bit for bit: {pair.same}")
+    print(f"load average before {tuple(round(x, 2) for x in load_before)}, 1-minute load as "
+          f"each generation ended {', '.join(f'{x:.1f}' for x in pair.loads)}; "
+          f"{os.cpu_count()} CPUs")
+    if not pair.same:
+        sys.exit(1)
+
+
 def run(cfg: ESConfig, executor: Any, out: Path) -> tuple[list[float], list[dict], dict]:
     sc = load_scenario("3v1-fan")
     final = es_finetune(cfg, sc, out, executor=executor).parent / "final.safetensors"
@@ -112,10 +228,15 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-check", action="store_true", help="skip the single-process run")
+    ap.add_argument("--paired", action="store_true",
+                    help="fly every timed generation on all three configurations (same work)")
     args = ap.parse_args()
     if args.rounds < 1:
         ap.error("--rounds must be at least 1")
     torch.set_num_threads(1)
+    if args.paired:
+        paired(args)
+        return
     # generation 1 (untimed) in this process, then the rounds, each order rotated by one
     plan = ["single"]
     for r in range(args.rounds):
