@@ -13,10 +13,12 @@ import math
 from pathlib import Path
 from typing import Any, cast
 
+import numpy as np
 import torch
 from torch import nn
 
 from policy.action_head import unit_to_action
+from policy.batch1 import Batch1Actor, observations_np, unit_to_action_np
 from policy.checkpoint import Checkpoint, read_checkpoint
 from policy.ddpg import Algo, make_networks
 from policy.errors import CheckpointIncompatible
@@ -41,7 +43,16 @@ def action_meta(scenario: Scenario, head: str) -> dict[str, Any]:
 
 
 class LearnedPolicy:
-    """Deterministic actor of a checkpoint: ``act(TeamState) -> (B, Np, 3)`` physical actions."""
+    """Deterministic actor of a checkpoint: ``act(TeamState) -> (B, Np, 3)`` physical actions.
+
+    A BRNN actor flies one team (batch 1, the bridge's tick) through
+    :mod:`policy.batch1`, the same observation, network and head in numpy (torch's
+    per-op dispatch is most of their time at that size); batches, and every policy with
+    :attr:`batch1` False, take the torch path (training, evaluation, the reference).
+    """
+
+    #: False: batch 1 through torch too (the benches' same-run baseline, the tests' reference)
+    batch1: bool = True
 
     def __init__(self, ckpt: Checkpoint, scenario: Scenario, *, name: str | None = None) -> None:
         meta = ckpt.meta
@@ -77,6 +88,7 @@ class LearnedPolicy:
         self.head = meta["action"]["head"]
         self.limits = limits_of(scenario.pursuer)
         self.n_pursuers = n_agents
+        self._batch1 = Batch1Actor(self.actor) if self.algo == "brnn" else None
 
     def _check_scenario(self, source: str, scenario: Scenario, n_agents: int) -> None:
         act = self.meta["action"]
@@ -99,10 +111,31 @@ class LearnedPolicy:
             )
 
     def act(self, state: TeamState) -> torch.Tensor:
+        if self.batch1 and self._batch1 is not None and state.p_pos.shape[0] == 1:
+            return self._act_batch1(state)
         with torch.inference_mode():
             obs = build_observations(state, self.spec)
             unit = self.actor(obs.to(torch.float32))
             return unit_to_action(unit, self.limits, self.head).to(state.p_pos.dtype)
+
+
+    def _act_batch1(self, state: TeamState) -> torch.Tensor:
+        def f64(t: torch.Tensor) -> np.ndarray:
+            return t.detach()[0].numpy().astype(np.float64)
+
+        assert self._batch1 is not None
+        obs = observations_np(
+            f64(state.p_pos),
+            f64(state.p_vel),
+            f64(state.p_rpy),
+            state.p_active[0].numpy(),
+            f64(state.e_pos),
+            f64(state.e_vel),
+            state.e_active[0].numpy(),
+            self.spec,
+        )
+        act = unit_to_action_np(self._batch1(obs), self.limits, self.head)
+        return torch.from_numpy(act[None]).to(state.p_pos.dtype)
 
 
 def load_policy(
