@@ -219,15 +219,24 @@ class TelemetryStore:
         return float(now_s - self.t_pos_s[role][i])
 
     def team_state(self, p_active: np.ndarray, e_active: np.ndarray, t_s: float) -> TeamState:
-        """A batch-1 TeamState; ``p_active``/``e_active`` are the caller's masks."""
-        f = torch.float32
+        """A batch-1 TeamState; ``p_active``/``e_active`` are the caller's masks.
+
+        The float32 copies are made by numpy (the same rounding as torch's ``.to``), then
+        wrapped: one torch call per field instead of three (issue 11's tick budget)."""
+
+        def f32(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(a[None].astype(np.float32))
+
+        def mask(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.array(a, dtype=bool)[None])
+
         return TeamState(
-            p_pos=torch.from_numpy(self.pos_enu_m[0]).to(f).unsqueeze(0),
-            p_vel=torch.from_numpy(self.vel_enu_m_s[0]).to(f).unsqueeze(0),
-            p_rpy=torch.from_numpy(self.rpy_enu_rad[0]).to(f).unsqueeze(0),
-            p_active=torch.from_numpy(np.asarray(p_active, dtype=bool).copy()).unsqueeze(0),
-            e_pos=torch.from_numpy(self.pos_enu_m[1]).to(f).unsqueeze(0),
-            e_vel=torch.from_numpy(self.vel_enu_m_s[1]).to(f).unsqueeze(0),
-            e_active=torch.from_numpy(np.asarray(e_active, dtype=bool).copy()).unsqueeze(0),
-            t_s=torch.tensor([t_s], dtype=f),
+            p_pos=f32(self.pos_enu_m[0]),
+            p_vel=f32(self.vel_enu_m_s[0]),
+            p_rpy=f32(self.rpy_enu_rad[0]),
+            p_active=mask(p_active),
+            e_pos=f32(self.pos_enu_m[1]),
+            e_vel=f32(self.vel_enu_m_s[1]),
+            e_active=mask(e_active),
+            t_s=torch.from_numpy(np.array([t_s], dtype=np.float32)),
         )
