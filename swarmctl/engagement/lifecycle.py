@@ -18,6 +18,7 @@ bridge never switches it back. A stale pursuer leaves the team until it is fresh
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -59,6 +60,12 @@ MAV_RESULT_TEMPORARILY_REJECTED = 1
 
 
 class Engagement:
+    #: True: what is alive when the pursuers are switched in (modules, torch, the policy,
+    #: the take-off's state) moves to gc's permanent generation until the engagement
+    #: ends (``gc.freeze``, then ``gc.unfreeze``), so the loop's full collections do not
+    #: traverse it inside a tick (issue 11); False: the benches' same-run baseline
+    freeze_gc: bool = True
+
     def __init__(
         self, bridge: Bridge, cfg: EngagementConfig, on_event: Callable[[Event], None] | None
     ) -> None:
@@ -316,11 +323,15 @@ class Engagement:
             link.listeners.append(self.on_link)
         self.ctl.on_event = lambda kind, text: self.event(kind, None, text)
         task = asyncio.current_task()
+        frozen = False
         try:
             await self.discover()
             await self.takeoff.airborne()
             await self.startup.read_parameters()
             await self.switch_in()
+            if self.freeze_gc:
+                gc.freeze()  # cheap (a list splice); unfrozen below, garbage and all
+                frozen = True
             self.ctl.engage()
             await self.done.wait()
         except asyncio.CancelledError:
@@ -339,6 +350,8 @@ class Engagement:
             for link in self.b.links:
                 link.listeners.remove(self.on_link)
             self.ctl.on_event = None
+            if frozen:
+                gc.unfreeze()
         r = self.result
         r.outcome = self.outcome or "aborted"
         r.duration_s = duration
