@@ -5,9 +5,12 @@ torch path (:func:`~policy.obs.build_observations`, the GRU/MLP actor of
 :mod:`policy.networks`, :func:`~policy.action_head.unit_to_action`) is some 150 torch
 ops of a few hundred floats each, and its time is torch's per-op dispatch, not
 arithmetic: about 2.3 ms on a quiet host against the 1.5 ms budget of a whole control
-tick (issue 11). ``torch.jit.trace`` + ``torch.jit.freeze`` of the actor measured
-little better (bench/bench_tick.py's history in BENCHMARKS.md). The same three stages
-as numpy arrays cost a tenth. This module is only that: the observation (float64, from
+tick (issue 11). ``torch.jit.trace`` (with or without ``torch.jit.freeze``) of the
+actor was within the noise of eager torch (1.96 against 2.12 ms, then 2.67 against
+2.07 ms for the whole ``act``), ``torch.set_flush_denormal`` changed nothing. In
+numpy the three stages take about 0.55x torch's time in bench/bench_tick.py (numpy's
+own per-call cost and its float64 ``tanh`` are what is left; BENCHMARKS.md, issue 11).
+This module is only that: the observation (float64, from
 the same state), the actor's forward with weights copied once from the loaded torch
 module, and the action head; the torch path stays the training and evaluation path
 and the reference, ``tests/test_policy_batch1.py`` checks the two against each other
@@ -18,6 +21,7 @@ missing slots.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from torch import nn
@@ -150,7 +154,7 @@ class Batch1Actor:
     """
 
     def __init__(self, actor: nn.Module) -> None:
-        net = actor.net  # type: ignore[union-attr]
+        net: Any = actor.net  # a BRNNActor's _AgentGRU
         self.encoder = _linears(net.encoder)
         self.head = _linears(net.head)
         gru = net.gru
@@ -160,7 +164,10 @@ class Batch1Actor:
 
         def param(name: str) -> np.ndarray:
             return np.stack(
-                [getattr(gru, f"{name}_l0{sfx}").detach().double().numpy() for sfx in ("", "_reverse")]
+                [
+                    getattr(gru, f"{name}_l0{sfx}").detach().double().numpy()
+                    for sfx in ("", "_reverse")
+                ]
             )
 
         w_ih = param("weight_ih")  # (2, 3H, in): gates r, z, n
