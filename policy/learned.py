@@ -118,7 +118,6 @@ class LearnedPolicy:
             unit = self.actor(obs.to(torch.float32))
             return unit_to_action(unit, self.limits, self.head).to(state.p_pos.dtype)
 
-
     def _act_batch1(self, state: TeamState) -> torch.Tensor:
         def f64(t: torch.Tensor) -> np.ndarray:
             return t.detach()[0].numpy().astype(np.float64)
