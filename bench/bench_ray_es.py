@@ -126,7 +126,11 @@ class Paired:
         results = []
         for c in order:
             t = time.monotonic()
-            done = self.execs[c].map(_timed, (fn, shared), tasks)
+            if c == "ray x1":  # one worker: the slices one at a time (a runtime of 2 CPUs
+                # would run a map's two tasks at once, whatever RayExecutor.workers says)
+                done = [self.execs[c].map(_timed, (fn, shared), [x])[0] for x in tasks]
+            else:
+                done = self.execs[c].map(_timed, (fn, shared), tasks)
             wall[c] = time.monotonic() - t
             cpu[c] = [x for _, x in done]
             results.append([r for r, _ in done])
