@@ -199,6 +199,13 @@ def test_estimator_flags_name_what_is_missing() -> None:
     assert estimator_lacks(ok & ~16) == ["no absolute horizontal position"]
     assert estimator_lacks(ok | 128) == ["constant-position mode"]
     assert "uninitialised / GPS glitch" in estimator_lacks(1024)
+    # A stock PX4 (main of 2026-08, SIH) on the ground, GNSS fused and ready to arm: at
+    # rest its EKF2 reports constant-position mode beside every position bit.
+    assert estimator_lacks(0x03FF) == []
+    # ArduPilot's EKF3 aligning: constant position without a predicted absolute one.
+    assert estimator_lacks(1 | 4 | 32 | 128) == [
+        "no horizontal velocity", "no absolute horizontal position", "constant-position mode"
+    ]
 
 
 # ---------------------------------------------------------------- a scripted ArduPilot

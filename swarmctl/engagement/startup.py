@@ -3,9 +3,10 @@
 **Ready** means, per vehicle (its streams requested by :mod:`swarmctl.streams` on its first
 heartbeat): a fresh position (GLOBAL_POSITION_INT); an estimator that says it has one
 (EKF_STATUS_REPORT on ArduPilot, ESTIMATOR_STATUS on PX4: attitude, horizontal velocity,
-absolute horizontal and vertical position, not in constant-position mode, not uninitialised
-or glitching; where neither is reported, SYS_STATUS's AHRS health bit); and, for a pursuer
-whose HOME_POSITION request (MAV_CMD_REQUEST_MESSAGE) was accepted, a home. The wait runs on
+absolute horizontal and vertical position, not in constant-position mode without GNSS
+aiding, not uninitialised or glitching; where neither is reported, SYS_STATUS's AHRS health
+bit); and, for a pursuer whose HOME_POSITION request (MAV_CMD_REQUEST_MESSAGE) was
+accepted, a home. The wait runs on
 the vehicles' clock for ``position_timeout_s`` (90 s by default: ArduPilot needs about 40 s
 of its time from power-up to an EKF origin), with a progress event every
 ``PROGRESS_EVERY_S`` naming the laggards and what each lacks; a timeout ends the start-up
@@ -40,6 +41,7 @@ EKF_VELOCITY_HORIZ = 2
 EKF_POS_HORIZ_ABS = 16
 EKF_POS_VERT_ABS = 32
 EKF_CONST_POS_MODE = 128
+EKF_PRED_POS_HORIZ_ABS = 512  # PX4: GNSS (or auxiliary global) position fused
 EKF_UNINITIALIZED_OR_GPS_GLITCH = 1024  # ArduPilot: uninitialised; PX4: GPS glitch
 EKF_GPS_GLITCHING = 32768  # ArduPilot
 ESTIMATOR_NEEDED = {
@@ -59,9 +61,21 @@ HOVER_RANGE = (0.05, 0.95)
 
 
 def estimator_lacks(flags: int) -> list[str]:
-    """What an EKF_STATUS_REPORT / ESTIMATOR_STATUS ``flags`` word lacks for flight."""
+    """What an EKF_STATUS_REPORT / ESTIMATOR_STATUS ``flags`` word lacks for flight.
+
+    Constant-position mode counts only without GNSS aiding (``PRED_POS_HORIZ_ABS``):
+    PX4's EKF2 sets the bit whenever the vehicle is at rest, GNSS fused or not
+    (``Ekf::get_ekf_soln_status``: ``const_pos_mode = fake_pos || valid_fake_pos ||
+    vehicle_at_rest``), so a stock PX4 on the ground reports 0x03ff, every bit up to
+    ``PRED_POS_HORIZ_ABS``, when it is ready to arm. ArduPilot's EKF3 sets it only with
+    no aiding at all (``NavEKF3_core::getFilterStatus``: ``PV_AidingMode == AID_NONE``),
+    when its ``pred_horiz_pos_abs`` (``= horiz_pos_abs``) is clear.
+    """
     out = [f"no {what}" for bit, what in ESTIMATOR_NEEDED.items() if not flags & bit]
-    return out + [what for bit, what in ESTIMATOR_BAD.items() if flags & bit]
+    bad = dict(ESTIMATOR_BAD)
+    if flags & EKF_PRED_POS_HORIZ_ABS:
+        del bad[EKF_CONST_POS_MODE]  # at rest with GNSS: PX4's ready vehicle
+    return out + [what for bit, what in bad.items() if flags & bit]
 
 
 class Startup:
