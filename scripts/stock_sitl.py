@@ -1,16 +1,21 @@
-"""Fly a stock ArduCopter SITL fleet: pursuers from a cold boot against a straight intruder.
+"""Fly a stock ArduCopter or PX4 SITL fleet: pursuers from a cold boot against a straight intruder.
 
-Issue 14's field check, for a machine that has built ArduCopter's SITL (see
+Issue 14's field check, for a machine that has built ArduCopter's or PX4's SITL (see
 ``deploy/SITL.md``; nothing in the product or ``make test`` needs it). Per seed:
 
-1. One ``arducopter`` process per vehicle, from a cold boot (``-w``: parameters wiped
-   to the stock defaults, ``Tools/autotest/default_params/copter.parm``), each homed on
-   the ground below where the scenario's draw for the seed puts it: the pursuers below
-   their deployment points, the intruder below its spawn point, all at the scenario
-   origin's altitude. Every SERIAL0 goes to one shared ground-station port, as a real
-   radio network's would; the intruder's SERIAL1 goes to its own pilot (below).
-2. The intruder's pilot (pymavlink, a thread of this script): waits for its EKF, arms in
-   GUIDED, climbs to its spawn altitude and hovers; when the bridge reports ``engaged``
+1. One autopilot process per vehicle, from a cold boot, each homed on the ground below
+   where the scenario's draw for the seed puts it: the pursuers below their deployment
+   points, the intruder below its spawn point, all at the scenario origin's altitude.
+   ArduCopter (``--arducopter``): ``arducopter -w`` (parameters wiped to the stock
+   ``Tools/autotest/default_params/copter.parm``), every SERIAL0 to one shared
+   ground-station port, the intruder's SERIAL1 to its own pilot; intruder system id 101.
+   PX4 (``--px4``): ``px4 -i N`` with the SIH quadrotor (airframe 10040, no Gazebo) in a
+   fresh working folder (stock parameters), its ground-station link on the shared port
+   14550 as PX4 starts it, its onboard link (14540+N) to the intruder's pilot; system
+   ids N+1, the intruder the last.
+2. The intruder's pilot (pymavlink, a thread of this script): waits for its EKF, arms
+   (ArduCopter: GUIDED and a take-off command; PX4: OFFBOARD on a position setpoint
+   stream), climbs to its spawn altitude and hovers; when the bridge reports ``engaged``
    it flies a fixed course at ``--intruder-speed`` (8 m/s) toward its exit on the rim and
    holds a point 10 m inside it (``swarmcore.evader``'s ``straight``, which the
    pursuers must still catch): a non-cooperative intruder that ignores them.
@@ -26,6 +31,8 @@ private network namespace (``unshare -n``; root) unless ``--no-netns``.
 
     .venv/bin/python scripts/stock_sitl.py --arducopter ~/ardupilot/build/sitl/bin/arducopter \\
         --seeds 0-4 --policy brnn --out /tmp/stock-sitl
+    .venv/bin/python scripts/stock_sitl.py --px4 ~/PX4-Autopilot/build/px4_sitl_default/bin/px4 \\
+        --seeds 0-4 --policy brnn --out /tmp/stock-px4
 """
 
 from __future__ import annotations
@@ -46,13 +53,16 @@ from typing import Any
 import numpy as np
 
 GCS_PORT = 14550
-INTRUDER_PILOT_PORT = 14650
+INTRUDER_PILOT_PORT = 14650  # ArduCopter: the intruder's SERIAL1
+PX4_ONBOARD_PORT = 14540  # PX4 instance N's onboard link sends to 14540 + N
 INTRUDER_SYSID = 101
 COPTER_MODE_GUIDED = 4
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_NAV_TAKEOFF = 22
+PX4_MAIN_MODE_OFFBOARD = 6  # px4_custom_mode.h, PX4_CUSTOM_MAIN_MODE_OFFBOARD
+PX4_AIRFRAME_SIH_QUADX = 10040
 HOVER_MARGIN_M = 10.0  # swarmcore.evader.HOVER_MARGIN_M: the hold point inside the rim
 BRAKE_M = 25.0  # the straight run hands over to the hold point this far before it
 
@@ -70,20 +80,27 @@ def _seeds(text: str) -> list[int]:
 
 
 class IntruderPilot(threading.Thread):
-    """GUIDED flight of the intruder over its own link: climb, hover, then a straight run."""
+    """The intruder's flight over its own link: climb, hover, then a straight run.
+
+    ArduCopter flies it in GUIDED (arm, NAV_TAKEOFF, then position and velocity
+    targets); PX4 in OFFBOARD, which needs the setpoint stream before the mode switch and
+    without a gap after it (``COM_OF_LOSS_T``), so the pilot streams a setpoint every
+    0.2 s from before arming to the end, and a heartbeat every second.
+    """
 
     def __init__(
-        self, url: str, alt_m: float, course_ne: tuple[float, float], run_m: float, speed: float
+        self, url: str, autopilot: str, sysid: int, alt_m: float,
+        course_ne: tuple[float, float], run_m: float, speed: float,
     ) -> None:
         super().__init__(daemon=True)
-        self.url, self.alt_m, self.course_ne, self.run_m, self.speed = (
-            url, alt_m, course_ne, run_m, speed
-        )
+        self.url, self.autopilot, self.sysid = url, autopilot, sysid
+        self.alt_m, self.course_ne, self.run_m, self.speed = alt_m, course_ne, run_m, speed
         self.ready = threading.Event()
         self.go = threading.Event()
         self.stop = threading.Event()
         self.log: list[str] = []
         self.error: str | None = None
+        self._last_heartbeat = 0.0
 
     def say(self, text: str) -> None:
         self.log.append(f"{time.monotonic():.1f} {text}")
@@ -97,7 +114,7 @@ class IntruderPilot(threading.Thread):
 
     def _command(self, m: Any, cmd: int, *params: float) -> int | None:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-        m.mav.command_long_send(INTRUDER_SYSID, 1, cmd, 0, *p)
+        m.mav.command_long_send(self.sysid, 1, cmd, 0, *p)
         ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
         while ack is not None and ack.command != cmd:
             ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=3)
@@ -113,6 +130,64 @@ class IntruderPilot(threading.Thread):
             latest = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=timeout)
         return latest
 
+    def _setpoint(self, m: Any, pos_ned: tuple[float, float, float] | None,
+                  vel_ne: tuple[float, float] | None = None) -> None:
+        """A position target (hold) or a horizontal velocity target at the cruise altitude."""
+        from pymavlink import mavutil
+
+        now = time.monotonic()
+        if now - self._last_heartbeat >= 1.0:
+            m.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
+                                 mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            self._last_heartbeat = now
+        frame = mavutil.mavlink.MAV_FRAME_LOCAL_NED
+        if vel_ne is None:
+            assert pos_ned is not None
+            m.mav.set_position_target_local_ned_send(
+                0, self.sysid, 1, frame, 0b0000_1111_1111_1000,
+                *pos_ned, 0, 0, 0, 0, 0, 0, 0, 0,
+            )
+        else:
+            m.mav.set_position_target_local_ned_send(
+                0, self.sysid, 1, frame, 0b0000_1111_1100_0111,
+                0, 0, 0, vel_ne[0], vel_ne[1], 0, 0, 0, 0, 0, 0,
+            )
+
+    def _keep(self, m: Any, pos_ned: tuple[float, float, float]) -> None:
+        """PX4's OFFBOARD stream while climbing and hovering; ArduCopter's GUIDED holds
+        its take-off target by itself."""
+        if self.autopilot == "px4":
+            self._setpoint(m, pos_ned)
+
+    def _arm_and_climb(self, m: Any, deadline: float) -> tuple[float, float]:
+        """Armed and climbing to the spawn altitude; the (north, east) it holds."""
+        p0 = self._local(m, 2)
+        while p0 is None:
+            p0 = self._local(m, 2)
+        hold = (float(p0.x), float(p0.y), -self.alt_m)
+        while True:  # pre-arm checks fail until the EKF has settled: retry
+            if self.autopilot == "px4":
+                for _ in range(10):  # OFFBOARD is refused before a setpoint stream
+                    self._setpoint(m, hold)
+                    time.sleep(0.1)
+                self._command(m, MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_MODE_OFFBOARD)
+            else:
+                self._command(m, MAV_CMD_DO_SET_MODE, 1, COPTER_MODE_GUIDED)
+            if self._command(m, MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"not armable ({self.autopilot}) within 180 s")
+            for _ in range(10):
+                self._keep(m, hold)
+                time.sleep(0.2)
+        self.say("armed")
+        takeoff = self.autopilot == "px4" or self._command(
+            m, MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.alt_m
+        ) == 0
+        if not takeoff:
+            raise RuntimeError("take-off refused")
+        return hold[0], hold[1]
+
     def _fly(self) -> None:
         from pymavlink import mavutil
 
@@ -127,25 +202,19 @@ class IntruderPilot(threading.Thread):
                 raise RuntimeError("no LOCAL_POSITION_NED in 180 s (EKF without an origin)")
             self._command(m, MAV_CMD_SET_MESSAGE_INTERVAL, 32, 200_000)
         self.say("EKF position")
-        while True:  # pre-arm checks fail until the EKF has settled: retry
-            self._command(m, MAV_CMD_DO_SET_MODE, 1, COPTER_MODE_GUIDED)
-            if self._command(m, MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0:
-                break
-            if time.monotonic() > deadline:
-                raise RuntimeError("not armable in GUIDED within 180 s")
-            time.sleep(2)
-        self.say("armed")
-        if self._command(m, MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.alt_m) != 0:
-            raise RuntimeError("take-off refused")
+        hold_n, hold_e = self._arm_and_climb(m, deadline)
         while not self.stop.is_set():
-            p = self._local(m, 2)
+            self._keep(m, (hold_n, hold_e, -self.alt_m))
+            p = self._local(m, 0.2)
             if p is not None and -p.z >= self.alt_m - 2.0:
                 break
+            time.sleep(0.2)
         self.say(f"at {self.alt_m:.0f} m")
         self.ready.set()
-        while not self.go.wait(0.5):
+        while not self.go.wait(0.2):
             if self.stop.is_set():
                 return
+            self._keep(m, (hold_n, hold_e, -self.alt_m))
         start = self._local(m, 2)
         while start is None:
             start = self._local(m, 2)
@@ -153,8 +222,6 @@ class IntruderPilot(threading.Thread):
         hold_n = start.x + self.run_m * self.course_ne[0]
         hold_e = start.y + self.run_m * self.course_ne[1]
         self.say(f"straight run, {self.run_m:.0f} m at {self.speed:.1f} m/s")
-        frame = mavutil.mavlink.MAV_FRAME_LOCAL_NED
-        velocity_only, position_only = 0b0000_1111_1100_0111, 0b0000_1111_1111_1000
         holding = False
         while not self.stop.is_set():
             p = self._local(m, 0.2)
@@ -167,15 +234,9 @@ class IntruderPilot(threading.Thread):
                 if holding:
                     self.say(f"holding inside the rim, after {travelled:.0f} m")
             if holding:
-                m.mav.set_position_target_local_ned_send(
-                    0, INTRUDER_SYSID, 1, frame, position_only,
-                    hold_n, hold_e, -self.alt_m, 0, 0, 0, 0, 0, 0, 0, 0,
-                )
+                self._setpoint(m, (hold_n, hold_e, -self.alt_m))
             else:
-                m.mav.set_position_target_local_ned_send(
-                    0, INTRUDER_SYSID, 1, frame, velocity_only,
-                    0, 0, 0, vn, ve, 0, 0, 0, 0, 0, 0,
-                )
+                self._setpoint(m, None, (vn, ve))
             time.sleep(0.2)
 
 
@@ -209,6 +270,30 @@ def _start_sitl(
     return subprocess.Popen(cmd, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
 
 
+def _start_px4(
+    binary: Path, instance: int, home: tuple[float, float, float], speedup: float, cwd: Path
+) -> subprocess.Popen[bytes]:
+    """PX4 with the SIH quadrotor, instance ``instance`` (system id ``instance + 1``), in a
+    fresh working folder: stock parameters, as ``Tools/simulation/sitl_multiple_run.sh``
+    starts an instance."""
+    etc = binary.resolve().parents[1] / "etc"  # <px4>/build/px4_sitl_default/bin/px4
+    cwd.mkdir(parents=True, exist_ok=True)
+    env = os.environ | {
+        "PX4_SYS_AUTOSTART": str(PX4_AIRFRAME_SIH_QUADX),
+        "PX4_SIM_MODEL": "sihsim_quadx",
+        "PX4_SIMULATOR": "sihsim",
+        "PX4_HOME_LAT": f"{home[0]:.7f}",
+        "PX4_HOME_LON": f"{home[1]:.7f}",
+        "PX4_HOME_ALT": f"{home[2]:.2f}",
+        "PX4_SIM_SPEED_FACTOR": f"{speedup:g}",
+    }
+    log = (cwd / "px4.log").open("wb")
+    return subprocess.Popen(
+        [str(binary), "-i", str(instance), "-d", str(etc)],
+        cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+    )
+
+
 def _closest_m(result: Any) -> float:
     best = math.inf
     for _t, p, e in result.trajectory:
@@ -233,23 +318,26 @@ async def _fly_seed(args: argparse.Namespace, seed: int, out: Path) -> dict[str,
     ground = sc.origin.alt_m
     procs: list[subprocess.Popen[bytes]] = []
     pursuers = list(range(1, sc.n_pursuers + 1))
-    for i, sysid in enumerate(pursuers):
-        lat, lon, _ = enu_to_geodetic(float(p_dep[i, 0]), float(p_dep[i, 1]), 0.0, sc.origin)
-        procs.append(
-            _start_sitl(args.arducopter, i, sysid, (lat, lon, ground), args.sitl_speedup,
-                        out / f"sitl-{sysid}", None)
-        )
-    lat, lon, _ = enu_to_geodetic(float(e_spawn[0]), float(e_spawn[1]), 0.0, sc.origin)
-    procs.append(
-        _start_sitl(args.arducopter, len(pursuers), INTRUDER_SYSID, (lat, lon, ground),
-                    args.sitl_speedup, out / f"sitl-{INTRUDER_SYSID}",
-                    f"udpclient:127.0.0.1:{INTRUDER_PILOT_PORT}")
-    )
+    px4 = args.px4 is not None
+    intruder = sc.n_pursuers + 1 if px4 else INTRUDER_SYSID
+    homes = [p_dep[i] for i in range(sc.n_pursuers)] + [e_spawn]
+    for i, (sysid, xy) in enumerate(zip([*pursuers, intruder], homes, strict=True)):
+        lat, lon, _ = enu_to_geodetic(float(xy[0]), float(xy[1]), 0.0, sc.origin)
+        if px4:
+            procs.append(_start_px4(args.px4, i, (lat, lon, ground), args.sitl_speedup,
+                                    out / f"sitl-{sysid}"))
+        else:
+            serial1 = (f"udpclient:127.0.0.1:{INTRUDER_PILOT_PORT}"
+                       if sysid == intruder else None)
+            procs.append(_start_sitl(args.arducopter, i, sysid, (lat, lon, ground),
+                                     args.sitl_speedup, out / f"sitl-{sysid}", serial1))
+    pilot_port = PX4_ONBOARD_PORT + sc.n_pursuers if px4 else INTRUDER_PILOT_PORT
     course = e_exit[:2] - e_spawn[:2]
     run_m = max(0.0, float(np.linalg.norm(course)) - HOVER_MARGIN_M)
     course_en = course / max(float(np.linalg.norm(course)), 1e-9)
     pilot = IntruderPilot(
-        f"udpin:127.0.0.1:{INTRUDER_PILOT_PORT}", float(e_spawn[2]),
+        f"udpin:127.0.0.1:{pilot_port}", "px4" if px4 else "ardupilot", intruder,
+        float(e_spawn[2]),
         (float(course_en[1]), float(course_en[0])), run_m, args.intruder_speed,
     )
     pilot.start()
@@ -270,7 +358,7 @@ async def _fly_seed(args: argparse.Namespace, seed: int, out: Path) -> dict[str,
             "connect": [f"udpin:127.0.0.1:{GCS_PORT}"],
             "live": True,
             "pursuers": pursuers,
-            "targets": [INTRUDER_SYSID],
+            "targets": [intruder],
             "takeoff": True,
         },
     }).resolve()
@@ -312,7 +400,9 @@ def _go_when_ready(pilot: IntruderPilot) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--arducopter", type=Path, required=True, help="build/sitl/bin/arducopter")
+    which = ap.add_mutually_exclusive_group(required=True)
+    which.add_argument("--arducopter", type=Path, help="build/sitl/bin/arducopter")
+    which.add_argument("--px4", type=Path, help="build/px4_sitl_default/bin/px4 (SIH)")
     ap.add_argument("--scenario", default="3v1-fan")
     ap.add_argument("--policy", default="brnn")
     ap.add_argument("--seeds", default="0-4", help="N, N-M or a comma list")
@@ -321,8 +411,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("stock-sitl"))
     ap.add_argument("--no-netns", action="store_true", help="do not unshare the network")
     args = ap.parse_args()
-    if not args.arducopter.is_file():
-        raise SystemExit(f"--arducopter: no such binary {args.arducopter}")
+    binary, flag = (args.px4, "--px4") if args.px4 else (args.arducopter, "--arducopter")
+    if not binary.is_file():
+        raise SystemExit(f"{flag}: no such binary {binary}")
     if not args.no_netns and os.environ.get("SWARMCTL_STOCK_NETNS") != "1":
         if shutil.which("unshare") is None:
             raise SystemExit("unshare not found: run as root with util-linux, or --no-netns")
@@ -343,7 +434,8 @@ def main() -> None:
         print(json.dumps({k: v for k, v in row.items() if k != "streams"}), flush=True)
     (args.out / "summary.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
     caught = sum(r["outcome"] == "captured" for r in rows)
-    print(f"{args.policy} on {args.scenario}: {caught} of {len(rows)} captured")
+    autopilot = "PX4 SIH" if args.px4 else "ArduCopter"
+    print(f"{args.policy} on {args.scenario}, {autopilot}: {caught} of {len(rows)} captured")
 
 
 def _quote(s: str) -> str:
