@@ -33,6 +33,9 @@ __all__ = [
 
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+#: How long an arming request refused as TEMPORARILY_REJECTED is retried (vehicle seconds).
+ARM_RETRY_S = 30.0
 MIN_WALL_TIMEOUT_S = 0.3
 MAV_PARAM_TYPE_REAL32 = 9
 MAV_PARAM_TYPE_INT32 = 6
@@ -123,10 +126,31 @@ async def set_mode(
     raise CommandTimeout(vehicle.sysid, cmd, pol.attempts, what=f"heartbeat confirming {mode.name}")
 
 
-async def arm(registry: Registry, vehicle: Vehicle, *, policy: CommandPolicy | None = None) -> None:
-    """MAV_CMD_COMPONENT_ARM_DISARM(1), acknowledged, then confirmed in the heartbeat."""
+async def arm(
+    registry: Registry,
+    vehicle: Vehicle,
+    *,
+    policy: CommandPolicy | None = None,
+    retry_s: float = ARM_RETRY_S,
+) -> None:
+    """MAV_CMD_COMPONENT_ARM_DISARM(1), acknowledged, then confirmed in the heartbeat.
+
+    A TEMPORARILY_REJECTED answer ("valid, but not now; retrying later should work", the
+    MAVLink spec's meaning) is retried every second for ``retry_s`` of the vehicle's time:
+    PX4 answers so while a pre-flight check is still failing after boot (seen on stock
+    SITL: arming refused 1-2 s after the estimator reported a position). Any other refusal
+    (ArduPilot's pre-arm failures are FAILED) raises at once.
+    """
     cmd = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
-    await send_command(registry, vehicle, cmd, (1.0,), policy=policy)
+    give_up = registry.clock.now() + retry_s
+    while True:
+        try:
+            await send_command(registry, vehicle, cmd, (1.0,), policy=policy)
+            break
+        except CommandRejected as exc:
+            if exc.result != MAV_RESULT_TEMPORARILY_REJECTED or registry.clock.now() >= give_up:
+                raise
+        await registry.clock.sleep(1.0, min_wall_s=MIN_WALL_TIMEOUT_S)
     deadline = registry.clock.now() + 3.0
     while not vehicle.armed:
         if registry.clock.now() > deadline:

@@ -185,6 +185,35 @@ def deployment_xy_matches(sitl: MockSitl) -> bool:
 
 
 # ---------------------------------------------------------------------------- the bridge
+async def test_px4_arming_temporarily_rejected_is_retried() -> None:
+    # PX4 answers an arming request TEMPORARILY_REJECTED while a pre-flight check still
+    # fails after boot (stock SITL, 1-2 s after its estimator had a position): "retrying
+    # later should work", so the bridge retries until it arms, and the take-off goes on.
+    sc = _scenario()
+    seen: dict[str, Any] = {}
+
+    def start(bridge: Any, sitl: MockSitl) -> None:
+        seen["sitl"] = sitl
+        sitl.vehicle(1).prearm_s = 4.0
+        for v in sitl.pursuers:
+            v.params.set(v.profile.climb_speed_param, 5.0 / v.profile.climb_speed_scale)
+
+    result = await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        seed=3,
+        speedup=LOCKSTEP,
+        autopilot="px4",
+        config=_config(takeoff=True, deployment_seed=3),
+        grounded=True,
+        on_start=start,
+    )
+    v1 = seen["sitl"].vehicle(1)
+    assert v1.counters.arms_refused >= 2, v1.counters
+    assert any(e.kind == "armed" and e.sysid == 1 for e in result.events), result.reason
+    assert "refused" not in result.reason, result.reason
+
+
 @pytest.mark.parametrize(("autopilot", "hold"), [("px4", "AUTO.LOITER"), ("ardupilot", "LOITER")])
 async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold: str) -> None:
     sc = _scenario()

@@ -126,6 +126,10 @@ class PursuerVehicle(SimVehicle):
         # Seconds after boot until the EKF has a position: no position, home, arming or
         # position-hold modes before (a cold start; 0: booted).
         self.ekf_boot_s = ekf_boot_s
+        # Seconds after boot until the pre-flight checks pass (0: with the EKF): arming is
+        # refused before, with the profile's refusal (PX4: TEMPORARILY_REJECTED), as a
+        # stock PX4 refused 1-2 s after its estimator reported a position.
+        self.prearm_s = 0.0
         self.armed = True  # pursuers start in flight, and a flying vehicle is armed
         self.landed = False
         self.mode: FlightMode = profile.mode_named(profile.initial_mode)
@@ -385,6 +389,9 @@ class PursuerVehicle(SimVehicle):
         if arm and not self.ekf_ready(now_s - self.t0_s):
             # Pre-arm checks: no arming without a position estimate.
             log.info("system %d refuses to arm: EKF has no position yet", self.system_id)
+            return self.profile.mode_refused_result, []
+        if arm and now_s - self.t0_s < self.prearm_s:
+            self.counters.arms_refused += 1
             return self.profile.mode_refused_result, []
         if arm:
             landed = self.on_ground()

@@ -80,6 +80,7 @@ class VehicleCounters:
     fault_refusals: int = 0  # mode changes refused by the refuse-modes fault
     takeoffs: int = 0
     takeoffs_refused: int = 0
+    arms_refused: int = 0  # arming refused while the pre-flight checks (prearm_s) pend
     position_setpoints: int = 0
 
 
