@@ -9,7 +9,7 @@ tick (issue 11). ``torch.jit.trace`` (with or without ``torch.jit.freeze``) of t
 actor was within the noise of eager torch (1.96 against 2.12 ms, then 2.67 against
 2.07 ms for the whole ``act``), ``torch.set_flush_denormal`` changed nothing. In
 numpy the three stages take about 0.55x torch's time in bench/bench_tick.py (numpy's
-own per-call cost and its float64 ``tanh`` are what is left; BENCHMARKS.md, issue 11).
+own per-call cost and its ``tanh`` are what is left; BENCHMARKS.md, issue 11).
 This module is only that: the observation (float64, from
 the same state), the actor's forward with weights copied once from the loaded torch
 module, and the action head; the torch path stays the training and evaluation path
@@ -126,9 +126,9 @@ def unit_to_action_np(unit: np.ndarray, limits: VehicleLimits, head: str) -> np.
 
 
 def _linears(seq: nn.Module) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``(W.T, b)`` of each ``nn.Linear`` of an :func:`policy.networks.mlp`, float64."""
+    """``(W.T, b)`` of each ``nn.Linear`` of an :func:`policy.networks.mlp`, float32."""
     return [
-        (m.weight.detach().double().numpy().T.copy(), m.bias.detach().double().numpy().copy())
+        (m.weight.detach().float().numpy().T.copy(), m.bias.detach().float().numpy().copy())
         for m in seq.modules()
         if isinstance(m, nn.Linear)
     ]
@@ -149,8 +149,11 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 class Batch1Actor:
     """A :class:`~policy.networks.BRNNActor`'s forward on one team, ``(N, F) -> (N, 3)``.
 
-    Weights are copied (float64) from the module when this is built: a later change of
-    the module's parameters is not seen (LearnedPolicy's actor is frozen).
+    Weights are copied from the module when this is built (a later change of the
+    module's parameters is not seen: LearnedPolicy's actor is frozen) and the forward is
+    float32, the torch actor's own precision: weights whose products overflow float32
+    give NaN here as in torch (the hot-swap trial inference refuses them), where float64
+    would hide it.
     """
 
     def __init__(self, actor: nn.Module) -> None:
@@ -165,7 +168,7 @@ class Batch1Actor:
         def param(name: str) -> np.ndarray:
             return np.stack(
                 [
-                    getattr(gru, f"{name}_l0{sfx}").detach().double().numpy()
+                    getattr(gru, f"{name}_l0{sfx}").detach().float().numpy()
                     for sfx in ("", "_reverse")
                 ]
             )
@@ -176,7 +179,7 @@ class Batch1Actor:
         w_hh = param("weight_hh")
         hd = self.hidden
         # Block diagonal (2H, 6H): one product steps both directions' hidden states.
-        self.w_hh = np.zeros((2 * hd, 6 * hd))
+        self.w_hh = np.zeros((2 * hd, 6 * hd), dtype=np.float32)
         self.w_hh[:hd, : 3 * hd] = w_hh[0].T
         self.w_hh[hd:, 3 * hd :] = w_hh[1].T
         self.b_hh = param("bias_hh")  # (2, 3H)
@@ -186,8 +189,8 @@ class Batch1Actor:
         hd, n = self.hidden, x.shape[0]
         gi = (x @ self.w_ih + self.b_ih).reshape(n, 2, 3 * hd)  # every step's input gates
         gi[:, 1] = gi[::-1, 1].copy()  # the reverse direction's step s reads x[n - 1 - s]
-        h = np.zeros((2, hd))
-        out = np.empty((n, 2, hd))
+        h = np.zeros((2, hd), dtype=np.float32)
+        out = np.empty((n, 2, hd), dtype=np.float32)
         for s in range(n):
             gh = (h.reshape(2 * hd) @ self.w_hh).reshape(2, 3 * hd) + self.b_hh
             rz = _sigmoid(gi[s, :, : 2 * hd] + gh[:, : 2 * hd])
@@ -198,7 +201,9 @@ class Batch1Actor:
         return out.reshape(n, 2 * hd)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        h = np.maximum(_mlp(obs, self.encoder), 0.0)
-        with np.errstate(over="ignore"):  # a saturated gate: exp overflows to the right 0
+        # Overflow is ignored: a saturated gate's exp overflows to the right 0, and
+        # overflowing weights give inf and NaN, which the caller's checks refuse.
+        with np.errstate(over="ignore", invalid="ignore"):
+            h = np.maximum(_mlp(obs.astype(np.float32), self.encoder), 0.0)
             comm = self._gru(h)
-        return np.tanh(_mlp(np.concatenate((h, comm), 1), self.head))
+            return np.tanh(_mlp(np.concatenate((h, comm), 1), self.head))
