@@ -185,6 +185,26 @@ def deployment_xy_matches(sitl: MockSitl) -> bool:
 
 
 # ---------------------------------------------------------------------------- the bridge
+def _climb_fast(sitl: MockSitl) -> None:
+    """Every pursuer climbs at 5 m/s (as a user may set it): a short take-off."""
+    for v in sitl.pursuers:
+        v.params.set(v.profile.climb_speed_param, 5.0 / v.profile.climb_speed_scale)
+
+
+async def _fly_takeoff(sc: Scenario, autopilot: str, start: Any) -> Any:
+    """The embedded engagement from the ground with ``--takeoff`` (rule-based, seed 3)."""
+    return await fly_embedded(
+        sc,
+        resolve_policy("heuristic", sc),
+        seed=3,
+        speedup=LOCKSTEP,
+        autopilot=autopilot,  # type: ignore[arg-type]
+        config=_config(takeoff=True, deployment_seed=3),
+        grounded=True,
+        on_start=start,
+    )
+
+
 async def test_px4_arming_temporarily_rejected_is_retried() -> None:
     # PX4 answers an arming request TEMPORARILY_REJECTED while a pre-flight check still
     # fails after boot (stock SITL, 1-2 s after its estimator had a position): "retrying
@@ -195,19 +215,9 @@ async def test_px4_arming_temporarily_rejected_is_retried() -> None:
     def start(bridge: Any, sitl: MockSitl) -> None:
         seen["sitl"] = sitl
         sitl.vehicle(1).prearm_s = 4.0
-        for v in sitl.pursuers:
-            v.params.set(v.profile.climb_speed_param, 5.0 / v.profile.climb_speed_scale)
+        _climb_fast(sitl)
 
-    result = await fly_embedded(
-        sc,
-        resolve_policy("heuristic", sc),
-        seed=3,
-        speedup=LOCKSTEP,
-        autopilot="px4",
-        config=_config(takeoff=True, deployment_seed=3),
-        grounded=True,
-        on_start=start,
-    )
+    result = await _fly_takeoff(sc, "px4", start)
     v1 = seen["sitl"].vehicle(1)
     assert v1.counters.arms_refused >= 2, v1.counters
     assert any(e.kind == "armed" and e.sysid == 1 for e in result.events), result.reason
@@ -225,19 +235,9 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
         seen["armed"] = [v.armed for v in sitl.pursuers]
         # Pursuer 1 was parked 30 m east of its spot: it must fly there, not only climb.
         sitl.world.p_pos[0, 0, 0] += 30.0
-        for v in sitl.pursuers:  # climbing at 5 m/s (as a user may set it): a short test
-            v.params.set(v.profile.climb_speed_param, 5.0 / v.profile.climb_speed_scale)
+        _climb_fast(sitl)
 
-    result = await fly_embedded(
-        sc,
-        resolve_policy("heuristic", sc),
-        seed=3,
-        speedup=LOCKSTEP,
-        autopilot=autopilot,  # type: ignore[arg-type]
-        config=_config(takeoff=True, deployment_seed=3),
-        grounded=True,
-        on_start=start,
-    )
+    result = await _fly_takeoff(sc, autopilot, start)
     sitl = seen["sitl"]
     assert seen["start_z"] == [sc.arena.alt_min_m] * 3 and seen["armed"] == [False] * 3
     # Judged to an end (which one depends on the policy and timing, not on the take-off).

@@ -43,6 +43,7 @@ from swarmctl.errors import (
 from swarmctl.link import LinkEvent
 from swarmctl.protocol import (
     MAV_PARAM_TYPE_INT32,
+    MAV_RESULT_TEMPORARILY_REJECTED,
     arm,
     disarm,
     read_param,
@@ -55,8 +56,6 @@ from swarmctl.vehicle_clock import VehicleClock
 __all__ = ["Engagement", "run_engagement"]
 
 log = logging.getLogger(__name__)
-
-MAV_RESULT_TEMPORARILY_REJECTED = 1
 
 
 class Engagement:
