@@ -174,10 +174,14 @@ class HeuristicPursuer:
         los = los / torch.linalg.vector_norm(los, dim=-1, keepdim=True).clamp_min(1e-9)
         v_des = self.limits.v_max_m_s * los
         if self.drag is None:
-            return velocity_to_action(state.p_vel, v_des, self.gain_1_s, self.limits)
+            return velocity_to_action(
+                state.p_vel, v_des, self.gain_1_s, self.limits, vertical_priority=True
+            )
         # The loop's acceleration gain (v_des - v) plus k |v| v, as a velocity target.
         v_des = v_des + self.drag.observe(state) / self.gain_1_s
-        action = velocity_to_action(state.p_vel, v_des, self.gain_1_s, self.limits)
+        action = velocity_to_action(
+            state.p_vel, v_des, self.gain_1_s, self.limits, vertical_priority=True
+        )
         self.drag.commanded(action)
         return action
 
@@ -219,4 +223,6 @@ class InterceptPursuer:
         tau = tau.clamp(0.0, self.horizon_s)
         aim = r + e_vel * tau.unsqueeze(-1)
         aim = aim / torch.linalg.vector_norm(aim, dim=-1, keepdim=True).clamp_min(1e-9)
-        return velocity_to_action(state.p_vel, v_p * aim, self.gain_1_s, self.limits)
+        return velocity_to_action(
+            state.p_vel, v_p * aim, self.gain_1_s, self.limits, vertical_priority=True
+        )

@@ -162,23 +162,42 @@ def step_point_mass(
 
 
 def velocity_to_action(
-    vel: torch.Tensor, vel_des: torch.Tensor, gain_1_s: float | torch.Tensor, limits: VehicleLimits
+    vel: torch.Tensor,
+    vel_des: torch.Tensor,
+    gain_1_s: float | torch.Tensor,
+    limits: VehicleLimits,
+    *,
+    vertical_priority: bool = False,
 ) -> torch.Tensor:
     """A velocity loop: the action whose thrust tracks ``vel_des``.
 
     Desired acceleration ``k (v_des - v)`` plus gravity compensation gives the thrust
     vector in units of g; its norm is the load factor, its direction the action angles,
     both clamped to the vehicle's limits. The evader and the rule-based pursuer fly with it.
+
+    When the tilt limit clamps the direction, ``vertical_priority`` picks what gives:
+
+    - ``False`` (the frozen world's evaders, calibrated with it): the load factor keeps
+      at least the demanded norm, so a demand beyond the tilt limit (a hard turn, a
+      steep dive) is flown as a climb at the limit's elevation;
+    - ``True`` (the pursuers): the load factor keeps the demanded *vertical* component
+      and the horizontal one gives, as ArduPilot's and PX4's position controllers
+      saturate (altitude before speed: PX4 ``PositionControl`` limits the horizontal
+      thrust to what the tilt leaves; ArduPilot's ``AC_PosControl`` the lean angle); a
+      descent demand beyond free fall gives zero thrust, never a climb.
     """
     thrust = gain_1_s * (vel_des - vel) / GRAVITY_M_S2
     thrust[..., 2] += 1.0
     norm = torch.linalg.vector_norm(thrust, dim=-1).clamp_min(1e-9)
-    theta = torch.asin((thrust[..., 2] / norm).clamp(-1.0, 1.0))
+    theta_des = torch.asin((thrust[..., 2] / norm).clamp(-1.0, 1.0))
     psi = torch.atan2(thrust[..., 1], thrust[..., 0])
     bounds = limits.bounds
-    theta = theta.clamp(bounds.theta_min_rad, bounds.theta_max_rad)
-    # With the tilt clamped, keep the vertical component: climb authority beats speed.
-    n = torch.maximum(norm, thrust[..., 2] / torch.sin(theta).clamp_min(1e-6))
+    theta = theta_des.clamp(bounds.theta_min_rad, bounds.theta_max_rad)
+    vertical_n = thrust[..., 2] / torch.sin(theta).clamp_min(1e-6)
+    if vertical_priority:
+        n = torch.where(theta_des < bounds.theta_min_rad, vertical_n, norm)
+    else:
+        n = torch.maximum(norm, vertical_n)
     n = n.clamp(0.0, bounds.n_max)
     return torch.stack((theta, psi, n), dim=-1)
 

@@ -81,6 +81,33 @@ def test_tilted_thrust_accelerates_along_its_azimuth_and_speed_is_limited() -> N
     assert abs(pos[0, 0, 2].item() - 100.0) < 10.0  # the attitude lag costs a little height
 
 
+def test_vertical_priority_keeps_the_demanded_climb_when_the_tilt_limit_clamps() -> None:
+    """Beyond the tilt limit the pursuers' loop (``vertical_priority``) gives up horizontal
+    thrust, never height: a hard horizontal demand holds altitude and a steep descent
+    demand cuts thrust, where the frozen evaders' loop keeps the norm and climbs."""
+    limits = VehicleLimits(20.0, 2.0, math.radians(50), 0.2, 0.0)
+    theta_min = math.pi / 2 - math.radians(50)
+    still = torch.zeros(1, 1, 3)
+
+    def vertical_g(act: torch.Tensor) -> float:
+        return (act[0, 0, 2] * torch.sin(act[0, 0, 0])).item()
+
+    hard_turn = torch.tensor([[[20.0, 0.0, 0.0]]])  # 3 g horizontally at gain 1.5
+    dive = torch.tensor([[[20.0, 0.0, -15.0]]])  # and 1.3 g down: beyond free fall
+    for demand, want_g in ((hard_turn, 1.0), (dive, 0.0)):
+        prio = velocity_to_action(still, demand, 1.5, limits, vertical_priority=True)
+        frozen = velocity_to_action(still, demand, 1.5, limits)
+        assert prio[0, 0, 0].item() == pytest.approx(theta_min, abs=1e-6)
+        assert vertical_g(prio) == pytest.approx(want_g, abs=1e-5)
+        assert vertical_g(frozen) > 1.2  # the norm at the limit's elevation: a climb
+    # Within the tilt limit both loops fly the same action.
+    gentle = torch.tensor([[[3.0, 1.0, 0.5]]])
+    assert torch.equal(
+        velocity_to_action(still, gentle, 1.5, limits, vertical_priority=True),
+        velocity_to_action(still, gentle, 1.5, limits),
+    )
+
+
 def test_load_factor_is_clamped_to_n_max() -> None:
     limits = VehicleLimits(200.0, 2.0, math.radians(50), 0.01, 0.0)
     act = torch.tensor([[[math.pi / 2, 0.0, 9.0]]])
