@@ -123,6 +123,32 @@ async def test_no_position_before_the_ekf_is_ready_and_no_arming() -> None:
         assert await gcs.command(1, arm, 1) == mavlink.MAV_RESULT_ACCEPTED
 
 
+async def test_each_autopilot_reports_its_own_estimator_message() -> None:
+    """PX4 streams ESTIMATOR_STATUS unasked (1 Hz, an onboard link) with EKF2's flags:
+    constant-position mode while at rest on the ground, as a stock PX4 reports 0x03ff, and
+    not in flight; it has no EKF_STATUS_REPORT (FAILED). ArduPilot has no
+    ESTIMATOR_STATUS (DENIED)."""
+    est = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+    const_pos = mavlink.ESTIMATOR_CONST_POS_MODE
+    async with open_fleet(speedup=RATE_SPEEDUP, autopilot="px4", grounded=True) as (sitl, gcs):
+        grounded = await gcs.recv_until(
+            lambda m: m.get_type() == "ESTIMATOR_STATUS" and m.get_srcSystem() == 1, 30.0
+        )
+        assert grounded.flags == 0x03FF  # what PX4 SIH reported at rest
+        assert await gcs.command(1, INTERVAL, EKF, 500_000) == mavlink.MAV_RESULT_FAILED
+        assert await gcs.command(1, INTERVAL, est, 200_000) == mavlink.MAV_RESULT_ACCEPTED
+    async with open_fleet(speedup=RATE_SPEEDUP, autopilot="px4") as (sitl, gcs):  # in flight
+        flying = await gcs.recv_until(
+            lambda m: m.get_type() == "ESTIMATOR_STATUS" and m.get_srcSystem() == 1, 30.0
+        )
+        assert not flying.flags & const_pos
+        assert flying.flags & mavlink.ESTIMATOR_PRED_POS_HORIZ_ABS
+    async with open_fleet(**STOCK) as (sitl, gcs):
+        assert await gcs.command(2, INTERVAL, est, 500_000) == mavlink.MAV_RESULT_DENIED
+        assert await gcs.command(2, INTERVAL, EKF, 500_000) == mavlink.MAV_RESULT_ACCEPTED
+        assert est not in sitl.vehicle(2).streams
+
+
 async def test_parameters_under_their_2025_names() -> None:
     async with open_fleet(**STOCK) as (sitl, gcs):
         pursuer = sitl.scenario.pursuer

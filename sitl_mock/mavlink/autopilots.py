@@ -74,6 +74,24 @@ class AutopilotProfile:
     # profile streams at once and reports a position from boot (0 s).
     cold_boot_ekf_s: float
     tilt_param: str  # the tilt limit a ground station reads (ATC_ANGLE_MAX, MPC_TILTMAX_AIR)
+    # The estimator's report: PX4 streams ESTIMATOR_STATUS (1 Hz on an onboard link,
+    # mavlink_main.cpp MAVLINK_MODE_ONBOARD) and has no EKF_STATUS_REPORT; ArduPilot has
+    # EKF_STATUS_REPORT (in its EXTRA3 group) and no ESTIMATOR_STATUS.
+    estimator_msg_id: int
+    # Streams sent unasked besides the mock's defaults, by message name and Hz.
+    extra_rates_hz: tuple[tuple[str, float], ...]
+    # SET_MESSAGE_INTERVAL / REQUEST_MESSAGE naming a message this autopilot has no stream
+    # for: PX4 answers FAILED (MavlinkReceiver::set_message_interval finds no stream),
+    # ArduPilot DENIED (GCS_MAVLINK::set_message_interval: "No ap_message for mavlink id").
+    unknown_stream_result: int
+
+    @property
+    def unstreamable(self) -> frozenset[int]:
+        """Message ids the mock can build that this autopilot does not send."""
+        return frozenset(
+            {mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS}
+            - {self.estimator_msg_id}
+        )
 
     def mode_named(self, name: str) -> FlightMode:
         for m in self.modes:
@@ -174,6 +192,9 @@ PX4 = AutopilotProfile(
     climb_speed_scale=1.0,
     cold_boot_ekf_s=0.0,
     tilt_param="MPC_TILTMAX_AIR",
+    estimator_msg_id=mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+    extra_rates_hz=(("ESTIMATOR_STATUS", 1.0),),
+    unknown_stream_result=mavlink.MAV_RESULT_FAILED,
 )
 
 ARDUPILOT = AutopilotProfile(
@@ -212,6 +233,9 @@ ARDUPILOT = AutopilotProfile(
     climb_speed_scale=0.01,
     cold_boot_ekf_s=40.0,
     tilt_param="ATC_ANGLE_MAX",
+    estimator_msg_id=mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    extra_rates_hz=(),
+    unknown_stream_result=mavlink.MAV_RESULT_DENIED,
 )
 
 

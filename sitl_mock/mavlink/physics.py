@@ -143,4 +143,3 @@ def free_flight(world: BatchedWorld, action: torch.Tensor, band_m: tuple[float, 
     w.p_pos, w.p_vel, w.p_dir, w.p_yaw = w.pursuer_step(
         w.p_pos, w.p_vel, w.p_dir, w.p_yaw, action, w.p_limits, w.dt_s, band_m, None
     )
-

@@ -29,7 +29,7 @@ from sitl_mock.mavlink.errors import SitlConfigError
 from sitl_mock.mavlink.params import ParamStore
 from sitl_mock.mavlink.physics import Demand
 from sitl_mock.mavlink.streams import StreamPolicy, request_data_stream
-from sitl_mock.mavlink.telemetry import EKF_FLAGS_ALIGNING, POSITION_MESSAGES, ekf_status_report
+from sitl_mock.mavlink.telemetry import ESTIMATOR_REPORTS, POSITION_MESSAGES, estimator_report
 from sitl_mock.mavlink.vehicle import CommandResult, Reply, SimVehicle
 from swarmcore.frames import geodetic_to_enu
 from swarmcore.scenario import OriginConfig
@@ -119,6 +119,8 @@ class PursuerVehicle(SimVehicle):
     ) -> None:
         super().__init__(system_id, index, stream_rates_hz, streams)
         self.profile = profile
+        self.unstreamable = profile.unstreamable
+        self.unknown_stream_result = profile.unknown_stream_result
         self.params = ParamStore(
             profile.params(system_id, hover_thrust, tilt_max_deg),
             bytewise_ints=profile.bytewise_int_params,
@@ -180,16 +182,18 @@ class PursuerVehicle(SimVehicle):
 
     def stream_message(self, msg_id: int, t_s: float) -> mavlink.MAVLink_message | None:
         """As every vehicle's, but nothing positional before the EKF is ready, and an
-        EKF_STATUS_REPORT that says how far it has got."""
-        if self.ekf_ready(t_s):
-            return super().stream_message(msg_id, t_s)
-        if msg_id in POSITION_MESSAGES:
-            return None
-        if msg_id == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
-            # Uninitialised for the first few seconds (IMU alignment), then attitude and
-            # height only, without GPS aiding, until the position is ready.
+        estimator report (EKF_STATUS_REPORT, ESTIMATOR_STATUS) that says how far it has
+        got; PX4's says constant-position mode while the vehicle rests on the ground."""
+        if msg_id in ESTIMATOR_REPORTS:
+            # Uninitialised for the first few seconds (IMU alignment), then aligning until
+            # the position is ready.
             aligning = t_s >= min(EKF_ALIGN_S, 0.5 * self.ekf_boot_s)
-            return ekf_status_report(EKF_FLAGS_ALIGNING if aligning else mavlink.EKF_UNINITIALIZED)
+            ready = self.ekf_ready(t_s)
+            return estimator_report(
+                msg_id, t_s, ready=ready, aligning=aligning, at_rest=self.landed
+            )
+        if not self.ekf_ready(t_s) and msg_id in POSITION_MESSAGES:
+            return None
         return super().stream_message(msg_id, t_s)
 
     @property

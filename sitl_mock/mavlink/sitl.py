@@ -168,7 +168,12 @@ class MockSitl:
             raise SitlConfigError("gcs_bind_port", gcs_bind_port, "not a UDP port")
         policy, boot_s = boot_options(self.profile, streams, ekf_boot_s)
         p_rates = rates_by_id(
-            {**DEFAULT_PURSUER_RATES_HZ, **(pursuer_rates_hz or {})}, "pursuer_rates_hz"
+            {
+                **DEFAULT_PURSUER_RATES_HZ,
+                **dict(self.profile.extra_rates_hz),
+                **(pursuer_rates_hz or {}),
+            },
+            "pursuer_rates_hz",
         )
         e_rates = rates_by_id(
             {**DEFAULT_EVADER_RATES_HZ, **(evader_rates_hz or {})}, "evader_rates_hz"

@@ -164,9 +164,52 @@ EKF_FLAGS_ALIGNING = (
 )
 
 
+# PX4's ESTIMATOR_STATUS flags (ESTIMATOR_STATUS_FLAGS, the same bits), as EKF2's
+# Ekf::get_ekf_soln_status() sets them with GNSS fused: the ready set plus a valid height
+# above ground; at rest it also reports CONST_POS_MODE (``vehicle_at_rest`` counts), so a
+# stock PX4 on the ground reports 0x03ff.
+PX4_ESTIMATOR_FLAGS_FLYING = EKF_FLAGS_READY | mavlink.ESTIMATOR_POS_VERT_AGL
+PX4_ESTIMATOR_FLAGS_AT_REST = PX4_ESTIMATOR_FLAGS_FLYING | mavlink.ESTIMATOR_CONST_POS_MODE
+
+
+def estimator_status(flags: int, t_s: float) -> mavlink.MAVLink_message:
+    """ESTIMATOR_STATUS (PX4) with ``flags``; test ratios of a healthy filter."""
+    return mavlink.MAVLink_estimator_status_message(
+        int(t_s * 1e6), flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8
+    )
+
+
+def estimator_flying(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
+    del s
+    return estimator_status(PX4_ESTIMATOR_FLAGS_FLYING, t_s)
+
+
 def ekf_status_report(flags: int) -> mavlink.MAVLink_message:
     """EKF_STATUS_REPORT with ``flags`` (small variances: a healthy filter)."""
     return mavlink.MAVLink_ekf_status_report_message(flags, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0)
+
+
+#: The estimator's reports: ArduPilot's EKF_STATUS_REPORT, PX4's ESTIMATOR_STATUS.
+ESTIMATOR_REPORTS = frozenset(
+    {mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS}
+)
+
+
+def estimator_report(
+    msg_id: int, t_s: float, *, ready: bool, aligning: bool, at_rest: bool
+) -> mavlink.MAVLink_message:
+    """The estimator's report ``msg_id`` (one of :data:`ESTIMATOR_REPORTS`): uninitialised,
+    then ``aligning`` (attitude and height only, no GPS aiding), then ``ready``; PX4's
+    says constant-position mode while the vehicle is ``at_rest``."""
+    if ready:
+        flags = EKF_FLAGS_READY
+        if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+            flags = PX4_ESTIMATOR_FLAGS_AT_REST if at_rest else PX4_ESTIMATOR_FLAGS_FLYING
+    else:
+        flags = EKF_FLAGS_ALIGNING if aligning else mavlink.EKF_UNINITIALIZED
+    if msg_id == mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS:
+        return estimator_status(flags, t_s)
+    return ekf_status_report(flags)
 
 
 def ekf_ready_report(s: Snapshot, t_s: float) -> mavlink.MAVLink_message:
@@ -189,6 +232,7 @@ STREAMABLE = {
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: extended_sys_state,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: home_position,
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: ekf_ready_report,
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: estimator_flying,
     mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: system_time,
 }
 #: What a vehicle reports only once its EKF has a position (and home).

@@ -105,6 +105,10 @@ class SimVehicle:
         # What telemetry reports when it differs from the truth (a GPS glitch fault).
         self.reported: Snapshot | None = None
         self.streams: dict[int, Stream] = streams_from_rates(stream_rates_hz, policy)
+        # Messages the mock could build that this vehicle's autopilot has no stream for,
+        # and how it refuses a request for one (a profile sets both).
+        self.unstreamable: frozenset[int] = frozenset()
+        self.unknown_stream_result = mavlink.MAV_RESULT_DENIED
         self.t0_s = 0.0  # the clock's time at boot (time_boot_ms counts from here)
         self.params = ParamStore([], bytewise_ints=False)
         self._warned: set[str] = set()
@@ -282,7 +286,9 @@ class SimVehicle:
     def _one_shot(self, msg_id: int, now_s: float) -> mavlink.MAVLink_message | None:
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return self.autopilot_version()
-        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT or msg_id in STREAMABLE:
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT or (
+            msg_id in STREAMABLE and msg_id not in self.unstreamable
+        ):
             return self.stream_message(msg_id, now_s - self.t0_s)
         return None
 
@@ -295,6 +301,8 @@ class SimVehicle:
         return mavlink.MAV_RESULT_ACCEPTED, [msg]
 
     def _cmd_set_interval(self, p: list[float], now_s: float) -> CommandResult:
+        if math.isfinite(p[0]) and int(p[0]) in self.unstreamable:
+            return self.unknown_stream_result, []
         return set_message_interval(self.streams, p[0], p[1], now_s), []
 
     def _cmd_get_interval(self, p: list[float], now_s: float) -> CommandResult:
