@@ -75,6 +75,7 @@ GCS_SYSID = 255
 GCS_COMPID = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
 RCVBUF_BYTES = 4 << 20
 
+
 @dataclass(frozen=True)
 class LinkEvent:
     """What happened to a stream connection: ``disconnected`` (``reason`` says why),
@@ -196,7 +197,7 @@ class MavLink:
         self._protocol: _StreamProtocol | None = None
         self._peers: dict[Address, float] = {}  # address -> last receive (monotonic)
         self._default_peer: Address | None = None
-        self._warned_ids: set[int] = set()
+        self._warned_ids: set[str] = set()
         self.local_address: Address | None = None
         self.closed = asyncio.Event()
 
@@ -426,9 +427,12 @@ class MavLink:
                 continue
             if mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
                 st.unknown_ids += 1
-                if msg.id not in self._warned_ids:
-                    self._warned_ids.add(msg.id)
-                    log.warning("%s: unknown MAVLink message id %d (ignored)", self.url, msg.id)
+                # pymavlink's MAVLink_unknown keeps the id only in its name, UNKNOWN_<id>
+                # (its ``id`` is the class's 0).
+                unknown_id = msg.get_type().removeprefix("UNKNOWN_")
+                if unknown_id not in self._warned_ids:
+                    self._warned_ids.add(unknown_id)
+                    log.warning("%s: unknown MAVLink message id %s (ignored)", self.url, unknown_id)
                 continue
             if self.verifier is not None and not self._signed_ok(msg):
                 continue

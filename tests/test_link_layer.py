@@ -51,7 +51,9 @@ def test_url_parsing() -> None:
         assert bad in str(err.value)
 
 
-async def test_udpin_decodes_counts_garbage_and_replies_to_sender() -> None:
+async def test_udpin_decodes_counts_garbage_and_replies_to_sender(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     coll = _Collector()
     async with MavLink("udpin:127.0.0.1:0", coll) as link:
         assert link.local_address is not None
@@ -80,6 +82,8 @@ async def test_udpin_decodes_counts_garbage_and_replies_to_sender() -> None:
             assert st.bad_crc == 1
             assert st.garbage >= 2
             assert st.unknown_ids == 1
+            # The warning names the frame's id (pymavlink's MAVLink_unknown.id reads 0).
+            assert f"unknown MAVLink message id {0xABCDE} (ignored)" in caplog.text
             assert all(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 7 for m, _ in coll.msgs)
             # Replies go to the sender's address.
             peer = coll.msgs[0][1]
