@@ -177,8 +177,10 @@ def fly(
                     "episodes": episodes,
                     "seed": seed,
                     "jobs": jobs,
-                    "complete": len({r.get("cell") for _, rs in done for r in rs})
-                    == (len(TRANSFER) if part == "transfer" else len(CELLS))
+                    # Every policy in every cell (a re-flown policy's rows do not
+                    # complete a cell another policy was never flown in).
+                    "complete": {(r.get("cell"), _policy_of(r)) for _, rs in done for r in rs}
+                    >= {(c, p) for c in range(len(CELLS)) for p in POLICIES}
                     if part != "transfer"
                     else len(done) == len(fs),
                     "cpu_s": round(sum(w for w, _ in done), 1),

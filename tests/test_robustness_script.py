@@ -67,3 +67,22 @@ def test_one_policy_is_reflown_beside_the_saved_rows(robustness, tmp_path: Path)
         robustness.fly(["transfer"], 4, 5, 1, policies=("heuristic",))
     with pytest.raises(SystemExit, match="3v1-fan"):
         robustness.fly(["3v1-fan"], 3, 5, 1, policies=("heuristic",))
+
+
+def test_a_part_is_complete_only_with_every_policy_in_every_cell(
+    robustness, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    robustness.CELLS = robustness.CELLS[:2]  # point mass: threat, straight
+    robustness.ORDER = tuple(i for i in robustness.ORDER if i < 2)
+    robustness.fly(["3v1-fan"], 3, 5, 1)
+    path = tmp_path / "3v1-fan.json"
+    saved = json.loads(path.read_text())
+    assert saved["complete"] and len(saved["rows"]) == 2 * len(robustness.POLICIES)
+    # A part whose BRNN never flew one cell stays incomplete when another policy's rows
+    # are re-flown, though every cell then has rows.
+    saved["rows"] = [r for r in saved["rows"] if not (r["cell"] == 1 and r["policy"] == "brnn")]
+    path.write_text(json.dumps(saved))
+    robustness.fly(["3v1-fan"], 3, 5, 1, policies=("heuristic",))
+    again = json.loads(path.read_text())
+    assert {r["cell"] for r in again["rows"]} == {0, 1}
+    assert not again["complete"]
