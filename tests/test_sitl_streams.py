@@ -4,7 +4,10 @@ autopilots do them (``MockSitl(streams="on-request", ekf_boot_s=...)``).
 Rates are measured on the mock's simulated clock (``time_boot_ms`` of the messages),
 never on the wall clock; every wait is a condition (a number of messages), not a sleep.
 The rate tests run the mock at real time (``RATE_SPEEDUP``): a loaded host then still
-sends every message on its slot (at speedup 5 a starved process sends late ones).
+sends every message on its slot (at speedup 5 a starved process sends late ones). They
+also let the mock catch up after any stall (``no_stream_drops``): by default it drops the
+slots of a stall longer than half a second, and on a host loaded enough to stall it that
+long the measured rate would then be the host's, not the one requested.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from conftest import open_fleet
 from sitl_helpers import Gcs
 
 from sitl_mock.mavlink import MockSitl, SitlConfigError
+from sitl_mock.mavlink import sitl as sitl_module
 from sitl_mock.mavlink.dialect import mavlink
 from swarmcore import load_scenario
 
@@ -27,6 +31,12 @@ EKF = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
 EKF_POS = mavlink.EKF_POS_HORIZ_ABS
 RATE_SPEEDUP = 1.0
 STOCK = {"autopilot": "ardupilot", "streams": "on-request", "ekf_boot_s": 0.0}
+
+
+@pytest.fixture
+def no_stream_drops(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every slot is sent, late if the host stalled the mock (none dropped)."""
+    monkeypatch.setattr(sitl_module, "STREAM_CATCHUP_S", 3600.0)
 
 
 async def gather(gcs: Gcs, sysid: int, kind: str, n: int, timeout_s: float = 30.0) -> list[Any]:
@@ -55,6 +65,7 @@ async def read_param(gcs: Gcs, sysid: int, name: str) -> Any:
     )
 
 
+@pytest.mark.usefixtures("no_stream_drops")
 async def test_ardupilot_sends_only_heartbeats_until_asked_then_the_requested_rate() -> None:
     async with open_fleet(speedup=RATE_SPEEDUP, **STOCK) as (_, gcs):
         quiet = await gather(gcs, 2, "HEARTBEAT", 3)  # two seconds of simulated time
@@ -76,6 +87,7 @@ async def test_ardupilot_sends_only_heartbeats_until_asked_then_the_requested_ra
         assert {m.get_type() for m in after[first:]} == {"HEARTBEAT"}  # (one in flight)
 
 
+@pytest.mark.usefixtures("no_stream_drops")
 async def test_request_data_stream_sets_a_group_and_its_mavn_rate() -> None:
     async with open_fleet(speedup=RATE_SPEEDUP, **STOCK) as (sitl, gcs):
         gcs.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 1)
@@ -89,6 +101,7 @@ async def test_request_data_stream_sets_a_group_and_its_mavn_rate() -> None:
         assert sitl.vehicle(1).streams[GPI].period_s is None
 
 
+@pytest.mark.usefixtures("no_stream_drops")
 async def test_px4_streams_unasked_and_honours_set_message_interval() -> None:
     async with open_fleet(speedup=RATE_SPEEDUP, autopilot="px4") as (_, gcs):
         got = await gather(gcs, 1, "GLOBAL_POSITION_INT", 12)
