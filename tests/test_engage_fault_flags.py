@@ -44,7 +44,7 @@ def test_signed_engagement_with_a_dead_link_end_to_end(tmp_path: Path) -> None:
     key.write_text(KEY_HEX + "\n")
     sc = load_scenario("3v1-triangle")
     text = sc.to_toml().replace("radius_m = 25.0", "radius_m = 0.01")
-    text = text.replace("max_time_s = 120.0", "max_time_s = 20.0").replace(
+    text = text.replace("max_time_s = 120.0", "max_time_s = 30.0").replace(
         'name = "3v1-triangle"', 'name = "no-capture"'
     )
     path = tmp_path / "no-capture.toml"
@@ -64,7 +64,8 @@ def test_signed_engagement_with_a_dead_link_end_to_end(tmp_path: Path) -> None:
             str(key),
             "--kill-vehicle",
             # in the mock's time: after the start-up (streams, boot wait, switch-in: about
-            # 9 s here, 14 s when a HOME_POSITION is lost) and before the 20 s are up
+            # 1 s here, up to 14 s when a HOME_POSITION is lost), and early enough that the
+            # vehicle rejoins (about 2 s after its link is back) before the 30 s are up
             "3@16-22",
             "--loss",
             "5",

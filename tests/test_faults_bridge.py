@@ -198,7 +198,9 @@ async def test_an_overrunning_tick_is_counted_and_the_next_starts_on_schedule() 
     ks = [(t - t0) / period_s for t in starts]
     gaps = np.diff(starts)
     assert (gaps > 0.5 * period_s).all(), gaps
-    assert max(ks) >= len(starts) + 1  # deadlines were skipped, not made up for
+    # Deadlines were skipped, not made up for. Rounded: the first tick may itself start a
+    # little after its slot (here 0.04 of a period on a loaded host), which shifts every k.
+    assert round(max(ks)) >= len(starts) + 1
     # The tick after the slow one waited for its grid slot instead of starting at once.
     slow_end = starts[4] + 2.6 * period_s
     after = next(t for t in starts if t > starts[4])
