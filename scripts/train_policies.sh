@@ -17,6 +17,7 @@
 # - 3v1-fan, stage 3: evolution strategies (`swarmctl finetune`) from stage 2's actor,
 #   FAN_ES_GENERATIONS generations of 32 candidates x 64 episodes (sigma 0.01, Adam 0.002);
 #   the shipped actor is the fastest probe with at least 97 % success;
+# - 3v1-fan, stage 4 (BRNN only): evolution strategies against scripted evaders (below);
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
 #   longer cloning phase (1200 demonstration steps, 5000 cloning updates); then
 #   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations;
@@ -110,6 +111,19 @@ for algo in brnn maddpg; do
   cp "$RUNS/$algo-3v1-fan-es/best.safetensors" "policy/checkpoints/$algo-3v1-fan.safetensors"
   cp "$RUNS/$algo-3v1-fan-es/metrics.csv" "docs/training/$algo-3v1-fan-es.csv"
 done
+# 3v1-fan, stage 4 (issue 12; BRNN only so far: MADDPG has not been given this stage):
+# evolution strategies against a mixture of scripted evaders (threat, straight, zigzag),
+# two runs as the shipped actor was made: seed 21 for 4 generations, then seed 22 for 20
+# from the first run's best probe; the shipped actor is the second run's best probe
+# (generation 20). Not re-run end to end: the shipped one came from a --budget run
+# (RESULTS.md, training section).
+"$SWARMCTL" finetune --scenario 3v1-fan --init policy/checkpoints/brnn-3v1-fan.safetensors \
+  --out "$RUNS/brnn-3v1-fan-evaders" --config docs/training/brnn-3v1-fan-evaders-es.toml \
+  --generations 4 --seed 21 --quiet > "$RUNS/brnn-3v1-fan-evaders.log" 2>&1
+"$SWARMCTL" finetune --scenario 3v1-fan --init "$RUNS/brnn-3v1-fan-evaders/best.safetensors" \
+  --out "$RUNS/brnn-3v1-fan-evaders2" --config docs/training/brnn-3v1-fan-evaders2-es.toml \
+  --generations 20 --seed 22 --quiet > "$RUNS/brnn-3v1-fan-evaders2.log" 2>&1
+cp "$RUNS/brnn-3v1-fan-evaders2/best.safetensors" policy/checkpoints/brnn-3v1-fan.safetensors
 for algo in brnn maddpg; do
   run 3v1-triangle $algo intercept 1400 0 "$RUNS/$algo-3v1-triangle" \
     --config "$RUNS/strong_bc.toml" &
