@@ -2,8 +2,10 @@
 at full speed.
 
 "At full speed" is a velocity command of ``v_max`` along the line of sight, flown by the
-same velocity loop the evaders use (``swarmcore.kinematics.velocity_to_action``): no
-lead, no coordination, no role assignment. That naivety is what the learned policies are
+velocity loop the evaders use (``swarmcore.kinematics.velocity_to_action``), in its
+vertical-priority form: at the tilt limit the demanded vertical thrust is kept and the
+horizontal gives, as an autopilot's position controller saturates. No lead, no
+coordination, no role assignment. That naivety is what the learned policies are
 measured against.
 
 On a real airframe drag sets the top speed, and a proportional velocity loop settles where
