@@ -52,7 +52,7 @@ def finetune_cmd(
     random numbers); the fastest greedy probe with at least min_success (0.97) lands in
     OUT/best.safetensors with the starting checkpoint's metadata and an "es" stage.
     With --ray each generation's candidates are cut into one slice per worker.
-    A mixture of evaders: an [evaders] table in --config (scripted strategy = weight,
+    A mixture of evaders: an \\[evaders] table in --config (scripted strategy = weight,
     e.g. threat = 1, zigzag = 1): each candidate flies its episodes against each, scored
     by the weighted mean; the probe's success is then the worst evader's.
     """
