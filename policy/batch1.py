@@ -20,6 +20,7 @@ missing slots.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -32,27 +33,41 @@ from swarmcore.kinematics import VehicleLimits
 __all__ = ["Batch1Actor", "observations_np", "unit_to_action_np"]
 
 
-def _sorted_slots(raw: np.ndarray, present: np.ndarray, n_slots: int) -> np.ndarray:
-    """:func:`policy.obs._sorted_slots` for one team, on ``raw`` ``(Np, M, 8)`` rows of
-    relative position, distance, relative velocity and presence: nearest first, absent
-    last, zero-padded (absent) to ``n_slots`` rows."""
-    key = np.where(present, raw[..., 3], math.inf)
-    order = np.argsort(key, axis=-1, kind="stable")[:, :n_slots]
-    out = np.take_along_axis(raw, order[..., None], 1)
-    missing = n_slots - order.shape[-1]
-    if missing > 0:
-        out = np.concatenate((out, np.zeros((raw.shape[0], missing, raw.shape[2]))), 1)
-    return out
+class _Layout:
+    """What :func:`observations_np` keeps per team size and slot count.
+
+    The observation reads one table of entities: the pursuers (the allies; self is
+    among them, never present), then absent padding so that the group has at least its
+    ``n_ally`` slots, then the evaders and their padding. Absent rows sort last and are
+    masked to zeros, which is what the torch path's zero padding of missing slots is.
+    """
+
+    def __init__(self, n_p: int, n_e: int, n_ally: int, n_evader: int) -> None:
+        pad_a, pad_e = max(0, n_ally - n_p), max(0, n_evader - n_e)
+        self.m_a = n_p + pad_a  # the allies' columns
+        m = self.m_a + n_e + pad_e
+        self.padded = bool(pad_a or pad_e)
+        self.zeros_a, self.zeros_e = np.zeros((pad_a, 3)), np.zeros((pad_e, 3))
+        self.false_a, self.false_e = np.zeros(pad_a, bool), np.zeros(pad_e, bool)
+        self.not_self = np.ones((n_p, m), dtype=bool)
+        self.not_self[:, :n_p] = ~np.eye(n_p, dtype=bool)
+        self.rows = np.arange(n_p)[:, None]
 
 
-def _relative(
-    pos: np.ndarray, vel: np.ndarray, p_pos: np.ndarray, p_vel: np.ndarray, present: np.ndarray
-) -> np.ndarray:
-    """``(Np, M, 8)``: each other's position and distance, velocity, presence from each pursuer."""
-    rel_p = pos[None, :, :] - p_pos[:, None, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", rel_p, rel_p))
-    rel_v = vel[None, :, :] - p_vel[:, None, :]
-    return np.concatenate((rel_p, dist[..., None], rel_v, present[..., None]), -1)
+@functools.lru_cache(maxsize=64)
+def _layout(n_p: int, n_e: int, n_ally: int, n_evader: int) -> _Layout:
+    return _Layout(n_p, n_e, n_ally, n_evader)
+
+
+@functools.lru_cache(maxsize=16)
+def _scales(spec: ObsSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The own block's offset and inverse scale (its last column the constant 1), and
+    an ally slot's inverse scale (presence last, unscaled)."""
+    p, v, a = 1.0 / spec.pos_scale_m, 1.0 / spec.vel_scale_m_s, 1.0 / spec.angle_scale_rad
+    own_off = np.array([0.0, 0.0, spec.alt_mid_m] + [0.0] * 7)
+    own_inv = np.array([p, p, 1.0 / spec.alt_half_m, a, a, v, v, v, p, 1.0])
+    ally_inv = np.array([p] * 4 + [v] * 3 + [1.0])
+    return own_off, own_inv, ally_inv
 
 
 def observations_np(
@@ -65,64 +80,88 @@ def observations_np(
     e_active: np.ndarray,
     spec: ObsSpec,
 ) -> np.ndarray:
-    """``(Np, F)`` float64 observations of one team: :func:`policy.obs.build_observations`."""
+    """``(Np, F)`` float64 observations of one team: :func:`policy.obs.build_observations`.
+
+    Written for numpy's per-call cost, which is all of its time at this size: one
+    entity table, one relative-state array, one gather of the sorted slots, every block
+    written into the output in place (some 40 numpy calls, where a call is a few
+    microseconds).
+    """
     n_p = p_pos.shape[0]
-    pos_s, vel_s = spec.pos_scale_m, spec.vel_scale_m_s
-    radial = np.sqrt(p_pos[:, 0] ** 2 + p_pos[:, 1] ** 2)[:, None]
-    own = np.concatenate((p_pos, p_rpy[:, :2], p_vel, radial), 1)
-    own = (own - _own_offset(spec)) / _own_scale(spec)
-    own = np.concatenate((own, np.ones((n_p, 1))), 1)
+    na, nes = spec.n_ally_slots, spec.n_evader_slots
+    lay = _layout(n_p, e_pos.shape[0], na, nes)
+    own_off, own_inv, ally_inv = _scales(spec)
+    if lay.padded:
+        ent_p = np.concatenate((p_pos, lay.zeros_a, e_pos, lay.zeros_e))
+        ent_v = np.concatenate((p_vel, lay.zeros_a, e_vel, lay.zeros_e))
+        ent_ok = np.concatenate((p_active, lay.false_a, e_active, lay.false_e))
+    else:
+        ent_p, ent_v = np.concatenate((p_pos, e_pos)), np.concatenate((p_vel, e_vel))
+        ent_ok = np.concatenate((p_active, e_active))
+    radial = np.hypot(ent_p[:, 0], ent_p[:, 1])
+    present = ent_ok & lay.not_self  # (Np, M): another active pursuer, an active evader
 
-    # Allies: x, y, z, d, vx, vy, vz scaled, then all but "present" masked by it.
-    scale = np.array([pos_s] * 4 + [vel_s] * 3 + [1.0])
-    ally_ok = p_active[None, :] & ~np.eye(n_p, dtype=bool)
-    allies = _sorted_slots(_relative(p_pos, p_vel, p_pos, p_vel, ally_ok), ally_ok,
-                           spec.n_ally_slots)  # fmt: skip
-    allies = (allies / scale * allies[..., 7:]).reshape(n_p, -1)
-
-    e_ok = np.broadcast_to(e_active[None, :], (n_p, e_pos.shape[0]))
-    ev = _sorted_slots(_relative(e_pos, e_vel, p_pos, p_vel, e_ok), e_ok, spec.n_evader_slots)
-    e_rel, e_d, pf = ev[..., :3], ev[..., 3:4], ev[..., 7:]
-    abs_e = e_rel[..., :2] + p_pos[:, None, :2]  # the evader's own position, for its radial
-    e_r = np.sqrt(abs_e[..., 0] ** 2 + abs_e[..., 1] ** 2)[..., None]
-    evaders = np.concatenate(
+    # Every entity from every pursuer: relative position, distance, velocity, presence.
+    raw = np.empty((n_p, ent_p.shape[0], 8))
+    np.subtract(ent_p, p_pos[:, None], out=raw[..., :3])
+    np.subtract(ent_v, p_vel[:, None], out=raw[..., 4:7])
+    rel_p = raw[..., :3]
+    np.sqrt(np.einsum("ijk,ijk->ij", rel_p, rel_p), out=raw[..., 3])
+    raw[..., 7] = present
+    key = np.where(present, raw[..., 3], math.inf)
+    m_a = lay.m_a
+    order = np.concatenate(
         (
-            ev[..., :4] / pos_s,
-            e_rel / np.maximum(e_d, 1e-6),
-            np.exp(-e_d / spec.near_scale_m),
-            ev[..., 4:7] / vel_s,
-            e_r / pos_s,
+            np.argsort(key[:, :m_a], axis=1, kind="stable")[:, :na],
+            np.argsort(key[:, m_a:], axis=1, kind="stable")[:, :nes] + m_a,
         ),
-        -1,
+        1,
     )
-    evaders = np.concatenate((evaders * pf, pf), -1).reshape(n_p, -1)
-    obs = np.concatenate((own, allies, evaders), 1)
-    return obs * p_active[:, None]
+    slots = raw[lay.rows, order]  # (Np, na + nes, 8), nearest first in each group
 
+    obs = np.empty((n_p, spec.n_features))
+    own = obs[:, :10]
+    own[:, :3], own[:, 3:5], own[:, 5:8] = p_pos, p_rpy[:, :2], p_vel
+    own[:, 8], own[:, 9] = radial[:n_p], 1.0
+    own -= own_off
+    own *= own_inv
 
-def _own_offset(spec: ObsSpec) -> np.ndarray:
-    return np.array([0.0, 0.0, spec.alt_mid_m] + [0.0] * 6)
+    allies = obs[:, 10 : 10 + 8 * na].reshape(n_p, na, 8, copy=False)
+    np.multiply(slots[:, :na], ally_inv, out=allies)
+    allies[..., :7] *= allies[..., 7:]
 
-
-def _own_scale(spec: ObsSpec) -> np.ndarray:
-    p, v, a = spec.pos_scale_m, spec.vel_scale_m_s, spec.angle_scale_rad
-    return np.array([p, p, spec.alt_half_m, a, a, v, v, v, p])
+    ev = slots[:, na:]
+    pf, e_d = ev[..., 7:], ev[..., 3:4]
+    evaders = obs[:, 10 + 8 * na :].reshape(n_p, nes, 13, copy=False)
+    np.multiply(ev[..., :4], 1.0 / spec.pos_scale_m, out=evaders[..., :4])
+    np.divide(ev[..., :3], np.maximum(e_d, 1e-6), out=evaders[..., 4:7])
+    np.exp(e_d * (-1.0 / spec.near_scale_m), out=evaders[..., 7:8])
+    np.multiply(ev[..., 4:7], 1.0 / spec.vel_scale_m_s, out=evaders[..., 8:11])
+    np.multiply(radial[order[:, na:]], 1.0 / spec.pos_scale_m, out=evaders[..., 11])
+    evaders[..., :12] *= pf
+    evaders[..., 12:] = pf
+    obs *= p_active[:, None]
+    return obs
 
 
 def unit_to_action_np(unit: np.ndarray, limits: VehicleLimits, head: str) -> np.ndarray:
     """:func:`policy.action_head.unit_to_action` for ``(Np, 3)`` numpy outputs."""
     b = limits.bounds
-    unit = np.clip(unit, -1.0, 1.0)
+    unit = np.minimum(np.maximum(unit, -1.0), 1.0)
     if head == "angles":
         low, high = np.array(b.low()), np.array(b.high())
         return low + 0.5 * (unit + 1.0) * (high - low)
     t = unit * limits.n_max
+    tx, ty = t[:, 0], t[:, 1]
     tz = t[:, 2] + 1.0
-    norm = np.maximum(np.sqrt(t[:, 0] ** 2 + t[:, 1] ** 2 + tz**2), 1e-6)
-    theta = np.clip(np.arcsin(np.clip(tz / norm, -1.0, 1.0)), b.theta_min_rad, b.theta_max_rad)
-    psi = np.arctan2(t[:, 1], t[:, 0])
-    n = np.maximum(norm, tz / np.maximum(np.sin(theta), 1e-6))
-    return np.stack((theta, psi, np.clip(n, b.n_min, b.n_max)), -1)
+    norm = np.maximum(np.hypot(np.hypot(tx, ty), tz), 1e-6)
+    out = np.empty_like(t)
+    theta = np.arcsin(np.minimum(np.maximum(tz / norm, -1.0), 1.0))
+    np.minimum(np.maximum(theta, b.theta_min_rad), b.theta_max_rad, out=out[:, 0])
+    np.arctan2(ty, tx, out=out[:, 1])
+    n = np.maximum(norm, tz / np.maximum(np.sin(out[:, 0]), 1e-6))
+    np.minimum(np.maximum(n, b.n_min), b.n_max, out=out[:, 2])
+    return out
 
 
 def _linears(seq: nn.Module) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -135,15 +174,13 @@ def _linears(seq: nn.Module) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _mlp(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    last = len(layers) - 1
     for k, (w, b) in enumerate(layers):
-        x = x @ w + b
-        if k < len(layers) - 1:
-            x = np.maximum(x, 0.0)
+        x = x @ w
+        x += b
+        if k < last:
+            np.maximum(x, 0.0, out=x)
     return x
-
-
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-x))  # numpy's exp is several times cheaper than its tanh
 
 
 class Batch1Actor:
@@ -154,6 +191,14 @@ class Batch1Actor:
     float32, the torch actor's own precision: weights whose products overflow float32
     give NaN here as in torch (the hot-swap trial inference refuses them), where float64
     would hide it.
+
+    The bidirectional GRU steps both directions at once, its gates laid out
+    ``[r_fwd r_bwd | z_fwd z_bwd | n_fwd n_bwd]`` (``H`` each) so that a step is one
+    product of ``[h_fwd h_bwd 1]`` with a ``(2H + 1, 6H)`` matrix (block diagonal, the
+    recurrent biases its last row) and ten in-place element-wise calls; the backward
+    direction's input gates are read from the reversed sequence. The gates' sigmoid is
+    ``(1 + tanh(x / 2)) / 2``, the halves folded into the weights (exact in binary
+    floating point): one ``tanh`` for both gates of both directions.
     """
 
     def __init__(self, actor: nn.Module) -> None:
@@ -163,47 +208,71 @@ class Batch1Actor:
         gru = net.gru
         if gru.num_layers != 1 or not gru.bidirectional or not gru.batch_first:
             raise ValueError("Batch1Actor: a one-layer bidirectional GRU is expected")
-        self.hidden = int(gru.hidden_size)
+        hd = self.hidden = int(gru.hidden_size)
 
-        def param(name: str) -> np.ndarray:
-            return np.stack(
-                [
-                    getattr(gru, f"{name}_l0{sfx}").detach().float().numpy()
-                    for sfx in ("", "_reverse")
-                ]
-            )
+        def param(name: str, d: int) -> np.ndarray:
+            sfx = "_reverse" if d else ""
+            return getattr(gru, f"{name}_l0{sfx}").detach().float().numpy()
 
-        w_ih = param("weight_ih")  # (2, 3H, in): gates r, z, n
-        self.w_ih = np.concatenate((w_ih[0].T, w_ih[1].T), 1)  # (in, 6H): both directions
-        self.b_ih = param("bias_ih").reshape(-1)
-        w_hh = param("weight_hh")
-        hd = self.hidden
-        # Block diagonal (2H, 6H): one product steps both directions' hidden states.
-        self.w_hh = np.zeros((2 * hd, 6 * hd), dtype=np.float32)
-        self.w_hh[:hd, : 3 * hd] = w_hh[0].T
-        self.w_hh[hd:, 3 * hd :] = w_hh[1].T
-        self.b_hh = param("bias_hh")  # (2, 3H)
+        n_in = int(gru.input_size)
+        self.w_ih = np.zeros((n_in, 6 * hd), dtype=np.float32)
+        self.b_ih = np.zeros(6 * hd, dtype=np.float32)
+        self.w_hh = np.zeros((2 * hd + 1, 6 * hd), dtype=np.float32)
+        for d in (0, 1):  # torch's rows per direction: gates r, z, n of H each
+            w_ih, w_hh = param("weight_ih", d), param("weight_hh", d)
+            b_ih, b_hh = param("bias_ih", d), param("bias_hh", d)
+            for g in range(3):
+                cols = slice((2 * g + d) * hd, (2 * g + d + 1) * hd)
+                rows = slice(g * hd, (g + 1) * hd)
+                # r and z: x / 2 into the tanh; n's recurrent part: r * gh_n is
+                # (1 + tanh) * (gh_n / 2).
+                half_in = np.float32(0.5 if g < 2 else 1.0)
+                self.w_ih[:, cols] = w_ih[rows].T * half_in
+                self.b_ih[cols] = b_ih[rows] * half_in
+                self.w_hh[d * hd : (d + 1) * hd, cols] = w_hh[rows].T * np.float32(0.5)
+                self.w_hh[2 * hd, cols] = b_hh[rows] * np.float32(0.5)
+        self._bwd_gates = np.tile(np.repeat([False, True], hd), 3)  # (6H,)
+        self._bwd_out = np.repeat([False, True], hd)  # (2H,)
 
     def _gru(self, x: np.ndarray) -> np.ndarray:
-        """``(N, 2H)``: both directions' outputs, stepped together (one op for both)."""
+        """``(N, 2H)``: both directions' outputs, stepped together (one product for both)."""
         hd, n = self.hidden, x.shape[0]
-        gi = (x @ self.w_ih + self.b_ih).reshape(n, 2, 3 * hd)  # every step's input gates
-        gi[:, 1] = gi[::-1, 1].copy()  # the reverse direction's step s reads x[n - 1 - s]
-        h = np.zeros((2, hd), dtype=np.float32)
-        out = np.empty((n, 2, hd), dtype=np.float32)
+        g_all = x @ self.w_ih
+        g_all += self.b_ih
+        # Step s: the forward direction reads x[s], the backward one x[n - 1 - s].
+        gi = np.where(self._bwd_gates, g_all[::-1], g_all)
+        gi_rz, gi_n = gi[:, : 4 * hd], gi[:, 4 * hd :]
+        # Row s + 1 of hs is the state after step s; column 2H the constant 1 that
+        # multiplies the recurrent biases.
+        hs = np.zeros((n + 1, 2 * hd + 1), dtype=np.float32)
+        hs[:, -1] = 1.0
+        w_hh = self.w_hh
+        gh = np.empty(6 * hd, dtype=np.float32)
+        gh_rz, gh_n = gh[: 4 * hd], gh[4 * hd :]
+        rz = np.empty(4 * hd, dtype=np.float32)
+        r2, z2 = rz[: 2 * hd], rz[2 * hd :]  # 2 r and 2 z after the += 1
+        t = np.empty(2 * hd, dtype=np.float32)
         for s in range(n):
-            gh = (h.reshape(2 * hd) @ self.w_hh).reshape(2, 3 * hd) + self.b_hh
-            rz = _sigmoid(gi[s, :, : 2 * hd] + gh[:, : 2 * hd])
-            cand = np.tanh(gi[s, :, 2 * hd :] + rz[:, :hd] * gh[:, 2 * hd :])
-            h = cand + rz[:, hd:] * (h - cand)  # (1 - z) n + z h
-            out[s] = h
-        out[:, 1] = out[::-1, 1].copy()
-        return out.reshape(n, 2 * hd)
+            h = hs[s, : 2 * hd]
+            np.matmul(hs[s], w_hh, out=gh)
+            np.add(gi_rz[s], gh_rz, out=rz)
+            np.tanh(rz, out=rz)
+            rz += 1.0
+            gh_n *= r2  # r * gh_n
+            gh_n += gi_n[s]
+            np.tanh(gh_n, out=gh_n)  # the candidate n
+            np.subtract(h, gh_n, out=t)  # h' = (1 - z) n + z h = n + z (h - n)
+            t *= z2
+            t *= 0.5
+            np.add(t, gh_n, out=hs[s + 1, : 2 * hd])
+        out = hs[1:, : 2 * hd]
+        return np.where(self._bwd_out, out[::-1], out)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         # Overflow is ignored: a saturated gate's exp overflows to the right 0, and
         # overflowing weights give inf and NaN, which the caller's checks refuse.
         with np.errstate(over="ignore", invalid="ignore"):
-            h = np.maximum(_mlp(obs.astype(np.float32), self.encoder), 0.0)
+            h = _mlp(obs.astype(np.float32), self.encoder)
+            np.maximum(h, 0.0, out=h)
             comm = self._gru(h)
             return np.tanh(_mlp(np.concatenate((h, comm), 1), self.head))

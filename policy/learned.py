@@ -120,17 +120,17 @@ class LearnedPolicy:
 
     def _act_batch1(self, state: TeamState) -> torch.Tensor:
         def f64(t: torch.Tensor) -> np.ndarray:
-            return t.detach()[0].numpy().astype(np.float64)
+            return t.detach().numpy()[0].astype(np.float64)  # numpy's indexing is cheaper
 
         assert self._batch1 is not None
         obs = observations_np(
             f64(state.p_pos),
             f64(state.p_vel),
             f64(state.p_rpy),
-            state.p_active[0].numpy(),
+            state.p_active.numpy()[0],
             f64(state.e_pos),
             f64(state.e_vel),
-            state.e_active[0].numpy(),
+            state.e_active.numpy()[0],
             self.spec,
         )
         act = unit_to_action_np(self._batch1(obs), self.limits, self.head)
