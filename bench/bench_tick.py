@@ -22,6 +22,7 @@ import argparse
 import asyncio
 import cProfile
 import io
+import os
 import pstats
 import socket
 import statistics
@@ -158,7 +159,10 @@ async def _measure(
         )
         if prof is not None:
             buf = io.StringIO()
-            pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(25)
+            # BENCH_SORT=tottime for the leaves; BENCH_TOP rows (25)
+            stats = pstats.Stats(prof, stream=buf)
+            stats.sort_stats(os.environ.get("BENCH_SORT", "cumulative"))
+            stats.print_stats(int(os.environ.get("BENCH_TOP", "25")))
             out["profile"] = buf.getvalue()
     sink.close()
     return out

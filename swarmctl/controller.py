@@ -215,7 +215,7 @@ class Controller:
         elev = act[:, 0]
         clipped = np.maximum(elev, self._min_elev_rad)
         ratio = np.sin(elev) / np.sin(clipped)
-        act[:, 2] *= np.where(clipped > elev, np.clip(ratio, 0.0, 1.0), 1.0)
+        act[:, 2] *= np.where(clipped > elev, np.minimum(np.maximum(ratio, 0.0), 1.0), 1.0)
         act[:, 0] = clipped
 
     def tilt_limit_deg(self, sysid: int) -> float:
@@ -373,7 +373,7 @@ class Controller:
                     )
             with torch.inference_mode():
                 a = self.fallback.act(state).numpy()
-        return np.clip(a[0].astype(np.float64), self._low, self._high)
+        return np.minimum(np.maximum(a[0].astype(np.float64), self._low), self._high)
 
     def _checked(self, act: Any, state: TeamState) -> tuple[np.ndarray | None, str | None]:
         """``act`` as numpy (one conversion; the checks in numpy, cheaper than torch ops
@@ -404,7 +404,8 @@ class Controller:
         # streaming pursuer outside the team (stale telemetry): it keeps receiving
         # setpoints, so a short telemetry gap does not trip its setpoint-loss failsafe.
         yaw = tel.rpy_enu_rad[0][:, 2]
-        level = np.stack((np.full_like(yaw, math.pi / 2), yaw, np.ones_like(yaw)), -1)
+        level = np.empty((len(yaw), 3))
+        level[:, 0], level[:, 1], level[:, 2] = math.pi / 2, yaw, 1.0
         heading = np.where(np.isnan(self._heading_rad), yaw, self._heading_rad)
         if self.engaged:
             safe = self.safety.apply_np(

@@ -74,6 +74,34 @@ def q_ned_from_thrust_heading(
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def _q_one(elev: float, azim: float, heading: float) -> tuple[float, float, float, float]:
+    """:func:`q_ned_from_thrust_heading` of one action's thrust direction, in Python floats:
+    the same formula step for step (``math`` in place of numpy's ufuncs)."""
+    c = math.cos(elev)
+    tx, ty, tz = c * math.cos(azim), c * math.sin(azim), math.sin(elev)
+    yaw = math.pi / 2 - heading
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    zn, ze, zd = -ty, -tx, tz
+    vx = cy * zn + sy * ze
+    vy = -sy * zn + cy * ze
+    roll = -math.asin(min(max(vy, -1.0), 1.0))
+    pitch = math.atan2(vx, zd)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    ch, sh = math.cos(yaw / 2), math.sin(yaw / 2)
+    w = cr * cp * ch + sr * sp * sh
+    x = sr * cp * ch - cr * sp * sh
+    y = cr * sp * ch + sr * cp * sh
+    z = cr * cp * sh - sr * sp * ch
+    return (-w, -x, -y, -z) if w < 0 else (w, x, y, z)
+
+
+#: Below this many actions :func:`attitude_targets` computes in Python floats: at five
+#: pursuers numpy's per-call cost (some 50 calls on arrays of five) is most of the
+#: tick's send (about 0.2 ms here against 0.03 ms), at two hundred numpy is the faster.
+SCALAR_BELOW = 16
+
+
 def attitude_targets(
     act: np.ndarray, hover: np.ndarray, heading_rad: np.ndarray, angle_boost: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -83,8 +111,14 @@ def attitude_targets(
     tilt (the sine of the elevation) where the autopilot boosts by its inverse
     (``angle_boost``), clamped to 0..1: ``(Np, 4)`` and ``(Np,)`` float64."""
     theta, psi = act[:, 0], act[:, 1]
-    c, s = np.cos(theta), np.sin(theta)
-    thrust_dir = np.stack((c * np.cos(psi), c * np.sin(psi), s), -1)
-    q = q_ned_from_thrust_heading(thrust_dir, heading_rad)
+    s = np.sin(theta)
+    if len(act) < SCALAR_BELOW:
+        heading = np.broadcast_to(heading_rad, theta.shape).tolist()
+        rows = zip(theta.tolist(), psi.tolist(), heading, strict=True)
+        q = np.array([_q_one(e, a, h) for e, a, h in rows], dtype=np.float64).reshape(-1, 4)
+    else:
+        c = np.cos(theta)
+        thrust_dir = np.stack((c * np.cos(psi), c * np.sin(psi), s), -1)
+        q = q_ned_from_thrust_heading(thrust_dir, heading_rad)
     thrust = act[:, 2] * hover * np.where(angle_boost, s, 1.0)
-    return q, np.clip(thrust, 0.0, 1.0)
+    return q, np.minimum(np.maximum(thrust, 0.0), 1.0)

@@ -251,8 +251,12 @@ class SafetyLayer:
     def _accel(a: np.ndarray) -> np.ndarray:
         """Commanded ENU acceleration ``g (n u - e_z)`` of each action."""
         th, psi, n = a[:, 0], a[:, 1], a[:, 2]
-        u = np.stack((np.cos(th) * np.cos(psi), np.cos(th) * np.sin(psi), np.sin(th)), -1)
-        acc = GRAVITY_M_S2 * n[:, None] * u
+        c = np.cos(th)
+        acc = np.empty_like(a)
+        np.multiply(c, np.cos(psi), out=acc[:, 0])
+        np.multiply(c, np.sin(psi), out=acc[:, 1])
+        np.sin(th, out=acc[:, 2])
+        acc *= GRAVITY_M_S2 * n[:, None]
         acc[:, 2] -= GRAVITY_M_S2
         return acc
 
@@ -412,9 +416,11 @@ class SafetyLayer:
         up = np.maximum(vi[:, 2], 0.0)
         low = pi[:, 2] - down**2 / (2 * self.a_up_m_s2) - down * t_r < self.floor_m
         high = ~low & (pi[:, 2] + up**2 / (2 * self.a_down_m_s2) + up * t_r > self.ceiling_m)
+        bent = out | low | high
+        if not bent.any():  # the usual tick: nobody near a wall (six index calls saved)
+            return
         acc[idx[out], :2] = -self.a_lat_m_s2 * e_r[out]
         acc[idx[low], 2] = np.maximum(acc[idx[low], 2], self.a_up_m_s2)
         acc[idx[high], 2] = np.minimum(acc[idx[high], 2], -self.a_down_m_s2)
-        bent = out | low | high
         touched[idx[bent]] = True
         self.stats.geofence_corrections += int(bent.sum())

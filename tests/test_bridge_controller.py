@@ -18,7 +18,7 @@ from swarmcore.frames import enu_to_geodetic, euler_ned_from_q, thrust_dir_yaw_f
 from swarmcore.scenario import load_scenario
 from swarmcore.world import TeamState
 from swarmctl.controller import ATTITUDE_TYPE_MASK, Controller
-from swarmctl.controller_attitude import q_ned_from_thrust_heading
+from swarmctl.controller_attitude import SCALAR_BELOW, attitude_targets, q_ned_from_thrust_heading
 from swarmctl.link import MavLink
 from swarmctl.registry import Registry
 from swarmctl.safety import SafetyConfig, SafetyLayer
@@ -286,3 +286,25 @@ def test_setpoint_quaternions_tilt_about_the_held_heading() -> None:
     rpy = euler_ned_from_q(torch.from_numpy(q)).numpy()  # as ATTITUDE would report it
     err_ned = np.angle(np.exp(1j * (rpy[:, 2] - (math.pi / 2 - heading))))
     assert np.abs(err_ned).max() < 1e-9
+
+
+def test_small_fleets_setpoints_in_python_floats_are_numpys() -> None:
+    """Under ``SCALAR_BELOW`` actions the quaternions come from Python floats (the tick's
+    budget), above from numpy: the same formula, so the same setpoints either way."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, SCALAR_BELOW - 1):
+        act = np.column_stack(
+            (rng.uniform(0.0, math.pi / 2, n), rng.uniform(-4, 4, n), rng.uniform(0, 2.5, n))
+        )
+        hover, heading = rng.uniform(0.2, 0.7, n), rng.uniform(-4, 4, n)
+        boost = rng.random(n) < 0.5
+        q, thrust = attitude_targets(act, hover, heading, boost)
+        c, s = np.cos(act[:, 0]), np.sin(act[:, 0])
+        thrust_dir = np.stack((c * np.cos(act[:, 1]), c * np.sin(act[:, 1]), s), -1)
+        np.testing.assert_allclose(q, q_ned_from_thrust_heading(thrust_dir, heading), atol=1e-12)
+        assert q.shape == (n, 4) and (q[:, 0] >= 0).all()
+        want = np.clip(act[:, 2] * hover * np.where(boost, s, 1.0), 0.0, 1.0)
+        np.testing.assert_array_equal(thrust, want)
+    big = np.tile(act, (4, 1))  # SCALAR_BELOW or more: numpy's path, the same rows
+    q_big, _ = attitude_targets(big, np.tile(hover, 4), np.tile(heading, 4), np.tile(boost, 4))
+    np.testing.assert_allclose(q_big[: len(act)], q, atol=1e-12)
