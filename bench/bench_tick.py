@@ -7,13 +7,15 @@ The bridge runs with synthetic, fresh telemetry and real sends to a loopback sin
 inflates less). The baseline, measured in the same run on the same
 states, is the policy's own ``act`` under ``torch.inference_mode``: the tick's overhead
 is what it costs beyond that. ``--profile`` prints the top functions of a cProfile of
-the ticks (cumulative time), to see which stage the overhead is in. ``--compare`` also
+the ticks (cumulative time), to see which stage the overhead is in; ``--stages`` the
+thread CPU p50 of each stage of the tick (each stage's function wrapped by a timer, a
+microsecond or two a call). ``--compare`` also
 ticks every state a second time with pymavlink's message objects instead of the fast
 encoder (``Controller.fast_encode = False``, the old send path), alternating which goes
 first: the same-run baseline of the encoder.
 
 Usage: ``.venv/bin/python bench/bench_tick.py [--sizes 5,200] [--ticks 500]
-[--policy brnn] [--profile] [--compare]``
+[--policy brnn] [--profile] [--stages] [--compare]``
 """
 
 from __future__ import annotations
@@ -66,6 +68,58 @@ def _drain(sink: socket.socket) -> None:
         pass
 
 
+#: The tick's stages ``--stages`` times: (label, owner, attribute); nested rows are
+#: part of the rows above them.
+_STAGES = (
+    ("tick", "swarmctl.controller:Controller", "tick"),
+    ("team state (telemetry to torch)", "swarmctl.telemetry:TelemetryStore", "team_state"),
+    ("policy and its checks", "swarmctl.controller:Controller", "_actions"),
+    ("- policy act", "policy.learned:LearnedPolicy", "act"),
+    ("  - observation", "policy.learned", "observations_np"),
+    ("  - actor (encoder, GRU, head)", "policy.batch1:Batch1Actor", "__call__"),
+    ("    - GRU", "policy.batch1:Batch1Actor", "_gru"),
+    ("  - action head", "policy.learned", "unit_to_action_np"),
+    ("- output checks", "swarmctl.controller:Controller", "_checked"),
+    ("safety layer", "swarmctl.safety:SafetyLayer", "apply_np"),
+    ("- separation", "swarmctl.safety:SafetyLayer", "_separate"),
+    ("- geofence", "swarmctl.safety:SafetyLayer", "_fence"),
+    ("tilt clip", "swarmctl.controller:Controller", "_clip_tilt"),
+    ("send", "swarmctl.controller:Controller", "_send"),
+    ("- quaternions and thrust", "swarmctl.controller", "attitude_targets"),
+)
+
+
+def _timed_stages() -> tuple[dict[str, list[float]], Any]:
+    """Wrap each of :data:`_STAGES` with a thread-CPU timer; returns the samples (ms) and
+    an undo."""
+    import importlib
+
+    samples: dict[str, list[float]] = {label: [] for label, _, _ in _STAGES}
+    undo: list[tuple[Any, str, Any]] = []
+    for label, where, attr in _STAGES:
+        mod, _, cls = where.partition(":")
+        owner: Any = importlib.import_module(mod)
+        if cls:
+            owner = getattr(owner, cls)
+        fn = getattr(owner, attr)
+
+        def timed(*a: Any, _fn: Any = fn, _out: list[float] = samples[label], **k: Any) -> Any:
+            c0 = time.thread_time()
+            try:
+                return _fn(*a, **k)
+            finally:
+                _out.append((time.thread_time() - c0) * 1e3)
+
+        setattr(owner, attr, timed)
+        undo.append((owner, attr, fn))
+
+    def restore() -> None:
+        for owner, attr, fn in undo:
+            setattr(owner, attr, fn)
+
+    return samples, restore
+
+
 def _old_tick(ctl: Any, sink: socket.socket) -> float:
     """One tick of the same state through pymavlink's message objects (wall ms)."""
     ctl.fast_encode = False
@@ -78,7 +132,12 @@ def _old_tick(ctl: Any, sink: socket.socket) -> float:
 
 
 async def _measure(
-    sc: Scenario, policy_name: str, ticks: int, profile: bool, compare: bool = False
+    sc: Scenario,
+    policy_name: str,
+    ticks: int,
+    profile: bool,
+    compare: bool = False,
+    stages: bool = False,
 ) -> dict[str, Any]:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
@@ -125,6 +184,7 @@ async def _measure(
         act_cpu_ms: list[float] = []
         old_ms: list[float] = []
         prof = cProfile.Profile() if profile else None
+        stage_ms, restore = _timed_stages() if stages else (None, None)
         for _ in range(ticks):
             fresh_state()
             state = tel.team_state(ctl.team_mask, ctl.e_active, 1.0)
@@ -147,6 +207,8 @@ async def _measure(
             _drain(sink)
             if compare and not old_first:
                 old_ms.append(_old_tick(ctl, sink))
+        if restore is not None:
+            restore()
         out.update(
             tick_p50=_pct(tick_ms, 50),
             tick_p99=_pct(tick_ms, 99),
@@ -157,6 +219,10 @@ async def _measure(
             sent=ctl.stats.setpoints_sent,
             old_p50=_pct(old_ms, 50) if old_ms else None,
         )
+        if stage_ms is not None:
+            # The last `ticks` samples: the bench's own baseline calls (act, team_state)
+            # interleave with the tick's and are the same work.
+            out["stages"] = {k: (_pct(v[-ticks:], 50) if v else None) for k, v in stage_ms.items()}
         if prof is not None:
             buf = io.StringIO()
             # BENCH_SORT=tottime for the leaves; BENCH_TOP rows (25)
@@ -174,6 +240,7 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=500)
     ap.add_argument("--policy", default="brnn", help="5 pursuers: brnn; larger: heuristic")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--stages", action="store_true", help="thread CPU p50 of each stage")
     ap.add_argument(
         "--compare", action="store_true", help="also tick each state with the old encoder"
     )
@@ -191,7 +258,7 @@ def main() -> None:
         for n in (int(x) for x in args.sizes.split(",")):
             sc = _scenario(n, Path(tmp))
             name = args.policy if n == 5 or args.policy == "heuristic" else "heuristic"
-            r = asyncio.run(_measure(sc, name, args.ticks, args.profile, args.compare))
+            r = asyncio.run(_measure(sc, name, args.ticks, args.profile, args.compare, args.stages))
             old = (
                 f" {r['old_p50']:>16.3f} {r['old_p50'] / r['tick_p50']:>6.2f}x"
                 if r["old_p50"] is not None
@@ -205,6 +272,8 @@ def main() -> None:
             )
             if args.profile:
                 print(r["profile"])
+            for label, ms in r.get("stages", {}).items():
+                print(f"      {label:<34} {'-' if ms is None else f'{ms:.3f} ms CPU p50'}")
 
 
 if __name__ == "__main__":
