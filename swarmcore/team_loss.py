@@ -62,7 +62,7 @@ class TeamDropout(BaseModel):
         return self
 
 
-_SPEC = re.compile(r"^\s*(\d+)\s*@\s*(\d+(?:\.\d*)?|\.\d+)\s*s?\s*$")
+_SPEC = re.compile(r"^\s*(\d+)\s*@\s*(-?\s*(?:\d+(?:\.\d*)?|\.\d+))\s*s?\s*$")
 
 
 def parse_team_loss(spec: str) -> TeamLoss:
@@ -72,7 +72,9 @@ def parse_team_loss(spec: str) -> TeamLoss:
         raise ValueError(
             f"team loss {spec!r}: expected K@S, K pursuers out from S seconds (e.g. 1@10)"
         )
-    count, at_s = int(m.group(1)), float(m.group(2))
+    count, at_s = int(m.group(1)), float(m.group(2).replace(" ", ""))
+    if at_s < 0:
+        raise ValueError(f"team loss {spec!r}: S is a time from the start, at least 0")
     if count < 1:
         raise ValueError(f"team loss {spec!r}: K must be at least 1")
     if not math.isfinite(at_s):
@@ -86,8 +88,10 @@ def check_team_loss(
     """Refuse a loss that leaves too few pursuers to capture anything (ValueError)."""
     count = loss.count if isinstance(loss, TeamLoss) else loss.max_count
     left = n_pursuers - count
+    what = "team loss" if isinstance(loss, TeamLoss) else "team dropout max_count"
+    if left < 0:
+        raise ValueError(f"{what} of {count}: {scenario} has only {n_pursuers} pursuers")
     if left < capture_count:
-        what = "team loss" if isinstance(loss, TeamLoss) else "team dropout max_count"
         raise ValueError(
             f"{what} of {count} leaves {left} of {scenario}'s {n_pursuers} pursuers, fewer "
             f"than capture.count ({capture_count}): no evader could be captured"

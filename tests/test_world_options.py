@@ -196,6 +196,11 @@ def test_team_loss_values_are_checked() -> None:
         check_team_loss(TeamLoss(count=2, at_s=1), 3, 2, "3v1-fan")
     with pytest.raises(ValueError, match=r"pursuers \[7\]"):
         check_team_loss(TeamLoss(count=1, at_s=1, pursuers=(7,)), 5, 2, "5v2")
+    # What is wrong, named: a negative time, more pursuers than the team has.
+    with pytest.raises(ValueError, match="S is a time from the start, at least 0"):
+        parse_team_loss("1@-2")
+    with pytest.raises(ValueError, match="team loss of 9: 5v2 has only 5 pursuers"):
+        check_team_loss(TeamLoss(count=9, at_s=10), 5, 2, "5v2")
     with pytest.raises(ValueError, match="max_count of 4"):
         BatchedWorld(load_scenario("5v2"), 4, team_loss=TeamDropout(max_count=4))
     with pytest.raises(ValidationError, match="at_s"):
