@@ -25,6 +25,7 @@ import torch
 from safetensors.torch import save as st_save
 
 from policy.base import Policy
+from policy.drag_comp import DragCompensated
 from policy.evader_net import LearnedEvader, load_evader, resolve_evader
 from policy.executor import Executor, LocalExecutor, cached
 from policy.learned import LearnedPolicy, load_policy
@@ -128,7 +129,7 @@ class _Fleet:
 
     key: str
     scenario_json: str
-    policies: tuple[tuple[str, bytes] | Policy, ...]
+    policies: tuple[tuple[str, bytes] | _DragFF | Policy, ...]
     device: str
     randomization: RandomizationConfig | None = None
     team_loss: TeamLoss | None = None
@@ -143,8 +144,18 @@ class _Chunk:
     seed: int
 
 
-def _portable(policy: Policy) -> tuple[str, bytes] | Policy:
+@dataclass(frozen=True)
+class _DragFF:
+    """A :class:`~policy.drag_comp.DragCompensated` policy, its inner one portable."""
+
+    inner: tuple[str, bytes] | Policy
+
+
+def _portable(policy: Policy) -> tuple[str, bytes] | _DragFF | Policy:
     """A learned policy as its checkpoint bytes (weights and metadata, exact)."""
+    if isinstance(policy, DragCompensated):
+        inner = _portable(policy.inner)
+        return _DragFF(inner) if not isinstance(inner, _DragFF) else policy
     if not isinstance(policy, LearnedPolicy):
         return policy
     tensors = {f"actor.{k}": v.detach().contiguous() for k, v in policy.actor.state_dict().items()}
@@ -156,10 +167,12 @@ def _fly_chunk(fleet: _Fleet, chunk: _Chunk) -> tuple[np.ndarray, np.ndarray]:
 
     def build() -> tuple[Scenario, list[Policy], LearnedEvader | None]:
         sc = Scenario.model_validate_json(fleet.scenario_json)
-        pols = [
-            load_policy(p[1], sc, name=p[0]) if isinstance(p, tuple) else p
-            for p in fleet.policies
-        ]
+        def rebuild(p: tuple[str, bytes] | _DragFF | Policy) -> Policy:
+            if isinstance(p, _DragFF):
+                return DragCompensated(rebuild(p.inner), sc)
+            return load_policy(p[1], sc, name=p[0]) if isinstance(p, tuple) else p
+
+        pols = [rebuild(p) for p in fleet.policies]
         ev = None if fleet.evader is None else load_evader(fleet.evader[1], name=fleet.evader[0])
         return sc, pols, ev
 

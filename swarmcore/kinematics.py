@@ -30,6 +30,7 @@ __all__ = [
     "body_z_of",
     "step_point_mass",
     "thrust_direction",
+    "thrust_to_action",
     "velocity_to_action",
 ]
 
@@ -188,6 +189,15 @@ def velocity_to_action(
     """
     thrust = gain_1_s * (vel_des - vel) / GRAVITY_M_S2
     thrust[..., 2] += 1.0
+    return thrust_to_action(thrust, limits, vertical_priority=vertical_priority)
+
+
+def thrust_to_action(
+    thrust: torch.Tensor, limits: VehicleLimits, *, vertical_priority: bool = False
+) -> torch.Tensor:
+    """The action ``(elevation, azimuth, n)`` of a thrust vector in units of g (ENU),
+    clamped to the vehicle's limits: the tail of :func:`velocity_to_action` (its
+    docstring says what ``vertical_priority`` gives up at the tilt limit)."""
     norm = torch.linalg.vector_norm(thrust, dim=-1).clamp_min(1e-9)
     theta_des = torch.asin((thrust[..., 2] / norm).clamp(-1.0, 1.0))
     psi = torch.atan2(thrust[..., 1], thrust[..., 0])

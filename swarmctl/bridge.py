@@ -56,6 +56,7 @@ class Bridge:
         adsb_icao: Sequence[int] | None = None,
         adsb_receivers: Sequence[int] = (),
         forward: Sequence[str | ForwardUrl] = (),
+        drag_ff: bool = False,
     ) -> None:
         """``signing``: MAVLink 2 signing on every link (sign out, verify in);
         ``safety``: the safety layer's settings (None: the defaults);
@@ -63,7 +64,9 @@ class Bridge:
         target i being ICAO address ``adsb_icao[i]``, as reported by any pursuer or by a
         ground receiver in ``adsb_receivers`` (system ids);
         ``forward``: other ground stations (``udp:HOST:PORT``) that get every vehicle's
-        MAVLink and may send to the vehicles (:mod:`swarmctl.forward`)."""
+        MAVLink and may send to the vehicles (:mod:`swarmctl.forward`);
+        ``drag_ff``: the controller adds the drag it fits to the policy's thrust
+        (:mod:`policy.drag_comp`)."""
         if not urls:
             raise ValueError("at least one connection URL is needed")
         self.scenario = scenario
@@ -101,6 +104,7 @@ class Bridge:
             clock=self.clock,
             rate_hz=rate_hz,
             safety=safety,
+            drag_ff=drag_ff,
         )
         if isinstance(self.clock, VehicleClock):  # real links: follow the vehicles' time
             self.registry.time_listeners.append(self.clock.observe)

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from policy.base import Policy
+from policy.drag_comp import DragCompensator, compensates_drag
 from policy.heuristic import HeuristicPursuer
 from swarmcore.clock import Clock
 from swarmcore.scenario import Scenario
@@ -127,7 +128,11 @@ class Controller:
         clock: Clock,
         rate_hz: float | None = None,
         safety: SafetyConfig | None = None,
+        drag_ff: bool = False,
     ) -> None:
+        """``drag_ff``: add the drag each pursuer meets, fitted online from its telemetry,
+        to the policy's thrust (:mod:`policy.drag_comp`); not to a policy that cancels
+        drag itself (the rule-based pursuers, the fallback included)."""
         self.scenario = scenario
         self.policy = policy
         self._pending: Policy | None = None
@@ -139,7 +144,9 @@ class Controller:
         if not (0 < self.rate_hz <= 1000):
             raise ValueError(f"control rate must be in (0, 1000] Hz, got {self.rate_hz}")
         self.period_s = 1.0 / self.rate_hz
-        self.bounds = limits_of(scenario.pursuer).bounds
+        limits = limits_of(scenario.pursuer)
+        self.bounds = limits.bounds
+        self.drag_ff = DragCompensator(limits) if drag_ff else None
         self._low = np.array(self.bounds.low())
         self._high = np.array(self.bounds.high())
         self._low_tol = self._low - BOUND_TOLERANCE
@@ -349,6 +356,7 @@ class Controller:
             self.policy, self._pending = self._pending, None
         why: str | None = None
         a: np.ndarray | None = None
+        flew: Policy = self.policy
         try:
             with torch.inference_mode():
                 act = act_on_active(self.policy, state)
@@ -373,7 +381,12 @@ class Controller:
                     )
             with torch.inference_mode():
                 a = self.fallback.act(state).numpy()
-        return np.minimum(np.maximum(a[0].astype(np.float64), self._low), self._high)
+            flew = self.fallback
+        out = np.minimum(np.maximum(a[0].astype(np.float64), self._low), self._high)
+        if self.drag_ff is not None and not compensates_drag(flew):
+            with torch.inference_mode():
+                out = self.drag_ff.apply(state, torch.from_numpy(out[None]))[0].numpy()
+        return out
 
     def _checked(self, act: Any, state: TeamState) -> tuple[np.ndarray | None, str | None]:
         """``act`` as numpy (one conversion; the checks in numpy, cheaper than torch ops
@@ -414,6 +427,8 @@ class Controller:
             self.stats.safety = self.safety.stats.as_dict()
             act = np.where(active[:, None], safe, level)
             self._clip_tilt(act)
+            if self.drag_ff is not None:  # what is flown: the next tick's fit compares it
+                self.drag_ff.commanded(torch.from_numpy(act[None]))
         else:
             act = level
         self._send(act, heading)

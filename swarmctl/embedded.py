@@ -55,6 +55,7 @@ async def fly_embedded(
     safety: SafetyConfig | None = None,
     forward: Sequence[str] = (),
     mock_options: Mapping[str, Any] | None = None,
+    drag_ff: bool = False,
 ) -> EngagementResult:
     """One engagement against a freshly started mock SITL.
 
@@ -79,6 +80,7 @@ async def fly_embedded(
     ``dynamics``: the mock's pursuers fly the point mass or a multirotor
     (:mod:`swarmcore.multirotor`) whose drag makes ``v_top_m_s`` its top speed at the
     tilt limit (None: the scenario's ``v_max_m_s``).
+    ``drag_ff``: the bridge cancels the drag it fits (:mod:`policy.drag_comp`).
     """
     signing = SigningConfig(signing_key) if signing_key is not None else None
     clock: Clock = VirtualClock() if speedup == "max" else ScaledClock(float(speedup))
@@ -97,6 +99,7 @@ async def fly_embedded(
         adsb_icao=(adsb_icao or mock_icao(scenario.n_evaders)) if adsb else None,
         safety=safety,
         forward=forward,
+        drag_ff=drag_ff,
     )
     async with bridge:
         local = bridge.links[0].local_address

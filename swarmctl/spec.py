@@ -187,6 +187,12 @@ class VehiclesSpec(_Model):
         description="dynamics multirotor: top speed at the tilt limit, set by drag (default: "
         "the scenario's v_max_m_s; stock SITL copters reach 12-15 m/s)",
     )
+    drag_ff: bool = Field(
+        default=False,
+        description="add the drag each pursuer meets (fitted online from its telemetry) to "
+        "the learned policy's thrust, so an airframe with drag flies what the point-mass "
+        "policy means (policy.drag_comp; the rule-based pursuers cancel drag themselves)",
+    )
     signing_key_file: Path | None = Field(
         default=None,
         description="MAVLink 2 signing key file (32 raw bytes or 64 hex); the embedded mock "

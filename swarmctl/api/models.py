@@ -72,7 +72,7 @@ class EngagementInfo(_Model):
 #: starts, never which links it flies or whether real vehicles may be armed.
 REQUEST_VEHICLE_KEYS = (
     "takeoff", "grounded", "deploy_tolerance_m", "autopilot", "adsb", "adsb_icao",
-    "dynamics", "v_top_m_s",
+    "dynamics", "v_top_m_s", "drag_ff",
 )
 #: Keys only swarmctl.toml sets (a request naming one is refused, 422)
 SERVICE_ONLY_KEYS = ("connect", "live", "pursuers", "targets", "signing_key_file")

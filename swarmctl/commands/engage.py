@@ -155,6 +155,7 @@ FLAGS = {
     "vehicles.autopilot": "--autopilot",
     "vehicles.dynamics": "--dynamics",
     "vehicles.v_top_m_s": "--v-top",
+    "vehicles.drag_ff": "--drag-ff",
     "vehicles.signing_key_file": "--signing-key",
     "vehicles.forward": "--forward",
     **{f"safety.{k}": v for k, v in SAFETY_FLAGS.items()},
@@ -233,6 +234,14 @@ def engage(
         "--v-top",
         help="--dynamics multirotor: top speed at the tilt limit in m/s, set by drag "
         "(default: the scenario's v_max_m_s; stock SITL copters reach 12-15).",
+    ),
+    drag_ff: bool = typer.Option(
+        False,
+        "--drag-ff",
+        help="Add the drag each pursuer meets (fitted online from its telemetry) to the "
+        "learned policy's thrust: on an airframe with drag (a real multirotor, --dynamics "
+        "multirotor) it flies what the point-mass policy means. The rule-based pursuers "
+        "cancel drag themselves.",
     ),
     deploy_tolerance: float = typer.Option(
         5.0,
@@ -319,6 +328,7 @@ def engage(
             "autopilot": autopilot,
             "dynamics": dynamics,
             "v_top_m_s": v_top,
+            "drag_ff": drag_ff,
             "signing_key_file": signing_key,
             "forward": forward or [],
         },

@@ -90,6 +90,14 @@ def eval_cmd(
         "swarmcore.randomization.RandomizationConfig) or multirotor (attitude and rate "
         "loops, yaw slew limit, motor lag, drag, gusts: swarmcore.multirotor).",
     ),
+    drag_ff: bool = typer.Option(
+        False,
+        "--drag-ff",
+        help="Add the drag each pursuer meets (fitted online from what it observes) to the "
+        "policies' thrust, as swarmctl engage --drag-ff does (policy.drag_comp); the "
+        "rule-based pursuer cancels drag itself and flies as it is. Policies so flown are "
+        "named NAME+drag-ff.",
+    ),
     team_loss: str | None = typer.Option(
         None,
         "--team-loss",
@@ -111,6 +119,7 @@ def eval_cmd(
     Reports the success rate with its 95 % Wilson interval and the mean capture time of
     the successful episodes with its 95 % interval.
     """
+    from policy.drag_comp import DragCompensated, compensates_drag
     from policy.evader_net import EvaderSpecError, resolve_evader
     from policy.evaluate import evaluate
     from policy.executor import ClusterError
@@ -150,6 +159,8 @@ def eval_cmd(
             fail(f"{sc.name}: {exc}")
         if not policies:
             fail("no policy given")
+        if drag_ff:
+            policies = [p if compensates_drag(p) else DragCompensated(p, sc) for p in policies]
         learned = None
         if sc.evader.strategy == LEARNED_EVADER:
             try:
