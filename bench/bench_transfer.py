@@ -31,6 +31,9 @@ ten seconds an engagement. It measures the same tracking figures from the world'
 and the pursuers' speed (median and p95 of the steps flown) to show what drag costs.
 Policy ``heuristic-p`` is the rule-based pursuer's plain P velocity loop
 (``HeuristicPursuer(drag_ff=False)``, before its drag feed-forward).
+A policy named ``NAME+drag-ff`` flies NAME with the bridge's drag compensation
+(``swarmctl engage --drag-ff``, :mod:`policy.drag_comp`; in the world model the
+:class:`~policy.drag_comp.DragCompensated` wrapper), e.g. ``--policies brnn,brnn+drag-ff``.
 
 Targets (issue 14): on the multirotor the BRNN's success at least 95 % of its point-mass
 figure and its capture time within 15 %, the rule-based pursuer within 10 points of its
@@ -54,6 +57,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from policy.base import Policy
+from policy.drag_comp import DragCompensated
 from policy.evaluate import wilson_interval
 from policy.heuristic import HeuristicPursuer
 from policy.learned import shipped_checkpoint
@@ -123,7 +127,14 @@ class Probe:
         }
 
 
+#: A policy name ending so flies with the bridge's drag compensation (``--drag-ff``;
+#: in the world model :class:`~policy.drag_comp.DragCompensated`).
+DRAG_FF = "+drag-ff"
+
+
 def policy_of(name: str, sc: Scenario) -> Policy:
+    if name.endswith(DRAG_FF):
+        return DragCompensated(policy_of(name.removesuffix(DRAG_FF), sc), sc)
     if name == "heuristic-p":
         pol = HeuristicPursuer(sc, drag_ff=False)
         pol.name = "heuristic-p"
@@ -139,7 +150,8 @@ async def fly_one(
     v_top: float | None,
     autopilot: str = "px4",
 ) -> dict[str, Any]:
-    policy = policy_of(policy_name, sc)
+    drag_ff = policy_name.endswith(DRAG_FF)
+    policy = policy_of(policy_name.removesuffix(DRAG_FF), sc)  # the bridge compensates
     probes: list[Probe] = []
     t0 = time.perf_counter()
     result = await fly_embedded(
@@ -152,6 +164,7 @@ async def fly_one(
         v_top_m_s=v_top if dynamics == "multirotor" else None,
         config=EngagementConfig(discover_timeout_s=10.0, position_timeout_s=10.0),
         on_start=lambda bridge, sitl: probes.append(Probe(sitl)),
+        drag_ff=drag_ff,
     )
     captured = result.outcome == "captured"
     times = [e["captured_at_s"] for e in result.evaders if e.get("captured_at_s") is not None]
@@ -279,8 +292,9 @@ def summarise(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {n} "
             f"| {100 * k / n:.0f} % ({100 * lo:.0f}–{100 * hi:.0f}) "
-            f"| {sum(ct) / len(ct):.1f} s |" if ct else
-            f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {n} "
+            f"| {sum(ct) / len(ct):.1f} s |"
+            if ct
+            else f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {n} "
             f"| {100 * k / n:.0f} % ({100 * lo:.0f}–{100 * hi:.0f}) | — |"
         )
         lines[-1] += (
@@ -356,7 +370,8 @@ def main() -> None:
     ap.add_argument(
         "--policies",
         default="shipped",
-        help="comma-separated; 'shipped': every shipped checkpoint of the scenario and heuristic",
+        help="comma-separated; 'shipped': every shipped checkpoint of the scenario and "
+        "heuristic; NAME+drag-ff: NAME with the bridge's drag compensation (--drag-ff)",
     )
     ap.add_argument("--dynamics", default="pointmass,multirotor")
     ap.add_argument("--seeds", type=int, default=100, help="seeds per cell")
@@ -393,9 +408,13 @@ def main() -> None:
         for ev in args.evaders.split(","):
             sc = with_evader(base, ev.strip())
             if ev.strip() == "straight":
-                sc = sc.model_copy(update={"evader": sc.evader.model_copy(
-                    update={"cruise_speed_m_s": args.straight_speed}
-                )})
+                sc = sc.model_copy(
+                    update={
+                        "evader": sc.evader.model_copy(
+                            update={"cruise_speed_m_s": args.straight_speed}
+                        )
+                    }
+                )
             plan.append((sc, policies))
     rows = []
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -426,9 +445,7 @@ def main() -> None:
             for sc, policies in plan:
                 for pol in policies:
                     for dyn in args.dynamics.split(","):
-                        row = asyncio.run(
-                            fly_one(sc, pol, seed, dyn, args.v_top, args.autopilot)
-                        )
+                        row = asyncio.run(fly_one(sc, pol, seed, dyn, args.v_top, args.autopilot))
                         rows.append(row)
                         f.write(json.dumps(row) + "\n")
                         f.flush()
