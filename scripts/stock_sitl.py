@@ -360,6 +360,7 @@ async def _fly_seed(args: argparse.Namespace, seed: int, out: Path) -> dict[str,
             "pursuers": pursuers,
             "targets": [intruder],
             "takeoff": True,
+            "drag_ff": args.drag_ff,
         },
     }).resolve()
     policy = resolve_policy(plan.policy, sc)
@@ -405,6 +406,9 @@ def main() -> None:
     which.add_argument("--px4", type=Path, help="build/px4_sitl_default/bin/px4 (SIH)")
     ap.add_argument("--scenario", default="3v1-fan")
     ap.add_argument("--policy", default="brnn")
+    ap.add_argument(
+        "--drag-ff", action="store_true", help="the bridge's drag compensation (engage --drag-ff)"
+    )
     ap.add_argument("--seeds", default="0-4", help="N, N-M or a comma list")
     ap.add_argument("--intruder-speed", type=float, default=8.0, help="m/s")
     ap.add_argument("--sitl-speedup", type=float, default=1.0)
@@ -435,7 +439,8 @@ def main() -> None:
     (args.out / "summary.json").write_text(json.dumps(rows, indent=1), encoding="utf-8")
     caught = sum(r["outcome"] == "captured" for r in rows)
     autopilot = "PX4 SIH" if args.px4 else "ArduCopter"
-    print(f"{args.policy} on {args.scenario}, {autopilot}: {caught} of {len(rows)} captured")
+    label = args.policy + ("+drag-ff" if args.drag_ff else "")
+    print(f"{label} on {args.scenario}, {autopilot}: {caught} of {len(rows)} captured")
 
 
 def _quote(s: str) -> str:
