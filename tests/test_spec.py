@@ -103,7 +103,7 @@ def test_every_front_end_builds_the_same_spec(tmp_path: Path) -> None:
         CliRunner().invoke(
             app,
             ["engage", "--scenario", "3v1-fan", "--seed", "4", "--separation-m", "12",
-             "--loss", "5", "--takeoff", "--policy", "heuristic"],
+             "--loss", "5", "--takeoff", "--drag-ff", "--policy", "heuristic"],
         )  # fmt: skip
     finally:
         mp.undo()
@@ -113,13 +113,14 @@ def test_every_front_end_builds_the_same_spec(tmp_path: Path) -> None:
     path = tmp_path / "swarmctl.toml"
     path.write_text(
         '[engagement]\nscenario = "3v1-fan"\nseed = 4\npolicy = "heuristic"\n'
-        "[vehicles]\ntakeoff = true\n[safety]\nmin_separation_m = 12.0\n"
+        "[vehicles]\ntakeoff = true\ndrag_ff = true\n[safety]\nmin_separation_m = 12.0\n"
         "[faults]\nloss_pct = 5.0\n"
     )
     from_toml = load_config(path).spec()
 
     req = StartEngagement.model_validate(
-        {"scenario": "3v1-fan", "seed": 4, "policy": "heuristic", "vehicles": {"takeoff": True},
+        {"scenario": "3v1-fan", "seed": 4, "policy": "heuristic",
+         "vehicles": {"takeoff": True, "drag_ff": True},
          "safety": {"min_separation_m": 12}, "faults": {"loss_pct": 5}}
     )  # fmt: skip
     from_rest = SpecLauncher(EngagementSpec()).plan(req).spec
@@ -128,6 +129,7 @@ def test_every_front_end_builds_the_same_spec(tmp_path: Path) -> None:
         return s.model_dump()
 
     assert norm(from_flags) == norm(from_toml) == norm(from_rest)
+    assert from_flags.vehicles.drag_ff is True
 
 
 def test_toml_errors_name_the_file_key(tmp_path: Path) -> None:
