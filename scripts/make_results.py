@@ -155,6 +155,48 @@ METHOD = """## How the learned policies were trained
   (`scripts/robustness.py --part 3v1-fan --policy brnn`, `--part transfer --policy brnn`,
   `scripts/learned_evader_results.py --scenario 3v1-fan`, `scripts/make_results.py
   --scenario 3v1-fan`).
+- Scripted evaders on 3v1-triangle and 5v2 (issue 12), candidates not shipped: the same
+  recipe from the shipped BRNNs (`[evaders]` threat, straight and zigzag at equal weights;
+  the probe's success is the worst evader's), one run each, side by side on this 2-core
+  machine shared with other jobs (configs and commands in
+  `docs/training/brnn-3v1-triangle-evaders-es.toml` and `brnn-5v2-evaders-es.toml`,
+  metrics in the `.csv` beside each, whose rows end before the closing probe, which is in
+  the run's checkpoint metadata; `--budget 65`, run at main a5cc8e9). 3v1-triangle: as on
+  3v1-fan (population 32, 32 episodes per evader, σ 0.01, step 0.002, a 200-episode probe
+  per evader every 4 generations; seed 31): 23 generations (72,864 episodes) in 68
+  minutes. Its probe (seeds disjoint from the evaluation's) was threat 100 % throughout,
+  at 30.1, 30.4, 30.5, 30.8, 30.7, 30.6 and 30.6 s at generations 0, 4, 8, 12, 16, 20 and
+  23; straight 100 % throughout, 35.3 s falling to 34.6 s; zigzag 70.5, 74.0, 75.5, 76.0,
+  75.5, 75.5 and 76.0 %: a plateau from generation 8. 5v2: the shipped 5v2 ES's scale
+  (σ 0.02, step 0.005) on cheaper generations (population 16, 16 episodes per evader, a
+  100-episode probe every 3 generations; seed 32): 17 generations (13,872 episodes) in 67
+  minutes. Its probe: zigzag 53, 56, 64, 68, 75, 76 and 80 % at generations 0, 3, 6, 9,
+  12, 15 and 17, still rising; straight 100 % throughout, 61.7 s falling to 58.1 s; threat
+  100, 100, 99, 100, 98, 98 and 99 %, its capture time rising from 52.4 s to 53.0, 54.0,
+  55.7, 55.0, 55.2 and 55.5 s. On the evaluation seeds (seed 0; `swarmctl eval -p
+  CHECKPOINT`, `--evader straight` and `--evader zigzag` 200 episodes each) each run's
+  best.safetensors (its last probe; the other probes were not evaluated: CPU this load
+  did not leave). 3v1-triangle (generation 23): threat, 1000 episodes, 100.0 %
+  (99.6-100.0) and 30.9 s (30.7-31.1) against the shipped 100.0 % and 30.4 s, within the
+  shipping bar (0.5 s slower); zigzag 74.5 % (68-80) and 37.7 s against the shipped
+  68.0 % (61-74) and 38.2 s (the robustness matrix's cell, the same 200 episodes);
+  straight 100.0 % and 35.6 s against 100.0 % and 36.4 s. It passes the bar, but its
+  zigzag gain is 6.5 points with overlapping intervals, far from the 95 % target, and the
+  RESULTS parts flown with the 3v1-triangle BRNN (its table, its robustness rows in three
+  dynamics, the learned-evader table) could not be re-flown before the session's stop, so
+  it was not shipped; it is kept as
+  `policy/checkpoints/candidates/brnn-3v1-triangle-evaders.safetensors`, a start for a
+  longer run. 5v2 (generation 17; threat 200 episodes only, beside the robustness
+  matrix's cell: the 1000-episode table did not fit the time): threat 100.0 % (98-100) and
+  54.4 s (53.2-55.6) against the shipped 100.0 % and 50.7 s on the same 200 episodes,
+  3.7 s slower: over the bar's one second, not shipped; zigzag 77.0 % (71-82) and 66.9 s
+  against 53.5 % (47-60) and 75.1 s, the intervals apart; straight 100.0 % and 58.1 s against
+  100.0 % and 62.3 s. Kept as
+  `policy/checkpoints/candidates/brnn-5v2-evaders.safetensors` for its zigzag figure; the
+  objective (the mean capture time over the three evaders) trades the threat capture time
+  for the zigzag captures, so a 5v2 stage that keeps the frozen table needs a larger
+  weight on threat or a longer run. The robustness matrix's 3v1-triangle and 5v2 BRNN rows
+  are still the shipped checkpoints'.
 """
 
 
