@@ -34,7 +34,8 @@ __all__ = ["DragCompensated", "DragCompensator", "compensates_drag"]
 
 
 def compensates_drag(policy: object) -> bool:
-    """Whether ``policy`` cancels drag itself (the rule-based pursuers' feed-forward)."""
+    """Whether ``policy`` cancels drag itself (the rule-based pursuer's feed-forward;
+    ``intercept`` has none)."""
     return getattr(policy, "drag", None) is not None
 
 

@@ -132,7 +132,8 @@ class Controller:
     ) -> None:
         """``drag_ff``: add the drag each pursuer meets, fitted online from its telemetry,
         to the policy's thrust (:mod:`policy.drag_comp`); not to a policy that cancels
-        drag itself (the rule-based pursuers, the fallback included)."""
+        drag itself (the rule-based pursuer, the fallback included; the scripted lead
+        pursuit, ``intercept``, has no feed-forward and is compensated)."""
         self.scenario = scenario
         self.policy = policy
         self._pending: Policy | None = None

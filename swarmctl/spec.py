@@ -191,7 +191,7 @@ class VehiclesSpec(_Model):
         default=False,
         description="add the drag each pursuer meets (fitted online from its telemetry) to "
         "the learned policy's thrust, so an airframe with drag flies what the point-mass "
-        "policy means (policy.drag_comp; the rule-based pursuers cancel drag themselves)",
+        "policy means (policy.drag_comp; the rule-based pursuer cancels drag itself)",
     )
     signing_key_file: Path | None = Field(
         default=None,

@@ -240,8 +240,8 @@ def engage(
         "--drag-ff",
         help="Add the drag each pursuer meets (fitted online from its telemetry) to the "
         "learned policy's thrust: on an airframe with drag (a real multirotor, --dynamics "
-        "multirotor) it flies what the point-mass policy means. The rule-based pursuers "
-        "cancel drag themselves.",
+        "multirotor) it flies what the point-mass policy means. The rule-based pursuer "
+        "(heuristic) cancels drag itself and flies as it is.",
     ),
     deploy_tolerance: float = typer.Option(
         5.0,
