@@ -46,7 +46,6 @@ class _Layout:
         pad_a, pad_e = max(0, n_ally - n_p), max(0, n_evader - n_e)
         self.m_a = n_p + pad_a  # the allies' columns
         m = self.m_a + n_e + pad_e
-        self.padded = bool(pad_a or pad_e)
         self.zeros_a, self.zeros_e = np.zeros((pad_a, 3)), np.zeros((pad_e, 3))
         self.false_a, self.false_e = np.zeros(pad_a, bool), np.zeros(pad_e, bool)
         self.not_self = np.ones((n_p, m), dtype=bool)
@@ -91,13 +90,9 @@ def observations_np(
     na, nes = spec.n_ally_slots, spec.n_evader_slots
     lay = _layout(n_p, e_pos.shape[0], na, nes)
     own_off, own_inv, ally_inv = _scales(spec)
-    if lay.padded:
-        ent_p = np.concatenate((p_pos, lay.zeros_a, e_pos, lay.zeros_e))
-        ent_v = np.concatenate((p_vel, lay.zeros_a, e_vel, lay.zeros_e))
-        ent_ok = np.concatenate((p_active, lay.false_a, e_active, lay.false_e))
-    else:
-        ent_p, ent_v = np.concatenate((p_pos, e_pos)), np.concatenate((p_vel, e_vel))
-        ent_ok = np.concatenate((p_active, e_active))
+    ent_p = np.concatenate((p_pos, lay.zeros_a, e_pos, lay.zeros_e))  # padding may be empty
+    ent_v = np.concatenate((p_vel, lay.zeros_a, e_vel, lay.zeros_e))
+    ent_ok = np.concatenate((p_active, lay.false_a, e_active, lay.false_e))
     radial = np.hypot(ent_p[:, 0], ent_p[:, 1])
     present = ent_ok & lay.not_self  # (Np, M): another active pursuer, an active evader
 

@@ -51,9 +51,6 @@ class DragCompensator:
         self.limits = limits
         self.observer = DragObserver(limits)
 
-    def reset(self) -> None:
-        self.observer.reset()
-
     def apply(self, state: TeamState, action: torch.Tensor) -> torch.Tensor:
         """``action`` ``(B, N, 3)`` with ``k |v| v`` added to its thrust, within limits."""
         ff = self.observer.observe(state).to(action.dtype)
@@ -77,6 +74,7 @@ class DragCompensated:
         self.inner = inner
         self.name = f"{inner.name}+drag-ff"
         self.comp = DragCompensator(limits_of(scenario.pursuer))
+        self.drag = self.comp.observer  # it cancels drag itself now: never wrapped twice
 
     def act(self, state: TeamState) -> torch.Tensor:
         action = self.comp.apply(state, self.inner.act(state))

@@ -155,7 +155,8 @@ def _portable(policy: Policy) -> tuple[str, bytes] | _DragFF | Policy:
     """A learned policy as its checkpoint bytes (weights and metadata, exact)."""
     if isinstance(policy, DragCompensated):
         inner = _portable(policy.inner)
-        return _DragFF(inner) if not isinstance(inner, _DragFF) else policy
+        assert not isinstance(inner, _DragFF)  # DragCompensated refuses a compensated inner
+        return _DragFF(inner)
     if not isinstance(policy, LearnedPolicy):
         return policy
     tensors = {f"actor.{k}": v.detach().contiguous() for k, v in policy.actor.state_dict().items()}
@@ -167,6 +168,7 @@ def _fly_chunk(fleet: _Fleet, chunk: _Chunk) -> tuple[np.ndarray, np.ndarray]:
 
     def build() -> tuple[Scenario, list[Policy], LearnedEvader | None]:
         sc = Scenario.model_validate_json(fleet.scenario_json)
+
         def rebuild(p: tuple[str, bytes] | _DragFF | Policy) -> Policy:
             if isinstance(p, _DragFF):
                 return DragCompensated(rebuild(p.inner), sc)

@@ -54,6 +54,10 @@ def test_a_policy_that_cancels_drag_itself_is_refused() -> None:
     assert not compensates_drag(InterceptPursuer(SC))
     with pytest.raises(ValueError, match="heuristic cancels drag itself"):
         DragCompensated(HeuristicPursuer(SC), SC)
+    once = DragCompensated(InterceptPursuer(SC), SC)
+    assert compensates_drag(once)
+    with pytest.raises(ValueError, match=r"intercept\+drag-ff cancels drag itself"):
+        DragCompensated(once, SC)
 
 
 def test_evaluate_flies_a_compensated_checkpoint_from_its_bytes() -> None:
