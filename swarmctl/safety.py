@@ -3,16 +3,29 @@
 Applied every tick to the team's actions (physical ``(a_theta, a_psi, a_n)``, ENU), after
 the policy (or its rule-based fallback) and before encoding:
 
-- **Separation**: when two pursuers are closer than ``min_separation_m``, or their
-  closest approach within ``horizon_s`` (on current velocities) would be, each one's
-  commanded acceleration loses its component toward the other and gains one at full
-  lateral authority that widens the miss (straight apart when already too close).
+- **Separation**: when two pursuers are inside a guard (``min_separation_m`` and 10 %),
+  or their closest approach within ``horizon_s`` (on current velocities) would be, each
+  one's commanded acceleration loses its component toward the other and gains one away
+  (straight apart when already too close, else widening the miss), scaled by how much
+  is needed: inside the guard by the depth (none at the guard, full at
+  ``min_separation_m``), for a predicted miss by the acceleration that widens it to the
+  guard in the time left after ``reaction_s`` (full lateral authority where that is
+  more). A switch at full authority chattered as teams converged on a target.
 - **Geofence**: the scenario's arena cylinder, its wall moved in by ``fence_margin_m``,
-  its floor and ceiling by ``vertical_margin_m``. When a pursuer's stopping point
-  (braking distance at full authority plus ``reaction_s`` of flight at its current
-  speed, which covers the attitude lag and the link latency) lies outside, the
-  offending component of its commanded acceleration is replaced by full authority back
-  inside. The fence wins over separation: it acts last.
+  its floor and ceiling by ``vertical_margin_m``. Toward each of the three the approach
+  speed is limited to the one from which full authority still stops the pursuer at
+  the fence after ``reaction_s`` of flight at that speed (which covers the attitude lag
+  and the link latency): ``v_lim = a (sqrt(t_r^2 + 2 d / a) - t_r)`` at distance
+  ``d``, as ArduPilot's ``AC_Avoid`` limits the velocity toward a fence. The
+  acceleration toward the fence is bounded by ``-a + FENCE_GAIN_1_S (v_lim - v)``: full
+  authority back inside from ``v_lim`` on (the stopping point on the fence, where a
+  switch would act), graded below it, so the correction grows with the state instead
+  of switching. A switch chattered: a pursuer diving at the floor had its thrust axis
+  flipped 50 degrees between the policy's dive and a vertical climb at every other tick
+  for seconds (attitude error p95 26 degrees in a 3v1-fan engagement on the multirotor,
+  the uncorrected steps' mean 1.9). At the wall the radial part is bounded so and the
+  tangential part gives what the bound leaves of the lateral authority. The fence wins
+  over separation: it acts last.
 
 Why accelerations: an action is a thrust vector, ``g (a_n u - e_z)`` is the acceleration
 it commands, so corrections add in that space and map back one-to-one onto an action
@@ -159,6 +172,20 @@ class SafetyStats:
                 else None
             ),
         }
+
+
+#: The fence's gain [1/s] from the approach-speed margin ``v_lim - v`` to the acceleration
+#: bound: the vehicle's acceleration answers within about 0.3 s (attitude loop and one
+#: tick), so 2/s stays well damped; from ``v_lim`` down to ``v_lim - 2 a / gain`` the
+#: bound relaxes from full authority to none (10 m/s at the floor, for a 1 g climb).
+FENCE_GAIN_1_S = 2.0
+
+
+def stop_speed_m_s(room_m: np.ndarray, a_m_s2: float, reaction_s: float) -> np.ndarray:
+    """The approach speed from which ``reaction_s`` of flight, then braking at ``a_m_s2``,
+    stops exactly after ``room_m`` (0 where there is no room): ``v^2 / 2a + v t_r = d``."""
+    d = np.maximum(room_m, 0.0)
+    return a_m_s2 * (np.sqrt(reaction_s * reaction_s + 2.0 * d / a_m_s2) - reaction_s)
 
 
 #: From this many active pursuers on, :meth:`SafetyLayer._separate` takes the pairs'
@@ -360,13 +387,41 @@ class SafetyLayer:
         if not maybe.any():
             return
         first, second, r, d = first[maybe], second[maybe], r[maybe], d[maybe]
+        near, c = self._pair_push(r, d, vi[first] - vi[second], guard, d_min)
+        push = np.zeros_like(acc)
+        np.add.at(push, idx[first[near]], c[near])
+        np.add.at(push, idx[second[near]], -c[near])
+        pushed = idx[np.linalg.norm(push[idx], axis=-1) >= 1e-9]
+        if len(pushed) == 0:
+            return
+        # Each pushed pursuer at once: _row_dot is the dot (BLAS) a row's own np.dot and
+        # np.linalg.norm take, so the result is the per-pursuer loop's bit for bit
+        # (tests/test_safety_vectorised.py holds that loop and checks it).
+        pv = push[pushed]
+        size = np.sqrt(_row_dot(pv, pv))
+        away = pv / size[:, None]
+        share = np.minimum(size, 1.0)  # of full authority
+        a_i = acc[pushed]
+        toward = _row_dot(a_i, away)
+        closing = np.where(toward > 0.0, 0.0, toward)  # min(toward, 0.0), -0.0 and all
+        # Drop the part of the command that closes in, add authority away: both as needed.
+        acc[pushed] = a_i + (share * (self.a_lat_m_s2 - closing))[:, None] * away
+        touched[pushed] = True
+        st.separation_corrections += len(pushed)
+
+    def _pair_push(
+        self, r: np.ndarray, d: np.ndarray, w: np.ndarray, guard: float, d_min: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per pair (``r`` first minus second, ``d`` its norm, ``w`` the relative
+        velocity): which pairs push, and the first one's push, a direction scaled by the
+        share of full authority needed (the second gets its negative)."""
+        h, t_r = self.config.horizon_s, self.config.reaction_s
         up = np.array([0.0, 0.0, 1.0])
         away_now = np.where(d[:, None] > 1e-6, r / np.maximum(d, 1e-12)[:, None], up)
         # Closest approach within the horizon on the current velocities: only a real near
         # miss acts. Two pursuers converging on one evader from opposite sides is the
         # team's job; their paths crossing is not (a closing-speed rule fired on the
         # former and cut the rule-based pursuer's captures from 88 % to 10 %).
-        w = vi[first] - vi[second]
         ww = (w * w).sum(axis=-1)
         t_star = np.clip(-(r * w).sum(axis=-1) / np.maximum(ww, 1e-9), 0.0, h)
         miss = r + w * t_star[:, None]
@@ -377,26 +432,14 @@ class SafetyLayer:
         widen = np.where(
             d_star[:, None] > 1e-3, miss / np.maximum(d_star, 1e-12)[:, None], sideways
         )
-        nrm = np.where((d < guard)[:, None], away_now, widen)
-        near = (d < guard) | (d_star < guard)
-        push = np.zeros_like(acc)
-        np.add.at(push, idx[first[near]], nrm[near])
-        np.add.at(push, idx[second[near]], -nrm[near])
-        pushed = idx[np.linalg.norm(push[idx], axis=-1) >= 1e-9]
-        if len(pushed) == 0:
-            return
-        # Each pushed pursuer at once: _row_dot is the dot (BLAS) a row's own np.dot and
-        # np.linalg.norm take, so the result is the per-pursuer loop's bit for bit
-        # (tests/test_safety_vectorised.py holds that loop and checks it).
-        pv = push[pushed]
-        away = pv / np.sqrt(_row_dot(pv, pv))[:, None]
-        a_i = acc[pushed]
-        toward = _row_dot(a_i, away)
-        closing = np.where(toward > 0.0, 0.0, toward)  # min(toward, 0.0), -0.0 and all
-        # Drop the part of the command that closes in, add full authority away.
-        acc[pushed] = a_i - closing[:, None] * away + self.a_lat_m_s2 * away
-        touched[pushed] = True
-        st.separation_corrections += len(pushed)
+        # Inside the guard: none at its edge, full at min_separation_m.
+        s_now = np.clip((guard - d) / (guard - d_min), 0.0, 1.0)
+        # A predicted miss: both pushing apart at a, the miss widens a (t - t_r)^2.
+        left = np.maximum(t_star - t_r, 1e-3)
+        s_pred = np.clip((guard - d_star) / (left * left) / self.a_lat_m_s2, 0.0, 1.0)
+        s_pred = np.where(t_star > 0.0, s_pred, 0.0)  # separating: only the depth counts
+        near = (s_now > 0.0) | (s_pred > 0.0)
+        return near, s_now[:, None] * away_now + s_pred[:, None] * widen
 
     def _fence(
         self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray
@@ -405,22 +448,35 @@ class SafetyLayer:
         idx = np.flatnonzero(on)
         if len(idx) == 0:
             return
-        t_r = self.config.reaction_s
-        pi, vi = p[idx], v[idx]
+        t_r, k = self.config.reaction_s, FENCE_GAIN_1_S
+        a_lat, a_up, a_down = self.a_lat_m_s2, self.a_up_m_s2, self.a_down_m_s2
+        pi, vi, ai = p[idx], v[idx], acc[idx]
         r = np.hypot(pi[:, 0], pi[:, 1])
         e_r = np.where((r > 1e-6)[:, None], pi[:, :2] / np.maximum(r, 1e-12)[:, None], 0.0)
-        v_out = np.maximum((vi[:, :2] * e_r).sum(axis=1), 0.0)
-        # All lateral authority inward: tangential motion can wait.
-        out = r + v_out**2 / (2 * self.a_lat_m_s2) + v_out * t_r > self.fence_radius_m
-        down = np.maximum(-vi[:, 2], 0.0)
-        up = np.maximum(vi[:, 2], 0.0)
-        low = pi[:, 2] - down**2 / (2 * self.a_up_m_s2) - down * t_r < self.floor_m
-        high = ~low & (pi[:, 2] + up**2 / (2 * self.a_down_m_s2) + up * t_r > self.ceiling_m)
+        # The bound on the acceleration toward each fence (see the module doc).
+        wall = -a_lat + k * (
+            stop_speed_m_s(self.fence_radius_m - r, a_lat, t_r) - (vi[:, :2] * e_r).sum(1)
+        )
+        floor = -a_up + k * (stop_speed_m_s(pi[:, 2] - self.floor_m, a_up, t_r) + vi[:, 2])
+        ceiling = -a_down + k * (stop_speed_m_s(self.ceiling_m - pi[:, 2], a_down, t_r) - vi[:, 2])
+        a_r = (ai[:, :2] * e_r).sum(1)
+        out = a_r > wall
+        low = -ai[:, 2] > floor
+        high = ~low & (ai[:, 2] > ceiling)
         bent = out | low | high
-        if not bent.any():  # the usual tick: nobody near a wall (six index calls saved)
+        if not bent.any():  # the usual tick: nobody near a wall
             return
-        acc[idx[out], :2] = -self.a_lat_m_s2 * e_r[out]
-        acc[idx[low], 2] = np.maximum(acc[idx[low], 2], self.a_up_m_s2)
-        acc[idx[high], 2] = np.minimum(acc[idx[high], 2], -self.a_down_m_s2)
+        if out.any():
+            # The radial part at its bound (at most full authority inward), the tangential
+            # part within what that leaves of the lateral authority.
+            a_h, e = ai[out, :2], e_r[out]
+            rad = np.maximum(wall[out], -a_lat)
+            tan = a_h - (a_h * e).sum(1)[:, None] * e
+            t_norm = np.sqrt((tan * tan).sum(1))
+            t_cap = np.sqrt(np.maximum(a_lat * a_lat - rad * rad, 0.0))
+            tan *= (np.minimum(t_norm, t_cap) / np.maximum(t_norm, 1e-12))[:, None]
+            acc[idx[out], :2] = rad[:, None] * e + tan
+        acc[idx[low], 2] = np.minimum(-floor[low], a_up)
+        acc[idx[high], 2] = np.maximum(ceiling[high], -a_down)
         touched[idx[bent]] = True
         self.stats.geofence_corrections += int(bent.sum())

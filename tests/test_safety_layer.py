@@ -14,9 +14,10 @@ from collections.abc import Callable
 import pytest
 import torch
 
-from swarmcore.kinematics import step_point_mass
+from swarmcore.kinematics import step_point_mass, thrust_direction
 from swarmcore.scenario import load_scenario
 from swarmcore.world import limits_of
+from swarmctl import safety
 from swarmctl.safety import SafetyConfig, SafetyLayer
 
 torch.set_num_threads(1)
@@ -86,6 +87,61 @@ def test_a_dive_is_caught_above_the_floor_and_a_climb_below_the_ceiling() -> Non
     )
     kept = _fly([[0.0, 0.0, 120.0]], [[0.0, 0.0, 0.0]], climb, safe=True, t_s=40)
     assert kept["z_max"] <= SC.arena.alt_max_m
+
+
+def _largest_flip_deg(
+    pos: list[list[float]], vel: list[list[float]], policy: Policy, t_s: float
+) -> tuple[float, float]:
+    """Fly ``policy`` with the layer: the largest turn of the flown thrust axis between two
+    ticks, and the lowest altitude reached."""
+    torch.manual_seed(0)
+    layer = SafetyLayer(SC, B)
+    p, v = torch.tensor(pos), torch.tensor(vel)
+    n = len(pos)
+    thrust_dir, yaw = torch.tensor([[0.0, 0.0, 1.0]] * n), torch.zeros(n)
+    band = (SC.arena.alt_min_m - 50.0, SC.arena.alt_max_m + 50.0)
+    prev, flip, z_min = None, 0.0, math.inf
+    for _ in range(int(t_s / SC.timing.dt_s)):
+        act = layer.apply(p, v, torch.ones(n, dtype=torch.bool), B.clamp(policy(p, v)))
+        axis = thrust_direction(act[:, 0], act[:, 1])
+        if prev is not None:
+            turn = torch.acos((axis * prev).sum(-1).clamp(-1.0, 1.0)).max()
+            flip = max(flip, math.degrees(float(turn)))
+        prev = axis
+        noise = torch.randn(n, 3)
+        p, v, thrust_dir, yaw = step_point_mass(
+            p, v, thrust_dir, yaw, act, LIM, SC.timing.dt_s, band, noise
+        )
+        z_min = min(z_min, float(p[:, 2].min()))
+    return flip, z_min
+
+
+@pytest.mark.parametrize(
+    ("action", "start", "v0"),
+    [
+        ((0.7, 0.0, 0.38), [[0.0, 0.0, 150.0]], [[10.0, 0.0, -10.0]]),  # a dive at the floor
+        ((1.2, 0.0, 1.6), [[0.0, 0.0, 200.0]], [[10.0, 0.0, 5.0]]),  # a climb at the ceiling
+    ],
+    ids=["floor", "ceiling"],
+)
+def test_the_fence_grades_its_correction_instead_of_switching(
+    action: tuple[float, float, float],
+    start: list[list[float]],
+    v0: list[list[float]],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A policy that keeps diving (or climbing) at the fence: the correction grows with
+    the approach, so the flown thrust axis turns a few degrees a tick. The switch it
+    replaced (a gain without end: full authority from the stopping point on, none
+    before) flipped it between the policy's thrust and the fence's at every other tick:
+    50 and 28 degrees here, the attitude error of a real airframe (see the module doc)."""
+    graded, z_min = _largest_flip_deg(start, v0, _const(*action), t_s=20.0)
+    assert graded < 12.0
+    assert z_min >= SC.arena.alt_min_m
+    monkeypatch.setattr(safety, "FENCE_GAIN_1_S", 1e9)
+    switched, z_min = _largest_flip_deg(start, v0, _const(*action), t_s=20.0)
+    assert switched > 25.0  # what this test tells apart
+    assert z_min >= SC.arena.alt_min_m
 
 
 def _at_each_other(p: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -1,12 +1,13 @@
 """The vectorised pair separation gives the per-pair formula's answer, bit for bit.
 
 ``_Reference`` is the safety layer with the separation as it was before the broadcast
-(every pair from ``np.triu_indices``, a Python loop over the pushed pursuers); the
-product's layer must return the same bytes and count the same corrections on random
-fleets of 1 to 200 pursuers, packed (pairs inside the guard, coincident, head-on,
-side by side at one velocity) and spread (pairs outside it), at the fence, with
-inactive and non-finite pursuers, over several ticks of one layer (the closest pair
-seen carries over, the pair buffers follow the active count).
+(every pair from ``np.triu_indices``, a Python loop over the pushed pursuers; each
+pair's push from the layer's own ``_pair_push``); the product's layer must return the
+same bytes and count the same corrections on random fleets of 1 to 200 pursuers,
+packed (pairs inside the guard, coincident, head-on, side by side at one velocity) and
+spread (pairs outside it), at the fence, with inactive and non-finite pursuers, over
+several ticks of one layer (the closest pair seen carries over, the pair buffers follow
+the active count).
 """
 
 from __future__ import annotations
@@ -49,28 +50,15 @@ class _Reference(SafetyLayer):
         if not maybe.any():
             return
         first, second, r, d = first[maybe], second[maybe], r[maybe], d[maybe]
-        up = np.array([0.0, 0.0, 1.0])
-        away_now = np.where(d[:, None] > 1e-6, r / np.maximum(d, 1e-12)[:, None], up)
-        w = vi[first] - vi[second]
-        ww = (w * w).sum(axis=-1)
-        t_star = np.clip(-(r * w).sum(axis=-1) / np.maximum(ww, 1e-9), 0.0, self.config.horizon_s)
-        miss = r + w * t_star[:, None]
-        d_star = np.linalg.norm(miss, axis=-1)
-        side = np.cross(w, up)
-        n_side = np.linalg.norm(side, axis=-1)
-        sideways = np.where(n_side[:, None] > 1e-9, side / np.maximum(n_side, 1e-12)[:, None], up)
-        widen = np.where(
-            d_star[:, None] > 1e-3, miss / np.maximum(d_star, 1e-12)[:, None], sideways
-        )
-        nrm = np.where((d < guard)[:, None], away_now, widen)
-        near = (d < guard) | (d_star < guard)
+        near, c = self._pair_push(r, d, vi[first] - vi[second], guard, d_min)
         push = np.zeros_like(acc)
-        np.add.at(push, idx[first[near]], nrm[near])
-        np.add.at(push, idx[second[near]], -nrm[near])
+        np.add.at(push, idx[first[near]], c[near])
+        np.add.at(push, idx[second[near]], -c[near])
         for i in idx[np.linalg.norm(push[idx], axis=-1) >= 1e-9]:
-            away = push[i] / float(np.linalg.norm(push[i]))
+            size = float(np.linalg.norm(push[i]))
+            away = push[i] / size
             toward = float(np.dot(acc[i], away))
-            acc[i] = acc[i] - min(toward, 0.0) * away + self.a_lat_m_s2 * away
+            acc[i] = acc[i] + (min(size, 1.0) * (self.a_lat_m_s2 - min(toward, 0.0))) * away
             touched[i] = True
             st.separation_corrections += 1
 
