@@ -8,9 +8,12 @@ the policy (or its rule-based fallback) and before encoding:
   one's commanded acceleration loses its component toward the other and gains one away
   (straight apart when already too close, else widening the miss), scaled by how much
   is needed: inside the guard by the depth (none at the guard, full at
-  ``min_separation_m``), for a predicted miss by the acceleration that widens it to the
-  guard in the time left after ``reaction_s`` (full lateral authority where that is
-  more). A switch at full authority chattered as teams converged on a target.
+  ``min_separation_m``), for a predicted miss by its depth into that band over what the
+  band and full authority from both after ``reaction_s`` can take up, so the push is a
+  continuous function of the state (it is the depth's at the closest approach itself).
+  A switch at full authority chattered as teams converged on a target, and so did a
+  push that widened the miss exactly to the guard (full within a tick as the time left
+  ran out, nothing once the pair passed).
 - **Geofence**: the scenario's arena cylinder, its wall moved in by ``fence_margin_m``,
   its floor and ceiling by ``vertical_margin_m``. Toward each of the three the approach
   speed is limited to the one from which full authority still stops the pursuer at
@@ -433,13 +436,20 @@ class SafetyLayer:
             d_star[:, None] > 1e-3, miss / np.maximum(d_star, 1e-12)[:, None], sideways
         )
         # Inside the guard: none at its edge, full at min_separation_m.
-        s_now = np.clip((guard - d) / (guard - d_min), 0.0, 1.0)
-        # A predicted miss: both pushing apart at a, the miss widens a (t - t_r)^2.
-        left = np.maximum(t_star - t_r, 1e-3)
-        s_pred = np.clip((guard - d_star) / (left * left) / self.a_lat_m_s2, 0.0, 1.0)
-        s_pred = np.where(t_star > 0.0, s_pred, 0.0)  # separating: only the depth counts
-        near = (s_now > 0.0) | (s_pred > 0.0)
-        return near, s_now[:, None] * away_now + s_pred[:, None] * widen
+        band = guard - d_min
+        s_now = np.clip((guard - d) / band, 0.0, 1.0)
+        # A predicted miss: graded by how far it falls into the band, over what the band
+        # and full authority from both (a (t - t_r)^2 of widening after the reaction
+        # time) can take up. Continuous in the state: at the closest approach itself
+        # (t* = 0, d* = d) it is s_now, and with no time left to widen it is the miss's
+        # own depth. The share that widened the miss exactly to the guard, e/(a (t-t_r)^2),
+        # went from 0 to full within a tick at t* = t_r and back to 0 at t* = 0: a
+        # pursuer's thrust axis turned 40 degrees and back as it passed a teammate.
+        left = np.maximum(t_star - t_r, 0.0)
+        s_pred = np.clip((guard - d_star) / (band + self.a_lat_m_s2 * left * left), 0.0, 1.0)
+        extra = np.maximum(s_pred - s_now, 0.0)  # the depth already pushes straight apart
+        near = (s_now > 0.0) | (extra > 0.0)
+        return near, s_now[:, None] * away_now + extra[:, None] * widen
 
     def _fence(
         self, p: np.ndarray, v: np.ndarray, on: np.ndarray, acc: np.ndarray, touched: np.ndarray

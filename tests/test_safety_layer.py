@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 import torch
 
@@ -167,6 +168,34 @@ def test_two_pursuers_commanded_into_each_other_keep_the_separation(
     assert kept["d_min"] >= d_min
     assert kept["separation_corrections"] > 0
     assert kept["min_separation_seen_m"] >= d_min
+
+
+@pytest.mark.parametrize(("offset_m", "speed_m_s"), [(8.3, 20.0), (8.6, 20.0), (8.3, 8.0)])
+def test_the_separation_push_grows_and_fades_without_a_jump(
+    offset_m: float, speed_m_s: float
+) -> None:
+    """Two pursuers passing each other at ``speed_m_s``, their closest approach
+    ``offset_m`` apart (between the minimum, 8 m, and the guard, 8.8 m): sampled at every
+    0.1 s tick of the pass, the push never changes by more than a third of full
+    authority from one tick to the next, and at the closest approach it is the depth's
+    alone. The push that widened the miss exactly to the guard went to full 0.8 s before
+    the closest approach and to nothing at it (a 40 degree turn of the thrust axis and
+    back through the MAVLink loop); it fails here."""
+    layer = SafetyLayer(SC, B)
+    cfg = layer.config
+    guard, d_min = 1.1 * cfg.min_separation_m, cfg.min_separation_m
+    w = np.array([[speed_m_s, 0.0, 0.0]])  # the first one's velocity relative to the second
+    shares = []
+    for t in np.arange(-3.0, 1.0 + 1e-9, 0.1):  # t = 0: the closest approach
+        r = np.array([[speed_m_s * t, offset_m, 0.0]])
+        d = np.linalg.norm(r, axis=-1)
+        near, c = layer._pair_push(r, d, w, guard, d_min)
+        shares.append(float(np.linalg.norm(c)) if near[0] else 0.0)
+    jumps = np.abs(np.diff(shares))
+    assert max(shares) > 0.2  # it does push
+    assert jumps.max() <= 1.0 / 3.0
+    depth = min(max((guard - offset_m) / (guard - d_min), 0.0), 1.0)
+    assert shares[30] == pytest.approx(depth, abs=1e-9)
 
 
 def test_inactive_and_untroubled_pursuers_are_left_alone() -> None:
