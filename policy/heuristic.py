@@ -187,6 +187,14 @@ class HeuristicPursuer:
         self.drag.commanded(action)
         return action
 
+    def flown(self, action: torch.Tensor) -> None:
+        """The actions finally flown (after a safety layer or the vehicle's own tilt clip
+        changed what :meth:`act` returned): the drag fit compares its next observation
+        with the load factor flown, not the one asked for. Callers that change nothing
+        need not call it."""
+        if self.drag is not None:
+            self.drag.commanded(action)
+
 
 class InterceptPursuer:
     """A stronger scripted reference: lead pursuit of the nearest evader.

@@ -138,6 +138,7 @@ class Controller:
         self.policy = policy
         self._pending: Policy | None = None
         self.fallback = HeuristicPursuer(scenario)
+        self._flew: Policy = policy  # the policy (or fallback) whose actions the tick flies
         self.registry = registry
         self.telemetry = telemetry
         self.clock = clock
@@ -383,6 +384,7 @@ class Controller:
             with torch.inference_mode():
                 a = self.fallback.act(state).numpy()
             flew = self.fallback
+        self._flew = flew
         out = np.minimum(np.maximum(a[0].astype(np.float64), self._low), self._high)
         if self.drag_ff is not None and not compensates_drag(flew):
             with torch.inference_mode():
@@ -428,8 +430,14 @@ class Controller:
             self.stats.safety = self.safety.stats.as_dict()
             act = np.where(active[:, None], safe, level)
             self._clip_tilt(act)
-            if self.drag_ff is not None:  # what is flown: the next tick's fit compares it
-                self.drag_ff.commanded(torch.from_numpy(act[None]))
+            # What is flown: the next tick's drag fit compares it, the compensator's or
+            # (the rule-based pursuer's feed-forward) the policy's own.
+            flown = torch.from_numpy(act[None])
+            if self.drag_ff is not None:
+                self.drag_ff.commanded(flown)
+            tell = getattr(self._flew, "flown", None)
+            if tell is not None:
+                tell(flown)
         else:
             act = level
         self._send(act, heading)

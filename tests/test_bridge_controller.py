@@ -231,6 +231,40 @@ async def test_the_vehicles_tilt_limit_clips_the_commanded_tilt() -> None:
         await link.__aexit__(None, None, None)
 
 
+class Told(Fixed):
+    """A policy that keeps what the controller says it flew (the rule-based pursuer's
+    drag fit takes it so)."""
+
+    def __init__(self, action: list[float]) -> None:
+        super().__init__(action, "told")
+        self.flew: list[torch.Tensor] = []
+
+    def flown(self, action: torch.Tensor) -> None:
+        self.flew.append(action.clone())
+
+
+async def test_the_policy_is_told_the_actions_flown() -> None:
+    """What the tilt clip (and the safety layer) made of its actions, not what it asked."""
+    theta = math.pi / 2 - math.radians(SC.pursuer.tilt_max_deg)
+    pol = Told([theta, 0.3, 1.5])
+    ctl, link, sock, _ = await _rig(pol, ScaledClock(1.0))
+    try:
+        ctl.set_tilt_limit(1, 25.0)
+        ctl.start_streaming(1, 2, 3)
+        for s in (1, 2, 3):
+            ctl.include(s)
+        ctl.engage()
+        ctl.tick()
+        assert len(pol.flew) == 1 and tuple(pol.flew[0].shape) == (1, 3, 3)
+        flew = pol.flew[0][0]
+        assert math.degrees(math.pi / 2 - float(flew[0, 0])) == pytest.approx(25.0, abs=1e-6)
+        assert float(flew[0, 2]) < 1.5  # the same vertical thrust at the smaller tilt
+        assert torch.allclose(flew[1:], pol.action.to(flew.dtype).expand(2, 3))
+    finally:
+        sock.close()
+        await link.__aexit__(None, None, None)
+
+
 async def test_swap_at_tick_boundary_and_fallback_on_failure() -> None:
     first, second = Fixed([1.5, 0.0, 1.0], "first"), Fixed([1.5, 0.0, 1.0], "second")
     ctl, link, sock, _ = await _rig(first, ScaledClock(1.0))

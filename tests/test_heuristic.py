@@ -22,9 +22,19 @@ N = 4  # vehicles, one batch row each
 
 
 def _chase(
-    pol: HeuristicPursuer, dynamics: str, seconds: float, v_top: float | None = None
+    pol: HeuristicPursuer,
+    dynamics: str,
+    seconds: float,
+    v_top: float | None = None,
+    *,
+    thrust_flown: float = 1.0,
+    tell: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pursuers chasing a target 50 km east for ``seconds``: ``(speeds (steps, N), vel)``."""
+    """Pursuers chasing a target 50 km east for ``seconds``: ``(speeds (steps, N), vel)``.
+
+    ``thrust_flown``: the load factor flown is this share of the one asked for (what a
+    safety layer or a tilt clip between policy and vehicle does), and ``tell`` whether
+    the pursuer is told so (:meth:`HeuristicPursuer.flown`)."""
     dt = SC.timing.dt_s
     pos = torch.zeros(N, 1, 3)
     pos[..., 2] = 120.0
@@ -50,6 +60,11 @@ def _chase(
         )
         with torch.inference_mode():
             act = pol.act(state)
+        if thrust_flown != 1.0:
+            act = act.clone()
+            act[..., 2] *= thrust_flown
+            if tell:
+                pol.flown(act)
         noise = torch.randn(N, 1, 3, generator=gen)
         pos, vel, z, yaw = step(pos, vel, z, yaw, act, LIMITS, dt, BAND, noise)
         speeds.append(torch.linalg.vector_norm(vel[:, 0], dim=-1))
@@ -77,6 +92,20 @@ def test_holds_its_speed_under_drag_where_the_p_loop_did_not() -> None:
     k = new_pol.drag.k_1_m if new_pol.drag is not None else None
     assert k is not None
     assert torch.allclose(k, torch.full_like(k, k_true), rtol=0.2)
+
+
+@pytest.mark.parametrize("tell", [True, False])
+def test_the_fit_compares_the_thrust_flown(tell: bool) -> None:
+    """Something between the pursuer and the vehicle (the bridge's safety layer, the
+    vehicle's own tilt clip) flies 80 % of the thrust asked for: told what was flown, the
+    fit still finds the airframe's drag; not told, it takes the missing thrust for drag."""
+    pol = HeuristicPursuer(SC)
+    _chase(pol, "multirotor", 25.0, thrust_flown=0.8, tell=tell)
+    k_true = GRAVITY_M_S2 * math.tan(LIMITS.tilt_max_rad) / LIMITS.v_max_m_s**2
+    k = pol.drag.k_1_m if pol.drag is not None else None
+    assert k is not None
+    found = torch.allclose(k, torch.full_like(k, k_true), rtol=0.2)
+    assert found == tell, (k, k_true)
 
 
 def test_a_slower_airframe_it_does_not_know() -> None:
