@@ -407,7 +407,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="3v1-fan")
     ap.add_argument("--policy", default="brnn")
     ap.add_argument(
-        "--drag-ff", action="store_true", help="the bridge's drag compensation (engage --drag-ff)"
+        "--drag-ff", action="store_true", help="the bridge's drag compensation (off unless given)"
     )
     ap.add_argument("--seeds", default="0-4", help="N, N-M or a comma list")
     ap.add_argument("--intruder-speed", type=float, default=8.0, help="m/s")

@@ -87,6 +87,7 @@ class ControllerStats:
     policy_out_of_bounds: int = 0
     overruns: int = 0  # ticks that ran past the next deadline (that one is skipped)
     setpoints_sent: int = 0
+    drag_ff: bool = False  # the controller compensates the policy's thrust for drag
     safety: dict[str, Any] = field(default_factory=dict)
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     jitter_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
@@ -111,6 +112,7 @@ class ControllerStats:
             "policy_out_of_bounds": self.policy_out_of_bounds,
             "overruns": self.overruns,
             "setpoints_sent": self.setpoints_sent,
+            "drag_ff": self.drag_ff,
             "safety": dict(self.safety),
         }
 
@@ -153,7 +155,7 @@ class Controller:
         self._high = np.array(self.bounds.high())
         self._low_tol = self._low - BOUND_TOLERANCE
         self._high_tol = self._high + BOUND_TOLERANCE
-        self.stats = ControllerStats(rate_hz=self.rate_hz)
+        self.stats = ControllerStats(rate_hz=self.rate_hz, drag_ff=drag_ff)
         #: geofence and separation between policy and link (replaceable: tests, config)
         self.safety = SafetyLayer(scenario, self.bounds, safety)
         self.stats.safety = self.safety.stats.as_dict()  # its settings before the first tick

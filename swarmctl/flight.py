@@ -70,7 +70,7 @@ async def fly(
             grounded=veh.grounded or veh.takeoff,
             safety=plan.safety,
             forward=veh.forward,
-            drag_ff=veh.drag_ff,
+            drag_ff=veh.drag_ff_on,
         )
     from swarmcore.signing import SigningConfig
     from swarmctl.bridge import Bridge
@@ -89,7 +89,7 @@ async def fly(
         adsb_icao=plan.adsb_icao,
         safety=plan.safety,
         forward=veh.forward,
-        drag_ff=veh.drag_ff,
+        drag_ff=veh.drag_ff_on,
     )
     async with bridge:
         if on_start is not None:

@@ -187,11 +187,13 @@ class VehiclesSpec(_Model):
         description="dynamics multirotor: top speed at the tilt limit, set by drag (default: "
         "the scenario's v_max_m_s; stock SITL copters reach 12-15 m/s)",
     )
-    drag_ff: bool = Field(
-        default=False,
+    drag_ff: bool | None = Field(
+        default=None,
         description="add the drag each pursuer meets (fitted online from its telemetry) to "
         "the learned policy's thrust, so an airframe with drag flies what the point-mass "
-        "policy means (policy.drag_comp; the rule-based pursuer cancels drag itself)",
+        "policy means (policy.drag_comp; the rule-based pursuer cancels drag itself); "
+        "default: on where the pursuers have drag (real vehicles and the multirotor mock), "
+        "off on the point-mass mock",
     )
     signing_key_file: Path | None = Field(
         default=None,
@@ -277,6 +279,15 @@ class VehiclesSpec(_Model):
     @property
     def embedded(self) -> bool:
         return not self.connect
+
+    @property
+    def drag_ff_on(self) -> bool:
+        """Whether the controller compensates drag: as set, else where the pursuers have
+        drag (any real vehicle, the multirotor mock) and not on the point mass, which has
+        none (there it would only fit noise)."""
+        if self.drag_ff is not None:
+            return self.drag_ff
+        return not self.embedded or self.dynamics == "multirotor"
 
 
 class EngagementSpec(_Model):

@@ -81,8 +81,40 @@ def test_eval_drag_ff_wraps_what_does_not_compensate_itself() -> None:
     assert names == ["heuristic", "intercept+drag-ff"]
 
 
+@pytest.mark.parametrize(
+    ("flags", "want"), [([], None), (["--drag-ff"], True), (["--no-drag-ff"], False)]
+)
+def test_engage_flags_set_drag_ff_or_leave_it_to_the_vehicles(
+    flags: list[str], want: bool | None
+) -> None:
+    built: list[EngagementSpec] = []
+    real_build = EngagementSpec.build.__func__  # type: ignore[attr-defined]
+
+    def spy(cls: type[EngagementSpec], data: dict, **kw: object) -> EngagementSpec:
+        built.append(real_build(cls, data, **kw))
+        raise SystemExit(0)  # stop before anything flies
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(EngagementSpec, "build", classmethod(spy))
+    try:
+        args = ["engage", "--scenario", "3v1-fan", "--dynamics", "multirotor", *flags]
+        CliRunner().invoke(app, args)
+    finally:
+        mp.undo()
+    assert built[0].vehicles.drag_ff is want
+    assert built[0].vehicles.drag_ff_on is (want is not False)
+
+
 def test_the_spec_and_a_start_request_take_drag_ff() -> None:
-    assert EngagementSpec.build({}).vehicles.drag_ff is False
+    """Unset, it is on where the pursuers have drag: real vehicles, the multirotor mock."""
+    assert EngagementSpec.build({}).vehicles.drag_ff is None
+    assert EngagementSpec.build({}).vehicles.drag_ff_on is False  # the point-mass mock
+    multirotor = {"dynamics": "multirotor"}
+    assert EngagementSpec.build({"vehicles": multirotor}).vehicles.drag_ff_on is True
+    real = {"connect": ["udpin:127.0.0.1:14550"]}
+    assert EngagementSpec.build({"vehicles": real}).vehicles.drag_ff_on is True
+    off = EngagementSpec.build({"vehicles": {**real, "drag_ff": False}}).vehicles
+    assert off.drag_ff_on is False
     assert EngagementSpec.build({"vehicles": {"drag_ff": True}}).vehicles.drag_ff is True
     with pytest.raises(SpecError) as err:
         EngagementSpec.build({"vehicles": {"drag_ff": "sometimes"}})

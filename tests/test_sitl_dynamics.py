@@ -88,6 +88,7 @@ def test_engage_dynamics_multirotor_on_the_lockstep_clock(
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["outcome"] == "captured", out["reason"]
     assert out["loop"]["deadline_misses"] == 0 and out["loop"]["policy_errors"] == 0
+    assert out["loop"]["drag_ff"] is True  # on by default where the pursuers have drag
     assert sorted(out["held"]) == [1, 2, 3]
 
 

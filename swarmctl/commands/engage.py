@@ -235,13 +235,15 @@ def engage(
         help="--dynamics multirotor: top speed at the tilt limit in m/s, set by drag "
         "(default: the scenario's v_max_m_s; stock SITL copters reach 12-15).",
     ),
-    drag_ff: bool = typer.Option(
-        False,
-        "--drag-ff",
+    drag_ff: bool | None = typer.Option(
+        None,
+        "--drag-ff/--no-drag-ff",
         help="Add the drag each pursuer meets (fitted online from its telemetry) to the "
-        "learned policy's thrust: on an airframe with drag (a real multirotor, --dynamics "
-        "multirotor) it flies what the point-mass policy means. The rule-based pursuer "
+        "learned policy's thrust: on an airframe with drag it flies what the point-mass "
+        "policy means. Default: on against real vehicles (--connect) and --dynamics "
+        "multirotor, off on the point-mass mock (no drag to find). The rule-based pursuer "
         "(heuristic) cancels drag itself and flies as it is.",
+        show_default=False,
     ),
     deploy_tolerance: float = typer.Option(
         5.0,
