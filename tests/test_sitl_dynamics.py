@@ -92,6 +92,21 @@ def test_engage_dynamics_multirotor_on_the_lockstep_clock(
     assert sorted(out["held"]) == [1, 2, 3]
 
 
+def test_engage_says_when_it_compensates_drag(tmp_path: Path) -> None:
+    """The summary names drag compensation where it flew (on by default on the
+    multirotor), and not where --no-drag-ff turned it off."""
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(_short().to_toml(), encoding="utf-8")
+    base = ["engage", "--scenario", str(scenario), "--dynamics", "multirotor", "--speedup",
+            "max", "--seed", "3"]  # fmt: skip
+    on = CliRunner().invoke(app, base)
+    assert on.exit_code == 0, on.output
+    assert "drag compensation: on" in on.stdout
+    off = CliRunner().invoke(app, [*base, "--no-drag-ff"])
+    assert off.exit_code == 0, off.output
+    assert "drag compensation" not in off.stdout and "loop:" in off.stdout
+
+
 async def test_the_bridge_sees_the_multirotors_attitude() -> None:
     """ATTITUDE carries the multirotor's body attitude: what the bridge receives is what
     the mock flies (sampled through an engagement, ATTITUDE at 10 Hz)."""

@@ -448,6 +448,8 @@ def _summary(result: Any, paths: dict[str, str]) -> None:
         f"{lp.get('latency_ms_p50')} ms, p99 {lp.get('latency_ms_p99')} ms, "
         f"{lp.get('deadline_misses', 0)} deadline misses"
     )
+    if lp.get("drag_ff"):
+        out.print("  drag compensation: on (the drag fitted per pursuer added to the thrust)")
     sf = lp.get("safety") or {}
     cfg = sf.get("settings") or {}
     if cfg:
