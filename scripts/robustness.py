@@ -12,7 +12,9 @@ flying (``--assemble``).
 - Matrix, per built-in scenario: every policy (rule-based, intercept, MADDPG, BRNN) x
   evader (threat, straight, hover, zigzag) x dynamics (point mass, randomized, multirotor) x team
   loss (whole team; one random pursuer out from 10 s, against the threat evader), every
-  policy on the same seeded episodes (``policy.evaluate``).
+  policy on the same seeded episodes (``policy.evaluate``); the multirotor columns have one
+  row more, ``brnn+drag-ff`` (:data:`EXTRA_ROWS`: the BRNN as ``swarmctl engage`` flies it
+  on an airframe with drag).
 - Transfer: the 3v1-fan BRNN on a 4v1 variant, the 5v2 BRNN on 6v2 and 7v3 variants
   (``docs/results/scenarios/``), beside the scripted pursuers on the same episodes.
   MADDPG cannot fly them: one network per agent, for the team size it was trained on.
@@ -29,6 +31,7 @@ from typing import Any
 
 import torch
 
+from policy.drag_comp import DragCompensated
 from policy.evaluate import evaluate
 from policy.learned import load_policy, shipped_checkpoint
 from policy.registry import PolicySpecError, resolve_policy
@@ -42,6 +45,12 @@ OUT = ROOT / "docs" / "results" / "robustness.md"
 PARTS = ROOT / "docs" / "results" / "robustness"
 VARIANTS = ROOT / "docs" / "results" / "scenarios"
 POLICIES = ("heuristic", "intercept", "maddpg", "brnn")
+#: Rows only some dynamics' columns have: the BRNN with drag compensation
+#: (:class:`~policy.drag_comp.DragCompensated`), as ``swarmctl engage`` flies it on an
+#: airframe with drag by default; the point mass and the randomized dynamics have none.
+EXTRA_ROWS = {"multirotor": ("brnn+drag-ff",)}
+ALL_POLICIES = (*POLICIES, *dict.fromkeys(p for ps in EXTRA_ROWS.values() for p in ps))
+DRAG_FF = "+drag-ff"
 LOSS = TeamLoss(count=1, at_s=10.0)
 #: Issue 12's targets.
 TARGET_SCRIPTED = 0.95
@@ -77,12 +86,19 @@ def _cell(args: tuple[str, int, int, int, tuple[str, ...]]) -> tuple[float, list
     t0 = time.perf_counter()
     label, evader, dyn, loss = CELLS[idx]
     sc = with_evader(load_scenario(name), evader)
-    pols = []
+    pols: list[Any] = []
     for spec in policies:
+        if spec not in POLICIES and spec not in EXTRA_ROWS.get(dyn, ()):
+            continue  # a row this column does not have
         try:
-            pols.append(resolve_policy(spec, sc))
+            if spec.endswith(DRAG_FF):
+                pols.append(DragCompensated(resolve_policy(spec.removesuffix(DRAG_FF), sc), sc))
+            else:
+                pols.append(resolve_policy(spec, sc))
         except PolicySpecError as exc:  # a checkpoint not shipped: the row stays empty
             print(f"{name}: skipping {spec}: {exc}", flush=True)
+    if not pols:
+        return time.perf_counter() - t0, []
     rz = RandomizationConfig() if dyn == "randomized" else None
     res = evaluate(
         sc,
@@ -121,14 +137,14 @@ def fly(
     seed: int,
     jobs: int,
     dynamics: str | None = None,
-    policies: tuple[str, ...] = POLICIES,
+    policies: tuple[str, ...] = ALL_POLICIES,
 ) -> None:
     """Fly ``parts`` (scenario names and/or ``transfer``) and save each one's figures;
     ``dynamics``: only that dynamics' columns, ``policies``: only their rows, merged into a
     part's saved figures (which must be of the same episodes and seed)."""
     PARTS.mkdir(parents=True, exist_ok=True)
     jobs_of: dict[str, list[Any]] = {}
-    partial = dynamics is not None or set(policies) != set(POLICIES)
+    partial = dynamics is not None or set(policies) != set(ALL_POLICIES)
     for part in parts:
         if part == "transfer":
             jobs_of[part] = [("t", (v, s, episodes, seed, policies)) for v, s in TRANSFER]
@@ -137,7 +153,7 @@ def fly(
             jobs_of[part] = [("m", (part, i, episodes, seed, policies)) for i in cols]
         old = _load(part) if partial else None
         matches = old is not None and (old["episodes"], old["seed"]) == (episodes, seed)
-        if set(policies) != set(POLICIES) and not matches:
+        if set(policies) != set(ALL_POLICIES) and not matches:
             raise SystemExit(
                 f"--part {part}: the saved figures are not of {episodes} episodes and seed "
                 f"{seed} (or none are saved): fly the whole part before re-flying some of it"
@@ -210,7 +226,9 @@ def _missing() -> str:
     out.append(
         "Multirotor: `swarmcore/multirotor.py` (`eval --dynamics multirotor`: attitude "
         "and rate loops, yaw slew limit, motor lag, drag, gusts; its default airframe), "
-        "flown with `--dynamics multirotor`; a table not flown yet says so."
+        "flown with `--dynamics multirotor`; a table not flown yet says so. Its "
+        "`brnn+drag-ff` row is the BRNN with drag compensation (`policy/drag_comp.py`), "
+        "as `swarmctl engage` flies it on an airframe with drag unless told otherwise."
     )
     if "learned" not in EVADER_STRATEGIES:
         out.append(
@@ -275,7 +293,7 @@ def render() -> str:
                 "| policy | " + " | ".join(CELLS[i][0] for i in idx) + " |",
                 "|---|" + "---|" * len(idx),
             ]
-            for pol in POLICIES:
+            for pol in (*POLICIES, *EXTRA_ROWS.get(dyn, ())):
                 row = [by.get((i, pol)) for i in idx]
                 if all(r is None for r in row):
                     continue
@@ -346,8 +364,9 @@ def main() -> None:
     ap.add_argument(
         "--policy",
         action="append",
-        choices=POLICIES,
-        help="fly only this policy's rows (repeatable), kept beside the saved others",
+        choices=ALL_POLICIES,
+        help="fly only this policy's rows (repeatable), kept beside the saved others "
+        "(brnn+drag-ff: the multirotor columns only)",
     )
     args = ap.parse_args()
     known = [*builtin_scenarios(), "transfer"]
@@ -355,7 +374,7 @@ def main() -> None:
         if part not in known:
             ap.error(f"--part {part!r}: expected one of {', '.join(known)}")
     if not args.assemble:
-        policies = tuple(p for p in POLICIES if p in (args.policy or POLICIES))
+        policies = tuple(p for p in ALL_POLICIES if p in (args.policy or ALL_POLICIES))
         fly(args.part or known, args.episodes, args.seed, args.jobs, args.dynamics, policies)
     OUT.write_text(render(), encoding="utf-8")
     print(f"wrote {OUT}")

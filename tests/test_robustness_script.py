@@ -86,3 +86,31 @@ def test_a_part_is_complete_only_with_every_policy_in_every_cell(
     again = json.loads(path.read_text())
     assert {r["cell"] for r in again["rows"]} == {0, 1}
     assert not again["complete"]
+
+
+def test_the_drag_compensated_row_is_the_multirotor_columns_only(
+    robustness, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    """brnn+drag-ff flies where there is drag (the multirotor) and nowhere else, and is
+    rendered as a row of its own under the four policies."""
+    threat = [i for i, c in enumerate(robustness.CELLS) if c[1] == "threat" and c[3] is None]
+    robustness.ORDER = tuple(threat)  # threat on the point mass, randomized, multirotor
+    load = robustness.load_scenario
+
+    def short(name: str):  # type: ignore[no-untyped-def]
+        sc = load(name)  # 6 s episodes: what is tested is which rows fly where
+        return sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": 6.0})})
+
+    robustness.load_scenario = short
+    robustness.fly(["3v1-fan"], 2, 5, 1)
+    saved = json.loads((tmp_path / "3v1-fan.json").read_text())
+    by_cell = {
+        robustness.CELLS[i][2]: {r["policy"] for r in saved["rows"] if r["cell"] == i}
+        for i in threat
+    }
+    assert by_cell["multirotor"] == {*robustness.POLICIES, "brnn+drag-ff"}
+    assert by_cell["pointmass"] == by_cell["randomized"] == set(robustness.POLICIES)
+    page = robustness.render()
+    multirotor = page.split("### 3v1-fan, multirotor dynamics", 1)[1].split("###", 1)[0]
+    assert "| brnn+drag-ff | " in multirotor
+    assert page.count("| brnn+drag-ff | ") == 1
