@@ -17,7 +17,8 @@ from policy.evaluate import _DragFF, _portable, evaluate
 from policy.heuristic import HeuristicPursuer, InterceptPursuer
 from policy.registry import resolve_policy
 from swarmcore.kinematics import GRAVITY_M_S2
-from swarmctl.api.models import VehiclesOverrides
+from swarmctl.api.launchers import SpecLauncher
+from swarmctl.api.models import StartEngagement, VehiclesOverrides
 from swarmctl.cli import app
 from swarmctl.embedded import fly_embedded
 from swarmctl.engagement import EngagementConfig
@@ -115,6 +116,13 @@ def test_the_spec_and_a_start_request_take_drag_ff() -> None:
     assert EngagementSpec.build({"vehicles": real}).vehicles.drag_ff_on is True
     off = EngagementSpec.build({"vehicles": {**real, "drag_ff": False}}).vehicles
     assert off.drag_ff_on is False
+    # A start request over serve's defaults: the same resolution (serve flies the spec).
+    launcher = SpecLauncher(EngagementSpec())
+    req = StartEngagement.model_validate({"vehicles": multirotor})
+    assert launcher.plan(req).spec.vehicles.drag_ff_on is True
+    req = StartEngagement.model_validate({"vehicles": {**multirotor, "drag_ff": False}})
+    assert launcher.plan(req).spec.vehicles.drag_ff_on is False
+    assert launcher.plan(StartEngagement()).spec.vehicles.drag_ff_on is False
     assert EngagementSpec.build({"vehicles": {"drag_ff": True}}).vehicles.drag_ff is True
     with pytest.raises(SpecError) as err:
         EngagementSpec.build({"vehicles": {"drag_ff": "sometimes"}})
