@@ -83,9 +83,9 @@ def main() -> None:
                         for i in range(n)
                     ]
                 )
-                policy_flown = getattr(policy, "flown", None)
-                if policy_flown is not None:  # as the controller tells it (its drag fit)
-                    policy_flown(act)
+                own_fit = getattr(policy, "drag", None)
+                if own_fit is not None:  # what flew, as the controller tells its drag fit
+                    own_fit.commanded(act)
             res = world.step(act)
             new = res.done & ~finished
             outcome[new] = res.outcome[new]

@@ -153,7 +153,9 @@ class HeuristicPursuer:
 
     ``drag_ff``: cancel the drag a :class:`DragObserver` fits online (default), or fly the
     plain proportional loop (False). With it the pursuer keeps state between calls (the
-    fit); a call at the same ``t_s`` as the last one gives the same action.
+    fit); a call at the same ``t_s`` as the last one gives the same action. Whatever
+    changes its actions before they fly (the bridge's safety layer, a vehicle's tilt
+    clip) tells ``drag.commanded`` what flew, so the fit compares what flew.
     """
 
     name = "heuristic"
@@ -186,14 +188,6 @@ class HeuristicPursuer:
         )
         self.drag.commanded(action)
         return action
-
-    def flown(self, action: torch.Tensor) -> None:
-        """The actions finally flown (after a safety layer or the vehicle's own tilt clip
-        changed what :meth:`act` returned): the drag fit compares its next observation
-        with the load factor flown, not the one asked for. Callers that change nothing
-        need not call it."""
-        if self.drag is not None:
-            self.drag.commanded(action)
 
 
 class InterceptPursuer:

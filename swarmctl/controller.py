@@ -140,7 +140,6 @@ class Controller:
         self.policy = policy
         self._pending: Policy | None = None
         self.fallback = HeuristicPursuer(scenario)
-        self._flew: Policy = policy  # the policy (or fallback) whose actions the tick flies
         self.registry = registry
         self.telemetry = telemetry
         self.clock = clock
@@ -241,7 +240,7 @@ class Controller:
             np.ones(len(self.telemetry.pursuer_ids), dtype=bool), self.e_active, 0.0
         )
         n_p = len(self.telemetry.pursuer_ids)
-        attitude_targets(self._actions(state), self._hover, np.zeros(n_p), self._angle_boost)
+        attitude_targets(self._actions(state)[0], self._hover, np.zeros(n_p), self._angle_boost)
         st = self.stats
         st.policy_errors = st.policy_exceptions = st.policy_nonfinite = 0
         st.policy_out_of_bounds = 0
@@ -353,8 +352,9 @@ class Controller:
                 k += skipped
 
     # ------------------------------------------------------------------ one tick
-    def _actions(self, state: TeamState) -> np.ndarray:
-        """``(Np, 3)`` float64 actions within bounds: the policy's, or the fallback's."""
+    def _actions(self, state: TeamState) -> tuple[np.ndarray, Policy]:
+        """``(Np, 3)`` float64 actions within bounds: the policy's, or the fallback's; and
+        which of the two flew."""
         if self._pending is not None:
             log.info("policy swapped: %s -> %s", self.policy.name, self._pending.name)
             self.policy, self._pending = self._pending, None
@@ -386,12 +386,11 @@ class Controller:
             with torch.inference_mode():
                 a = self.fallback.act(state).numpy()
             flew = self.fallback
-        self._flew = flew
         out = np.minimum(np.maximum(a[0].astype(np.float64), self._low), self._high)
         if self.drag_ff is not None and not compensates_drag(flew):
             with torch.inference_mode():
                 out = self.drag_ff.apply(state, torch.from_numpy(out[None]))[0].numpy()
-        return out
+        return out, flew
 
     def _checked(self, act: Any, state: TeamState) -> tuple[np.ndarray | None, str | None]:
         """``act`` as numpy (one conversion; the checks in numpy, cheaper than torch ops
@@ -426,20 +425,20 @@ class Controller:
         level[:, 0], level[:, 1], level[:, 2] = math.pi / 2, yaw, 1.0
         heading = np.where(np.isnan(self._heading_rad), yaw, self._heading_rad)
         if self.engaged:
-            safe = self.safety.apply_np(
-                tel.pos_enu_m[0], tel.vel_enu_m_s[0], active, self._actions(state)
-            )
+            asked, flew = self._actions(state)
+            safe = self.safety.apply_np(tel.pos_enu_m[0], tel.vel_enu_m_s[0], active, asked)
             self.stats.safety = self.safety.stats.as_dict()
             act = np.where(active[:, None], safe, level)
             self._clip_tilt(act)
-            # What is flown: the next tick's drag fit compares it, the compensator's or
-            # (the rule-based pursuer's feed-forward) the policy's own.
-            flown = torch.from_numpy(act[None])
-            if self.drag_ff is not None:
-                self.drag_ff.commanded(flown)
-            tell = getattr(self._flew, "flown", None)
-            if tell is not None:
-                tell(flown)
+            # What is flown: the next tick's drag fit compares it, the compensator's or the
+            # one of a policy that cancels drag itself (``drag``: the rule-based pursuer's).
+            own_fit = getattr(flew, "drag", None)
+            if self.drag_ff is not None or own_fit is not None:
+                flown = torch.from_numpy(act[None])
+                if self.drag_ff is not None:
+                    self.drag_ff.commanded(flown)
+                if own_fit is not None:
+                    own_fit.commanded(flown)
         else:
             act = level
         self._send(act, heading)

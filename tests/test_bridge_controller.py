@@ -232,14 +232,15 @@ async def test_the_vehicles_tilt_limit_clips_the_commanded_tilt() -> None:
 
 
 class Told(Fixed):
-    """A policy that keeps what the controller says it flew (the rule-based pursuer's
-    drag fit takes it so)."""
+    """A policy with a drag fit of its own (as the rule-based pursuer's ``drag``) that
+    keeps what the controller says flew."""
 
     def __init__(self, action: list[float]) -> None:
         super().__init__(action, "told")
         self.flew: list[torch.Tensor] = []
+        self.drag = self
 
-    def flown(self, action: torch.Tensor) -> None:
+    def commanded(self, action: torch.Tensor) -> None:
         self.flew.append(action.clone())
 
 

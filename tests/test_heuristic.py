@@ -34,7 +34,7 @@ def _chase(
 
     ``thrust_flown``: the load factor flown is this share of the one asked for (what a
     safety layer or a tilt clip between policy and vehicle does), and ``tell`` whether
-    the pursuer is told so (:meth:`HeuristicPursuer.flown`)."""
+    the pursuer's drag fit is told so (``drag.commanded``, as the controller tells it)."""
     dt = SC.timing.dt_s
     pos = torch.zeros(N, 1, 3)
     pos[..., 2] = 120.0
@@ -63,8 +63,8 @@ def _chase(
         if thrust_flown != 1.0:
             act = act.clone()
             act[..., 2] *= thrust_flown
-            if tell:
-                pol.flown(act)
+            if tell and pol.drag is not None:
+                pol.drag.commanded(act)
         noise = torch.randn(N, 1, 3, generator=gen)
         pos, vel, z, yaw = step(pos, vel, z, yaw, act, LIMITS, dt, BAND, noise)
         speeds.append(torch.linalg.vector_norm(vel[:, 0], dim=-1))
