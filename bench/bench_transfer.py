@@ -57,7 +57,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from policy.base import Policy
-from policy.drag_comp import DragCompensated
+from policy.drag_comp import DRAG_FF_SUFFIX, DragCompensated
 from policy.evaluate import wilson_interval
 from policy.heuristic import HeuristicPursuer
 from policy.learned import shipped_checkpoint
@@ -127,14 +127,11 @@ class Probe:
         }
 
 
-#: A policy name ending so flies with the bridge's drag compensation (``--drag-ff``;
-#: in the world model :class:`~policy.drag_comp.DragCompensated`).
-DRAG_FF = "+drag-ff"
-
-
 def policy_of(name: str, sc: Scenario) -> Policy:
-    if name.endswith(DRAG_FF):
-        return DragCompensated(policy_of(name.removesuffix(DRAG_FF), sc), sc)
+    """``name`` resolved; ``NAME+drag-ff`` flies NAME with the bridge's drag compensation
+    (``--drag-ff``; in the world model :class:`~policy.drag_comp.DragCompensated`)."""
+    if name.endswith(DRAG_FF_SUFFIX):
+        return DragCompensated(policy_of(name.removesuffix(DRAG_FF_SUFFIX), sc), sc)
     if name == "heuristic-p":
         pol = HeuristicPursuer(sc, drag_ff=False)
         pol.name = "heuristic-p"
@@ -150,8 +147,8 @@ async def fly_one(
     v_top: float | None,
     autopilot: str = "px4",
 ) -> dict[str, Any]:
-    drag_ff = policy_name.endswith(DRAG_FF)
-    policy = policy_of(policy_name.removesuffix(DRAG_FF), sc)  # the bridge compensates
+    drag_ff = policy_name.endswith(DRAG_FF_SUFFIX)
+    policy = policy_of(policy_name.removesuffix(DRAG_FF_SUFFIX), sc)  # the bridge compensates
     probes: list[Probe] = []
     t0 = time.perf_counter()
     result = await fly_embedded(

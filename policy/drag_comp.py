@@ -30,7 +30,12 @@ from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, thrust_direction, 
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 
-__all__ = ["DragCompensated", "DragCompensator", "compensates_drag"]
+__all__ = ["DRAG_FF_SUFFIX", "DragCompensated", "DragCompensator", "compensates_drag"]
+
+
+#: The name of a policy flown with drag compensation is its own and this
+#: (``brnn+drag-ff``): eval's rows, the benches and scripts that take such names.
+DRAG_FF_SUFFIX = "+drag-ff"
 
 
 def compensates_drag(policy: object) -> bool:
@@ -72,7 +77,7 @@ class DragCompensated:
         if compensates_drag(inner):
             raise ValueError(f"{inner.name} cancels drag itself; drag-ff would add it twice")
         self.inner = inner
-        self.name = f"{inner.name}+drag-ff"
+        self.name = inner.name + DRAG_FF_SUFFIX
         self.comp = DragCompensator(limits_of(scenario.pursuer))
         self.drag = self.comp.observer  # it cancels drag itself now: never wrapped twice
 

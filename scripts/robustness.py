@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from policy.drag_comp import DragCompensated
+from policy.drag_comp import DRAG_FF_SUFFIX, DragCompensated
 from policy.evaluate import evaluate
 from policy.learned import load_policy, shipped_checkpoint
 from policy.registry import PolicySpecError, resolve_policy
@@ -48,9 +48,8 @@ POLICIES = ("heuristic", "intercept", "maddpg", "brnn")
 #: Rows only some dynamics' columns have: the BRNN with drag compensation
 #: (:class:`~policy.drag_comp.DragCompensated`), as ``swarmctl engage`` flies it on an
 #: airframe with drag by default; the point mass and the randomized dynamics have none.
-EXTRA_ROWS = {"multirotor": ("brnn+drag-ff",)}
+EXTRA_ROWS = {"multirotor": ("brnn" + DRAG_FF_SUFFIX,)}
 ALL_POLICIES = (*POLICIES, *dict.fromkeys(p for ps in EXTRA_ROWS.values() for p in ps))
-DRAG_FF = "+drag-ff"
 LOSS = TeamLoss(count=1, at_s=10.0)
 #: Issue 12's targets.
 TARGET_SCRIPTED = 0.95
@@ -91,8 +90,9 @@ def _cell(args: tuple[str, int, int, int, tuple[str, ...]]) -> tuple[float, list
         if spec not in POLICIES and spec not in EXTRA_ROWS.get(dyn, ()):
             continue  # a row this column does not have
         try:
-            if spec.endswith(DRAG_FF):
-                pols.append(DragCompensated(resolve_policy(spec.removesuffix(DRAG_FF), sc), sc))
+            if spec.endswith(DRAG_FF_SUFFIX):
+                inner = resolve_policy(spec.removesuffix(DRAG_FF_SUFFIX), sc)
+                pols.append(DragCompensated(inner, sc))
             else:
                 pols.append(resolve_policy(spec, sc))
         except PolicySpecError as exc:  # a checkpoint not shipped: the row stays empty
