@@ -39,6 +39,31 @@ LOCKSTEP = "max"
 FLEET_SPEEDUP = 5.0
 
 
+def spec_of_engage(args: list[str]) -> Any:
+    """The :class:`~swarmctl.spec.EngagementSpec` that ``swarmctl engage ARGS`` builds,
+    stopped before anything flies."""
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+    from swarmctl.spec import EngagementSpec
+
+    built: list[EngagementSpec] = []
+    real_build = EngagementSpec.build.__func__  # type: ignore[attr-defined]
+
+    def spy(cls: type[EngagementSpec], data: dict, **kw: object) -> EngagementSpec:
+        built.append(real_build(cls, data, **kw))
+        raise SystemExit(0)  # stop before anything flies
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(EngagementSpec, "build", classmethod(spy))
+    try:
+        res = CliRunner().invoke(app, ["engage", *args])
+    finally:
+        mp.undo()
+    assert built, res.output
+    return built[0]
+
+
 @contextlib.asynccontextmanager
 async def open_fleet(
     scenario: str = "3v1-fan",

@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from conftest import LOCKSTEP
+from conftest import LOCKSTEP, spec_of_engage
 from test_heuristic import LIMITS, SC, _chase
 from typer.testing import CliRunner
 
@@ -88,22 +88,9 @@ def test_eval_drag_ff_wraps_what_does_not_compensate_itself() -> None:
 def test_engage_flags_set_drag_ff_or_leave_it_to_the_vehicles(
     flags: list[str], want: bool | None
 ) -> None:
-    built: list[EngagementSpec] = []
-    real_build = EngagementSpec.build.__func__  # type: ignore[attr-defined]
-
-    def spy(cls: type[EngagementSpec], data: dict, **kw: object) -> EngagementSpec:
-        built.append(real_build(cls, data, **kw))
-        raise SystemExit(0)  # stop before anything flies
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(EngagementSpec, "build", classmethod(spy))
-    try:
-        args = ["engage", "--scenario", "3v1-fan", "--dynamics", "multirotor", *flags]
-        CliRunner().invoke(app, args)
-    finally:
-        mp.undo()
-    assert built[0].vehicles.drag_ff is want
-    assert built[0].vehicles.drag_ff_on is (want is not False)
+    spec = spec_of_engage(["--scenario", "3v1-fan", "--dynamics", "multirotor", *flags])
+    assert spec.vehicles.drag_ff is want
+    assert spec.vehicles.drag_ff_on is (want is not False)
 
 
 def test_the_spec_and_a_start_request_take_drag_ff() -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import httpx
 import pytest
+from conftest import spec_of_engage
 
 from swarmcore import load_scenario
 from swarmctl.api.host import EngagementHost
@@ -84,31 +85,13 @@ def test_checks_against_the_scenario_name_their_field(data: dict, field: str, wo
 
 def test_every_front_end_builds_the_same_spec(tmp_path: Path) -> None:
     """engage's flags, swarmctl.toml and a REST request over serve's defaults."""
-    from typer.testing import CliRunner
-
-    from swarmctl.cli import app
     from swarmctl.commands import engage as engage_cmd
 
-    built: list[EngagementSpec] = []
-    real_build = EngagementSpec.build.__func__  # type: ignore[attr-defined]
-
-    def spy(cls: type[EngagementSpec], data: dict, **kw: object) -> EngagementSpec:
-        spec = real_build(cls, data, **kw)
-        built.append(spec)
-        raise SystemExit(0)  # stop before anything flies
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(EngagementSpec, "build", classmethod(spy))
-    try:
-        CliRunner().invoke(
-            app,
-            ["engage", "--scenario", "3v1-fan", "--seed", "4", "--separation-m", "12",
-             "--loss", "5", "--takeoff", "--drag-ff", "--policy", "heuristic"],
-        )  # fmt: skip
-    finally:
-        mp.undo()
+    from_flags = spec_of_engage(
+        ["--scenario", "3v1-fan", "--seed", "4", "--separation-m", "12", "--loss", "5",
+         "--takeoff", "--drag-ff", "--policy", "heuristic"]
+    )  # fmt: skip
     assert engage_cmd.FLAGS["safety.min_separation_m"] == "--separation-m"
-    from_flags = built[0]
 
     path = tmp_path / "swarmctl.toml"
     path.write_text(
