@@ -407,7 +407,12 @@ class Controller:
             return None, "returned out-of-bound actions"
         return a, None
 
+    @torch.inference_mode()
     def tick(self) -> None:
+        # The whole tick in inference mode, not the policy's call alone: the telemetry's
+        # tensors, the drag fit and the listeners' copies skip torch's autograd bookkeeping
+        # too (nothing on the ground station trains); a tick is synchronous, so the mode
+        # never spans an await.
         t_wall, t_cpu = time.perf_counter(), time.thread_time()
         now = self.clock.now()
         for check in self.checks:

@@ -234,7 +234,8 @@ async def test_takeoff_flies_to_the_deployment_then_engages(autopilot: str, hold
         seen["start_z"] = sitl.truth().p_pos[0, :, 2].tolist()
         seen["armed"] = [v.armed for v in sitl.pursuers]
         # Pursuer 1 was parked 30 m east of its spot: it must fly there, not only climb.
-        sitl.world.p_pos[0, 0, 0] += 30.0
+        with torch.inference_mode():  # the mock's world lives in inference mode
+            sitl.world.p_pos[0, 0, 0] += 30.0
         _climb_fast(sitl)
 
     result = await _fly_takeoff(sc, autopilot, start)
@@ -432,7 +433,8 @@ async def test_a_pilot_taking_a_pursuer_on_its_way_up_ends_the_takeoff() -> None
 
     def start(bridge: Any, sitl: MockSitl) -> None:
         seen["sitl"] = sitl
-        sitl.world.p_pos[0, 1, 1] += 60.0  # parked 60 m north: seconds of flight to its spot
+        with torch.inference_mode():  # the mock's world lives in inference mode
+            sitl.world.p_pos[0, 1, 1] += 60.0  # parked 60 m north: seconds of flight to its spot
         for v in sitl.pursuers:
             v.params.set("MPC_TKO_SPEED", 5.0)
 

@@ -215,7 +215,10 @@ class MockSitl:
             FaultInjector(fault_cfg, seed + 7919, self.clock) if fault_cfg.active else None
         )
         try:
-            self.world = BatchedWorld(scenario, 1, seed=seed, dynamics=dynamics, airframe=airframe)
+            with torch.inference_mode():  # the mock's world never needs gradients: see _step
+                self.world = BatchedWorld(
+                    scenario, 1, seed=seed, dynamics=dynamics, airframe=airframe
+                )
         except ValueError as exc:
             raise SitlConfigError("dynamics", dynamics, str(exc)) from None
         self.dynamics = self.world.multirotor  # None: the point mass
@@ -434,6 +437,7 @@ class MockSitl:
             if link is not None:
                 link.close()
 
+    @torch.inference_mode()
     def reset_episode(self) -> None:
         """A new deployment (next draw of the seeded world): every pursuer armed, holding
         (grounded: disarmed on the floor below it)."""
@@ -441,6 +445,7 @@ class MockSitl:
         self._engaged = not self.start_on_engage
         self._start_episode()
 
+    @torch.inference_mode()
     def _start_episode(self) -> None:
         now = self.clock.now()
         w = self.world
@@ -531,7 +536,13 @@ class MockSitl:
             else:
                 await asyncio.sleep(0)  # behind schedule: still let datagrams and others run
 
+    @torch.inference_mode()
     def _guarded_step(self) -> None:
+        # Every touch of the world (creation, reset, step, snapshot) runs in inference mode:
+        # torch skips its autograd bookkeeping (version counters, the autograd dispatch),
+        # about a fifth of a batch-1 world step (issue 11); the values are the same bit for
+        # bit. Whoever changes the world's tensors in place from outside does it in
+        # ``torch.inference_mode()`` too.
         try:
             self._step()
         except Exception:
