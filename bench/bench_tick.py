@@ -12,10 +12,15 @@ thread CPU p50 of each stage of the tick (each stage's function wrapped by a tim
 microsecond or two a call). ``--compare`` also
 ticks every state a second time with pymavlink's message objects instead of the fast
 encoder (``Controller.fast_encode = False``, the old send path), alternating which goes
-first: the same-run baseline of the encoder.
+first: the same-run baseline of the encoder. ``--gap-ms G`` pauses G ms before each timed
+tick, as the engagement's loop does between its ticks (100 ms at 10 Hz): ``--gaps
+0,10,100`` alternates the pauses round by round (``--rounds``) in one process, the
+same-run baseline of what a pause costs the tick that follows it; ``--spin-ms S`` spends
+the last S ms of each pause spinning instead of sleeping (is it the CPU's idle state?).
 
 Usage: ``.venv/bin/python bench/bench_tick.py [--sizes 5,200] [--ticks 500]
-[--policy brnn] [--profile] [--stages] [--compare]``
+[--policy brnn] [--profile] [--stages] [--compare] [--gaps 0,10,100 [--rounds 3]
+[--spin-ms S]]``
 """
 
 from __future__ import annotations
@@ -131,6 +136,14 @@ def _old_tick(ctl: Any, sink: socket.socket) -> float:
     return ms
 
 
+def _pause(gap_ms: float, spin_ms: float) -> None:
+    """Sleep ``gap_ms``, its last ``spin_ms`` spinning on the clock instead."""
+    end = time.perf_counter() + gap_ms / 1e3
+    time.sleep(max(gap_ms - spin_ms, 0.0) / 1e3)
+    while time.perf_counter() < end:
+        pass
+
+
 async def _measure(
     sc: Scenario,
     policy_name: str,
@@ -138,6 +151,8 @@ async def _measure(
     profile: bool,
     compare: bool = False,
     stages: bool = False,
+    gap_ms: float = 0.0,
+    spin_ms: float = 0.0,
 ) -> dict[str, Any]:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
@@ -196,6 +211,8 @@ async def _measure(
             old_first = compare and len(tick_ms) % 2 == 1
             if old_first:
                 old_ms.append(_old_tick(ctl, sink))
+            if gap_ms > 0:
+                _pause(gap_ms, spin_ms)
             if prof is not None:
                 prof.enable()
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -244,28 +261,50 @@ def main() -> None:
     ap.add_argument(
         "--compare", action="store_true", help="also tick each state with the old encoder"
     )
+    ap.add_argument(
+        "--gaps", default="0", help="ms paused before each tick, comma-separated: alternated"
+    )
+    ap.add_argument("--rounds", type=int, default=1, help="with --gaps: rounds of all gaps")
+    ap.add_argument("--spin-ms", type=float, default=0.0, help="spin the last S ms of a pause")
     args = ap.parse_args()
+    gaps = [float(x) for x in args.gaps.split(",")]
+    if any(g < 0 for g in gaps) or args.spin_ms < 0 or args.rounds < 1:
+        ap.error("--gaps and --spin-ms must be >= 0 ms, --rounds >= 1")
+    show_gap = len(gaps) > 1 or gaps[0] > 0
     torch.set_num_threads(1)
     print(
         f"{args.ticks} ticks per row, synthetic fresh telemetry, sends to a loopback sink; wall ms"
     )
     print(
-        f"{'fleet':>5} {'policy':<18} {'tick p50':>9} {'tick p99':>9} {'act p50':>8} "
+        f"{'gap ms' if show_gap else '':>6} {'fleet':>5} {'policy':<18} "
+        f"{'tick p50':>9} {'tick p99':>9} {'act p50':>8} "
         f"{'overhead p50':>12} {'cpu: tick p50':>13} {'act p50':>8}"
         + (f" {'old-enc tick p50':>16} {'old/new':>7}" if args.compare else "")
     )
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (int(x) for x in args.sizes.split(",")):
+        runs = [
+            (int(x), gap)
+            for x in args.sizes.split(",")
+            for _ in range(args.rounds)
+            for gap in gaps
+        ]
+        for n, gap in runs:
             sc = _scenario(n, Path(tmp))
             name = args.policy if n == 5 or args.policy == "heuristic" else "heuristic"
-            r = asyncio.run(_measure(sc, name, args.ticks, args.profile, args.compare, args.stages))
+            r = asyncio.run(
+                _measure(
+                    *(sc, name, args.ticks, args.profile, args.compare, args.stages),
+                    *(gap, min(args.spin_ms, gap)),
+                )
+            )
             old = (
                 f" {r['old_p50']:>16.3f} {r['old_p50'] / r['tick_p50']:>6.2f}x"
                 if r["old_p50"] is not None
                 else ""
             )
             print(
-                f"{r['n']:>5} {r['policy'][:18]:<18} {r['tick_p50']:>9.3f} {r['tick_p99']:>9.3f} "
+                f"{gap if show_gap else '':>6} {r['n']:>5} {r['policy'][:18]:<18} "
+                f"{r['tick_p50']:>9.3f} {r['tick_p99']:>9.3f} "
                 f"{r['act_p50']:>8.3f} {r['overhead_p50']:>12.3f} {r['tick_cpu_p50']:>13.3f} "
                 f"{r['act_cpu_p50']:>8.3f}{old}",
                 flush=True,
