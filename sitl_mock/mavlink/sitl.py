@@ -215,7 +215,7 @@ class MockSitl:
             FaultInjector(fault_cfg, seed + 7919, self.clock) if fault_cfg.active else None
         )
         try:
-            with torch.inference_mode():  # the mock's world never needs gradients: see _step
+            with torch.inference_mode():  # see _guarded_step
                 self.world = BatchedWorld(
                     scenario, 1, seed=seed, dynamics=dynamics, airframe=airframe
                 )
@@ -538,11 +538,8 @@ class MockSitl:
 
     @torch.inference_mode()
     def _guarded_step(self) -> None:
-        # Every touch of the world (creation, reset, step, snapshot) runs in inference mode:
-        # torch skips its autograd bookkeeping (version counters, the autograd dispatch),
-        # about a fifth of a batch-1 world step (issue 11); the values are the same bit for
-        # bit. Whoever changes the world's tensors in place from outside does it in
-        # ``torch.inference_mode()`` too.
+        # The world lives in inference mode (creation, reset, step, snapshot): no autograd
+        # bookkeeping, a fifth of a batch-1 step, the same bits. Poke it in that mode too.
         try:
             self._step()
         except Exception:
