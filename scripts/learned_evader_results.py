@@ -1,4 +1,4 @@
-"""The learned evader's table (issue 12): pursuers x {threat, learned} on the same seeds.
+"""The learned evader's table (issue 12): pursuers x {threat, dash, learned} on the same seeds.
 
     .venv/bin/python scripts/learned_evader_results.py            # every shipped evader
     .venv/bin/python scripts/learned_evader_results.py --scenario 3v1-fan --episodes 1000
@@ -6,7 +6,10 @@
 For each scenario with a shipped learned evader (``policy/checkpoints/evader-*``), every
 pursuer (rule-based, intercept, MADDPG, BRNN) flies the same ``--episodes`` episodes
 (evaluation seed ``--seed``: the same deployments and noise) against the threat evader
-and against the learned one, through ``policy.evaluate``. Writes
+against a scripted full-speed dash to the exit (the scenario's ``zigzag`` evader with a 0
+degree leg angle: the simplest strategy a learned evader can find; how far the target of a
+90 % capture is from what the frozen geometry allows) and against the learned one, through
+``policy.evaluate``. Writes
 ``docs/results/learned-evader/<scenario>.json`` (the figures; ``--scenario`` flies that
 one, ``--render`` only re-renders the saved ones) and ``docs/results/learned-evader.md``
 (a section for RESULTS.md, from every saved scenario) with the issue's targets:
@@ -33,6 +36,7 @@ from policy.evaluate import evaluate  # noqa: E402
 from policy.registry import PolicySpecError, resolve_policy  # noqa: E402
 from swarmcore import builtin_scenarios, load_scenario  # noqa: E402
 from swarmcore.evader import with_evader  # noqa: E402
+from swarmcore.scenario import Scenario  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "learned-evader.md"
 PARTS = ROOT / "docs" / "results" / "learned-evader"
@@ -55,22 +59,29 @@ def _cell(r: Row) -> str:
     )
 
 
+def dash(scenario: Scenario) -> Scenario:
+    """``scenario`` with evaders that fly full speed straight to their exits (zigzag at 0 deg)."""
+    data = with_evader(scenario, "zigzag").model_dump()
+    data["evader"]["zigzag_angle_deg"] = 0.0
+    return Scenario.model_validate(data)
+
+
 def fly(name: str, episodes: int, seed: int) -> dict[str, Any]:
-    """Every pursuer against the threat and the learned evader of ``name``; saved."""
+    """Every pursuer against the threat, the dash and the learned evader of ``name``; saved."""
     t0 = time.perf_counter()
     base = load_scenario(name)
     learned_sc = with_evader(base, "learned")
     ev = resolve_evader(None, learned_sc)
     rows: dict[str, dict[str, Row]] = {}
-    for label, sc in (("threat", base), ("learned", learned_sc)):
+    for label, sc in (("threat", base), ("dash", dash(base)), ("learned", learned_sc)):
         pols = []
         for spec in POLICIES:
             try:
                 pols.append(resolve_policy(spec, sc))
             except PolicySpecError as exc:
                 print(f"{name}: skipping {spec}: {exc}", flush=True)
-        kw = {"evader": ev} if label == "learned" else {}
-        for r in evaluate(sc, pols, episodes=episodes, seed=seed, **kw):
+        flown = ev if label == "learned" else None
+        for r in evaluate(sc, pols, episodes=episodes, seed=seed, evader=flown):
             rows.setdefault(r.policy, {})[label] = r.to_json()
         print(f"{name} vs {label}: done", flush=True)
     part = {
@@ -97,13 +108,14 @@ def scenario_table(part: dict[str, Any]) -> list[str]:
         f"{training.get('generations', '?')} generations, {training.get('wall_s', '?')} s, "
         f"pool {', '.join(training.get('pool', [])) or '?'}). Flown in {part['wall_s']:.0f} s.",
         "",
-        "| pursuer | threat evader | learned evader | change |",
-        "|---|---|---|---|",
+        "| pursuer | threat evader | dash to the exit | learned evader | change (learned) |",
+        "|---|---|---|---|---|",
     ]
     for pol, cells in rows.items():
         th, le = cells["threat"], cells["learned"]
+        da = _cell(cells["dash"]) if "dash" in cells else "not flown"
         drop = 100 * (le["success_rate"] - th["success_rate"])
-        lines.append(f"| {pol} | {_cell(th)} | {_cell(le)} | {drop:+.1f} points |")
+        lines.append(f"| {pol} | {_cell(th)} | {da} | {_cell(le)} | {drop:+.1f} points |")
     lines.append("")
     h, b = rows.get("heuristic"), rows.get("brnn")
     if h is not None:
@@ -120,6 +132,22 @@ def scenario_table(part: dict[str, Any]) -> list[str]:
         lines.append(
             f"- BRNN against the learned evader: {100 * s:.1f} % "
             f"(target >= {100 * TARGET_BRNN:.0f} %): {ok}."
+        )
+    best = (
+        max((c["dash"]["success_rate"], p) for p, c in rows.items() if "dash" in c)
+        if any("dash" in c for c in rows.values())
+        else None
+    )
+    if best is not None:
+        lines.append(
+            f"- Against the scripted dash, which ignores the pursuers, the best pursuer "
+            f"({best[1]}) captures {100 * best[0]:.1f} %: "
+            + (
+                "a learned evader need only find the dash to keep every pursuer here under "
+                f"the {100 * TARGET_BRNN:.0f} % target."
+                if best[0] < TARGET_BRNN
+                else f"the geometry leaves room for the {100 * TARGET_BRNN:.0f} % target."
+            )
         )
     lines.append("")
     return lines
@@ -150,7 +178,9 @@ def main(argv: list[str] | None = None) -> int:
         "alternates with BRNN fine-tuning against the evader pool). It flies under the "
         "scripted evaders' limits (velocity command at most the scenario's evader "
         "`v_max_m_s`, the same velocity loop and point mass). Every pursuer meets the same "
-        "episodes against both evaders. Regenerate: "
+        "episodes against each evader; the dash (the scenario's zigzag evader with a 0 degree "
+        "leg angle: full speed straight to its exit, whatever the pursuers do) is the "
+        "reference of what the frozen geometry lets the simplest evader do. Regenerate: "
         "`.venv/bin/python scripts/learned_evader_results.py`.",
         "",
     ]
