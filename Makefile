@@ -62,8 +62,10 @@ results: install
 # The robustness matrix and the team-size transfer table (issue 12; docs/results/robustness.md
 # and docs/results/robustness/*.json), then RESULTS.md reassembled around them. Its own
 # target: it took 80 minutes of wall time here (200 episodes per cell, a shared 2-core machine).
+# The team-loss-by-time table (docs/results/team-loss.md) comes with it: a few minutes more.
 robustness: install
 	$(PY) scripts/robustness.py
+	$(PY) scripts/team_loss_results.py
 	$(PY) scripts/make_results.py --assemble
 
 clean:

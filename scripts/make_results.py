@@ -9,6 +9,8 @@ One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
   the runs that produced the shipped checkpoints.
 - The robustness matrix and the team-size transfer table: ``docs/results/robustness.md``,
   written by ``scripts/robustness.py`` (``make robustness``), put in as it is.
+- Team loss by the time of the loss: ``docs/results/team-loss.md``, written by
+  ``scripts/team_loss_results.py``, put in as it is.
 - The learned evader against every pursuer: ``docs/results/learned-evader.md``, written by
   ``scripts/learned_evader_results.py``, put in as it is.
 - 3D trajectories (paper Figs. 8, 10, 12): episode 0 of the evaluation seeds flown by
@@ -429,6 +431,12 @@ def main() -> None:
         robust.read_text(encoding="utf-8")
         if robust.exists()
         else "## Robustness: evaders, dynamics, team loss\n\nNot flown yet: `make robustness`.\n"
+    )
+    loss = SECTIONS / "team-loss.md"  # scripts/team_loss_results.py
+    lines.append(
+        loss.read_text(encoding="utf-8")
+        if loss.exists()
+        else "## When the pursuer is lost\n\nNot flown yet: `scripts/team_loss_results.py`.\n"
     )
     learned = SECTIONS / "learned-evader.md"  # scripts/learned_evader_results.py
     lines.append(

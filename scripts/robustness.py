@@ -5,7 +5,8 @@ checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_resu
 (``make results``) puts into RESULTS.md. Each part's figures are kept in
 ``docs/results/robustness/<part>.json``, so one part can be re-run alone
 (``--part 5v2``), one policy's rows re-flown beside the saved others (``--policy brnn``,
-after a new checkpoint ships: every policy flies its own episodes of the same seeds, so a
+and one kind of column alone with ``--column team-loss`` or ``--column zigzag``, after a new
+checkpoint ships or a change to what a column flies: every policy flies its own episodes of the same seeds, so a
 row does not depend on which others were flown with it) and the page re-rendered without
 flying (``--assemble``).
 
@@ -72,6 +73,8 @@ CELLS: list[tuple[str, str, str, TeamLoss | None]] = [
     ]
 ]
 
+#: ``--column`` of the team-loss columns (the others are named by their evader).
+TEAM_LOSS_COLUMN = "team-loss"
 #: The order the columns are flown in: the threat evader and team loss first.
 ORDER = (0, 4, 5, 9, 10, 14, 1, 2, 3, 6, 7, 8, 11, 12, 13)
 Row = dict[str, Any]
@@ -126,6 +129,12 @@ def _transfer(args: tuple[str, str, int, int, tuple[str, ...]]) -> tuple[float, 
     return time.perf_counter() - t0, rows
 
 
+def column_kind(idx: int) -> str:
+    """A column's kind whatever its dynamics: its evader, or ``team-loss``."""
+    _label, evader, _dyn, loss = CELLS[idx]
+    return TEAM_LOSS_COLUMN if loss is not None else evader
+
+
 def _policy_of(row: Row) -> str:
     """A row's policy as ``--policy`` names it (the transfer's ``brnn (3v1-fan)``: brnn)."""
     return str(row["policy"]).split(" ", 1)[0]
@@ -138,18 +147,25 @@ def fly(
     jobs: int,
     dynamics: str | None = None,
     policies: tuple[str, ...] = ALL_POLICIES,
+    column: str | None = None,
 ) -> None:
     """Fly ``parts`` (scenario names and/or ``transfer``) and save each one's figures;
-    ``dynamics``: only that dynamics' columns, ``policies``: only their rows, merged into a
-    part's saved figures (which must be of the same episodes and seed)."""
+    ``dynamics``: only that dynamics' columns, ``column``: only that kind of column
+    (:func:`column_kind`), ``policies``: only their rows, merged into a part's saved
+    figures (which must be of the same episodes and seed)."""
     PARTS.mkdir(parents=True, exist_ok=True)
     jobs_of: dict[str, list[Any]] = {}
-    partial = dynamics is not None or set(policies) != set(ALL_POLICIES)
+    partial = dynamics is not None or column is not None or set(policies) != set(ALL_POLICIES)
     for part in parts:
         if part == "transfer":
             jobs_of[part] = [("t", (v, s, episodes, seed, policies)) for v, s in TRANSFER]
         else:
-            cols = [i for i in ORDER if dynamics is None or CELLS[i][2] == dynamics]
+            cols = [
+                i
+                for i in ORDER
+                if (dynamics is None or CELLS[i][2] == dynamics)
+                and (column is None or column_kind(i) == column)
+            ]
             jobs_of[part] = [("m", (part, i, episodes, seed, policies)) for i in cols]
         old = _load(part) if partial else None
         matches = old is not None and (old["episodes"], old["seed"]) == (episodes, seed)
@@ -368,6 +384,12 @@ def main() -> None:
         help="fly only this policy's rows (repeatable), kept beside the saved others "
         "(brnn+drag-ff: the multirotor columns only)",
     )
+    ap.add_argument(
+        "--column",
+        choices=[*EVADER_STRATEGIES, TEAM_LOSS_COLUMN],
+        help="fly only this kind of column (an evader's, or the team loss) in every "
+        "dynamics (or --dynamics'), kept beside the saved others",
+    )
     args = ap.parse_args()
     known = [*builtin_scenarios(), "transfer"]
     for part in args.part or []:
@@ -375,7 +397,10 @@ def main() -> None:
             ap.error(f"--part {part!r}: expected one of {', '.join(known)}")
     if not args.assemble:
         policies = tuple(p for p in ALL_POLICIES if p in (args.policy or ALL_POLICIES))
-        fly(args.part or known, args.episodes, args.seed, args.jobs, args.dynamics, policies)
+        fly(
+            *(args.part or known, args.episodes, args.seed, args.jobs),
+            *(args.dynamics, policies, args.column),
+        )
     OUT.write_text(render(), encoding="utf-8")
     print(f"wrote {OUT}")
 

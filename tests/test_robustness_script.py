@@ -114,3 +114,35 @@ def test_the_drag_compensated_row_is_the_multirotor_columns_only(
     multirotor = page.split("### 3v1-fan, multirotor dynamics", 1)[1].split("###", 1)[0]
     assert "| brnn+drag-ff | " in multirotor
     assert page.count("| brnn+drag-ff | ") == 1
+
+
+def test_one_kind_of_column_is_reflown_beside_the_saved_others(robustness, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """--column team-loss re-flies the team-loss columns of every dynamics and keeps the
+    other columns' saved figures as they are."""
+    kinds = {robustness.column_kind(i) for i in range(len(robustness.CELLS))}
+    assert kinds == {"threat", "straight", "hover", "zigzag", "team-loss"}
+    keep = [
+        i
+        for i, c in enumerate(robustness.CELLS)
+        if c[2] != "multirotor" and robustness.column_kind(i) in ("threat", "team-loss")
+    ]
+    robustness.ORDER = tuple(i for i in robustness.ORDER if i in keep)
+    load = robustness.load_scenario
+
+    def short(name: str):  # type: ignore[no-untyped-def]
+        sc = load(name)  # 12 s episodes, a loss at 10 s: what is tested is which cells fly
+        return sc.model_copy(update={"timing": sc.timing.model_copy(update={"max_time_s": 12.0})})
+
+    robustness.load_scenario = short
+    robustness.fly(["3v1-fan"], 2, 5, 1)
+    path = tmp_path / "3v1-fan.json"
+    first = json.loads(path.read_text())
+    for r in first["rows"]:
+        r["success_rate"] = -1.0  # marks: a re-flown cell loses its mark
+    path.write_text(json.dumps(first))
+    robustness.fly(["3v1-fan"], 2, 5, 1, policies=("brnn",), column="team-loss")
+    again = json.loads(path.read_text())
+    for r in again["rows"]:
+        reflown = robustness.column_kind(r["cell"]) == "team-loss" and r["policy"] == "brnn"
+        assert (r["success_rate"] != -1.0) == reflown, r
+    assert len(again["rows"]) == len(first["rows"])
