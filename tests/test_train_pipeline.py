@@ -1,0 +1,94 @@
+"""The training pipeline's graph (scripts/train_policies.mk) and its pick of a seed.
+
+The graph is read with ``make -n`` (what would run, in an order -j1 would take): every
+stage once, after what it reads, with the shipped recipe's budgets; ``SMOKE=1`` the same
+commands with tiny budgets. The whole graph flown with SMOKE=1 takes minutes (see the
+script's header), too long for this suite.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from policy.checkpoint import read_checkpoint, write_checkpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+STAGES = [
+    *(f"{a}-3v1-fan{s}" for a in ("brnn", "maddpg") for s in ("", "-s1", "-stage2", "-es")),
+    "brnn-3v1-fan-evaders",
+    "brnn-3v1-fan-evaders2",
+    *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("3v1-triangle", "3v1-triangle-es")),
+    *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("5v2-dagger", "5v2-es")),
+]
+#: What each stage reads: the stages before it.
+NEEDS = {
+    "-3v1-fan-stage2": ("-3v1-fan", "-3v1-fan-s1"),
+    "-3v1-fan-es": ("-3v1-fan-stage2",),
+    "-3v1-triangle-es": ("-3v1-triangle",),
+    "-5v2-es": ("-5v2-dagger",),
+}
+
+pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+
+
+def _dry(tmp_path: Path, *extra: str) -> list[str]:
+    out = subprocess.run(
+        ["make", "-n", "-f", "scripts/train_policies.mk", f"RUNS={tmp_path}", *extra],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    return [line for line in out.splitlines() if "swarmctl " in line]
+
+
+def _stage(line: str) -> str:
+    m = re.search(r"--out \S+/([\w.-]+)", line)
+    assert m is not None, line
+    return m.group(1)
+
+
+def test_every_stage_runs_once_after_what_it_reads(tmp_path: Path) -> None:
+    order = [_stage(line) for line in _dry(tmp_path)]
+    assert sorted(order) == sorted(STAGES)
+    for stage in order:
+        algo, rest = stage.split("-", 1)
+        for needs in NEEDS.get(f"-{rest}", ()):
+            assert order.index(f"{algo}{needs}") < order.index(stage), (stage, needs)
+    assert order.index("brnn-3v1-fan-es") < order.index("brnn-3v1-fan-evaders")
+    assert order.index("brnn-3v1-fan-evaders") < order.index("brnn-3v1-fan-evaders2")
+    # The longest chain (BRNN on 3v1-fan) is started first.
+    assert order[:2] == ["brnn-3v1-fan", "brnn-3v1-fan-s1"]
+
+
+def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
+    full = {_stage(line): line for line in _dry(tmp_path / "full")}
+    assert "--generations 108 --population 32 --episodes 64 --sigma 0.01" in full["brnn-3v1-fan-es"]
+    assert "--generations 60 --population 32 --episodes 32 --sigma 0.02" in full["maddpg-5v2-es"]
+    assert "--episodes 1100 --seed 1" in full["maddpg-3v1-fan-s1"]
+    assert "--gamma 0.99" in full["brnn-3v1-fan-stage2"]
+    assert "--generations 20 --seed 22" in full["brnn-3v1-fan-evaders2"]
+    assert "--config" not in full["brnn-3v1-fan-es"]  # no smoke config in the recipe
+    smoke = {_stage(line): line for line in _dry(tmp_path / "smoke", "SMOKE=1")}
+    assert smoke.keys() == full.keys()
+    assert "--generations 1 --population 2 --episodes 2" in smoke["brnn-3v1-fan-es"]
+    assert "--episodes 4 --seed 1" in smoke["maddpg-3v1-fan-s1"]
+
+
+def test_the_pick_is_the_run_whose_best_probe_succeeded_most(tmp_path: Path) -> None:
+    shipped = read_checkpoint(ROOT / "policy" / "checkpoints" / "brnn-3v1-fan.safetensors")
+    for run, success in (("a", 0.90), ("b", 0.95), ("c", 0.95)):
+        meta = {**shipped.meta, "evaluation": {"probe_success": success}}
+        write_checkpoint(tmp_path / run / "best.safetensors", shipped.tensors, meta)
+    runs = [str(tmp_path / r) for r in ("a", "b", "c")]
+    pick = ROOT / "scripts" / "pick_run.py"
+    out = subprocess.run([sys.executable, pick, *runs], capture_output=True, text=True)
+    assert (out.returncode, out.stdout.strip()) == (0, runs[1])  # a tie goes to the first
+    none = subprocess.run([sys.executable, pick], capture_output=True, text=True)
+    assert none.returncode == 2 and "usage" in none.stderr
