@@ -5,9 +5,9 @@ checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_resu
 (``make results``) puts into RESULTS.md. Each part's figures are kept in
 ``docs/results/robustness/<part>.json``, so one part can be re-run alone
 (``--part 5v2``), one policy's rows re-flown beside the saved others (``--policy brnn``,
-and one kind of column alone with ``--column team-loss`` or ``--column zigzag``, after a new
-checkpoint ships or a change to what a column flies: every policy flies its own episodes of the same seeds, so a
-row does not depend on which others were flown with it) and the page re-rendered without
+after a new checkpoint ships; one kind of column alone, ``--column team-loss``, after a
+change to what it flies: every policy flies its own episodes of the same seeds, so a row
+does not depend on which others were flown with it) and the page re-rendered without
 flying (``--assemble``).
 
 - Matrix, per built-in scenario: every policy (rule-based, intercept, MADDPG, BRNN) x
