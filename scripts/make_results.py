@@ -199,6 +199,33 @@ METHOD = """## How the learned policies were trained
   for the zigzag captures, so a 5v2 stage that keeps the frozen table needs a larger
   weight on threat or a longer run. The robustness matrix's 3v1-triangle and 5v2 BRNN rows
   are still the shipped checkpoints'.
+- 5v2, three more ES runs (issue 12), none shipped; configs and commands in
+  `docs/training/brnn-5v2-evaders2-es.toml`, `brnn-5v2-evaders-dropout-es.toml` and
+  `brnn-5v2-dropout2-es.toml`, metrics in the `.csv` beside each; population 16, σ 0.02,
+  step 0.005, a 100-episode probe (per evader) every 3-4 generations; two at a time on this
+  2-core machine, each stopped by hand. Figures on the evaluation seeds (seed 0, 200
+  episodes per cell, `swarmctl eval -p CHECKPOINT` with `--evader zigzag` or `--team-loss
+  1@10`) against the shipped BRNN's on the same episodes: threat 100 % and 50.7 s, zigzag
+  53.5 %, one pursuer lost at 10 s 55.0 %. (1) From the candidate above, threat weighted 2,
+  straight 0.5, zigzag 1 (seed 33): 38 generations, 31,008 episodes, 35 minutes; its probe's
+  zigzag rose from 76 to 84-86 % by generation 24 and stayed there while the threat
+  capture time went on rising, 53.9 to 57.0 s: the weight slowed the trade, it did not stop
+  it. Its last probe (generation 36): threat 100 % and 57.4 s (+6.7 s), zigzag 83.5 %
+  (78-88), lost pursuer 36.5 % (30-43): the evader mixture also cost team-loss captures
+  (the candidate above: 35 %). (2) From the shipped BRNN, the same weights and pursuer
+  dropout in half the episodes (one pursuer out at 5-20 s; 24 episodes per evader, seed
+  34): 44 generations, 53,856 episodes, 70 minutes; best probe (generation 44): threat 100 %
+  and 57.1 s (+6.4 s), zigzag 72.0 % (65-78), lost pursuer 51.5 % (45-58). (3) From the
+  shipped BRNN, the threat evader with dropout in half the episodes (48 episodes per
+  candidate, seed 35): 50 generations, 40,800 episodes, 50 minutes; its probe (half the
+  episodes with a loss) went 77 % at generation 0 to 80 % at 16 and no further; best probe
+  (generation 16): threat 100 % and 51.9 s (+1.2 s), zigzag 42.5 %, lost pursuer 57.0 %
+  (50-64), within the noise of the shipped 55.0 %. What the runs say: on 5v2 the zigzag
+  captures and the frozen table's capture time trade against each other under every
+  weighting tried, and ES under dropout does not move the team-loss figure at this budget.
+  "When the pursuer is lost" above shows why that figure is hard: the same BRNN captures
+  92.5 % with four pursuers spread evenly and 46.5 % with the same four from the
+  encirclement less one; the hole, not the team size, is what a policy must learn to close.
 """
 
 
