@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -54,7 +55,9 @@ def smaller_team(scenario: Scenario) -> Scenario:
     if n < 2:
         raise ValueError(f"{scenario.name} has {n} pursuer: no smaller team to fly")
     data["teams"]["pursuers"] = n - 1
-    data["name"] = f"{n - 1}v{data['teams']['evaders']}"
+    # "5v2" -> "4v2", "3v1-triangle" -> "2v1-triangle"; any other name gets the team size.
+    name, k = re.subn(r"^\d+v", f"{n - 1}v", scenario.name)
+    data["name"] = name if k else f"{scenario.name} ({n - 1} pursuers)"
     return Scenario.model_validate(data)
 
 

@@ -32,6 +32,7 @@ def test_the_smaller_team_is_one_pursuer_less_and_nothing_else(script: ModuleTyp
     for d in (a, b):
         d.pop("name"), d["teams"].pop("pursuers")
     assert a == b
+    assert script.smaller_team(load_scenario("3v1-triangle")).name == "2v1-triangle"
     # 2v1-fan still captures (two pursuers at once); one pursuer fewer cannot, and says so.
     two = script.smaller_team(load_scenario("3v1-fan"))
     with pytest.raises(ValueError, match=r"capture\.count"):
