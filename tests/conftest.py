@@ -19,7 +19,10 @@ client, so they stay on a scaled clock and wait on conditions.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 from collections.abc import AsyncIterator, Callable
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import pytest
@@ -37,6 +40,16 @@ torch.set_num_threads(1)
 LOCKSTEP = "max"
 #: the mock-only tests' scaled clock (their GCS runs in real time)
 FLEET_SPEEDUP = 5.0
+
+
+def load_script(name: str) -> ModuleType:
+    """``scripts/<name>.py`` imported as a module (the scripts are not a package)."""
+    path = Path(__file__).resolve().parent.parent / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def spec_of_engage(args: list[str]) -> Any:

@@ -2,29 +2,21 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import pytest
 import torch
+from conftest import load_script
 
 from swarmcore import load_scenario
 from swarmcore.world import BatchedWorld, Outcome
 
-ROOT = Path(__file__).resolve().parent.parent
-
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    path = ROOT / "scripts" / "learned_evader_results.py"
-    spec = importlib.util.spec_from_file_location("learned_evader_results", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("learned_evader_results")
 
 
 def test_the_dash_flies_full_speed_straight_out_of_the_arena(script: ModuleType) -> None:

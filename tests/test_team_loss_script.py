@@ -2,26 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import pytest
+from conftest import load_script
 
 from swarmcore import load_scenario
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    path = ROOT / "scripts" / "team_loss_results.py"
-    spec = importlib.util.spec_from_file_location("team_loss_results", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("team_loss_results")
 
 
 def test_the_smaller_team_is_one_pursuer_less_and_nothing_else(script: ModuleType) -> None:
