@@ -220,7 +220,11 @@ METHOD = """## How the learned policies were trained
   candidate, seed 35): 50 generations, 40,800 episodes, 50 minutes; its probe (half the
   episodes with a loss) went 77 % at generation 0 to 80 % at 16 and no further; best probe
   (generation 16): threat 100 % and 51.9 s (+1.2 s), zigzag 42.5 %, lost pursuer 57.0 %
-  (50-64), within the noise of the shipped 55.0 %. What the runs say: on 5v2 the zigzag
+  (50-64), within the noise of the shipped 55.0 %. (4) As (3) with the loss at 0-10 s,
+  the hole from the start (`brnn-5v2-dropout-early-es.toml`, seed 36): 34 generations,
+  27,744 episodes, 17 minutes alone; probe 74 -> 77 %; best probe (generation 28): threat
+  100 % and 54.7 s (+4.0 s), lost at 10 s 56.5 % (50-63), lost from 0 s 52.0 % (45-59)
+  against the shipped 46.5 %. What the runs say: on 5v2 the zigzag
   captures and the frozen table's capture time trade against each other under every
   weighting tried, and ES under dropout does not move the team-loss figure at this budget.
   "When the pursuer is lost" above shows why that figure is hard: the same BRNN captures
