@@ -199,11 +199,12 @@ METHOD = """## How the learned policies were trained
   for the zigzag captures, so a 5v2 stage that keeps the frozen table needs a larger
   weight on threat or a longer run. The robustness matrix's 3v1-triangle and 5v2 BRNN rows
   are still the shipped checkpoints'.
-- 5v2, three more ES runs (issue 12), none shipped; configs and commands in
-  `docs/training/brnn-5v2-evaders2-es.toml`, `brnn-5v2-evaders-dropout-es.toml` and
-  `brnn-5v2-dropout2-es.toml`, metrics in the `.csv` beside each; population 16, σ 0.02,
-  step 0.005, a 100-episode probe (per evader) every 3-4 generations; two at a time on this
-  2-core machine, each stopped by hand. Figures on the evaluation seeds (seed 0, 200
+- 5v2, four more ES runs (issue 12), none shipped; configs and commands in
+  `docs/training/brnn-5v2-evaders2-es.toml`, `brnn-5v2-evaders-dropout-es.toml`,
+  `brnn-5v2-dropout2-es.toml` and `brnn-5v2-dropout-early-es.toml`, metrics in the `.csv`
+  beside each; population 16, σ 0.02,
+  step 0.005, a 100-episode probe (per evader) every 3-4 generations; the first three two at
+  a time on this 2-core machine, each stopped by hand. Figures on the evaluation seeds (seed 0, 200
   episodes per cell, `swarmctl eval -p CHECKPOINT` with `--evader zigzag` or `--team-loss
   1@10`) against the shipped BRNN's on the same episodes: threat 100 % and 50.7 s, zigzag
   53.5 %, one pursuer lost at 10 s 55.0 %. (1) From the candidate above, threat weighted 2,
