@@ -233,6 +233,7 @@ class Controller:
         i = self.telemetry.pursuer_ids.index(sysid)
         return math.degrees(math.pi / 2 - float(self._min_elev_rad[i]))
 
+    @torch.inference_mode()  # as the tick runs
     def warm_up(self) -> None:
         """Run the policy and the encoder once on a dummy state: the first call of a torch
         op is slow, and the first engaged tick must not be."""
@@ -354,7 +355,7 @@ class Controller:
     # ------------------------------------------------------------------ one tick
     def _actions(self, state: TeamState) -> tuple[np.ndarray, Policy]:
         """``(Np, 3)`` float64 actions within bounds: the policy's, or the fallback's; and
-        which of the two flew."""
+        which of the two flew. Called in inference mode (``tick``, ``warm_up``)."""
         if self._pending is not None:
             log.info("policy swapped: %s -> %s", self.policy.name, self._pending.name)
             self.policy, self._pending = self._pending, None
@@ -362,8 +363,7 @@ class Controller:
         a: np.ndarray | None = None
         flew: Policy = self.policy
         try:
-            with torch.inference_mode():
-                act = act_on_active(self.policy, state)
+            act = act_on_active(self.policy, state)
             a, why = self._checked(act, state)
         except Exception as exc:
             self.stats.policy_exceptions += 1
@@ -383,13 +383,11 @@ class Controller:
                         f"policy {self.policy.name} {why}: the rule-based pursuer flies "
                         f"this tick ({n} so far)",
                     )
-            with torch.inference_mode():
-                a = self.fallback.act(state).numpy()
+            a = self.fallback.act(state).numpy()
             flew = self.fallback
         out = np.minimum(np.maximum(a[0].astype(np.float64), self._low), self._high)
         if self.drag_ff is not None and not compensates_drag(flew):
-            with torch.inference_mode():
-                out = self.drag_ff.apply(state, torch.from_numpy(out[None]))[0].numpy()
+            out = self.drag_ff.apply(state, torch.from_numpy(out[None]))[0].numpy()
         return out, flew
 
     def _checked(self, act: Any, state: TeamState) -> tuple[np.ndarray | None, str | None]:
