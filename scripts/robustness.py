@@ -224,7 +224,8 @@ def fly(
     print(f"flown in {time.perf_counter() - t0:.0f} s wall with {jobs} workers", flush=True)
 
 
-def _fmt(r: Row) -> str:
+def fmt_cell(r: Row) -> str:
+    """A matrix cell: success (95 % interval), mean capture time."""
     lo, hi = r["success_ci95"]
     t = r["capture_time_s_mean"]
     ts = "—" if t is None else f"{t:.1f} s"
@@ -313,7 +314,7 @@ def render() -> str:
                 row = [by.get((i, pol)) for i in idx]
                 if all(r is None for r in row):
                     continue
-                cells = ["—" if r is None else _fmt(r) for r in row]
+                cells = ["—" if r is None else fmt_cell(r) for r in row]
                 lines.append(f"| {pol} | " + " | ".join(cells) + " |")
             lines.append("")
             for i in idx:
@@ -358,7 +359,7 @@ def render() -> str:
             for r in t["rows"]:
                 if r["scenario"] == variant:
                     lines.append(
-                        f"| {variant} | {r['policy']} | {_fmt(r).replace(', ', ' | ', 1)} |"
+                        f"| {variant} | {r['policy']} | {fmt_cell(r).replace(', ', ' | ', 1)} |"
                     )
             lines.append(f"| {variant} | maddpg | cannot fly it (fixed team size) | — |")
         lines.append("")

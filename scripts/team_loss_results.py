@@ -29,6 +29,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))  # robustness: the matrix's cell format
+
+from robustness import fmt_cell  # noqa: E402
 
 from policy.errors import CheckpointError  # noqa: E402
 from policy.evaluate import evaluate  # noqa: E402
@@ -107,12 +110,7 @@ def fly(name: str, episodes: int, seed: int) -> dict[str, Any]:
 
 
 def _cell(r: Row | None) -> str:
-    if r is None:
-        return "cannot fly it (fixed team size)"
-    lo, hi = r["success_ci95"]
-    t = r["capture_time_s_mean"]
-    ts = "—" if t is None else f"{t:.1f} s"
-    return f"{100 * r['success_rate']:.1f} % ({100 * lo:.0f}–{100 * hi:.0f}), {ts}"
+    return "cannot fly it (fixed team size)" if r is None else fmt_cell(r)
 
 
 def scenario_table(part: dict[str, Any]) -> list[str]:
