@@ -20,6 +20,7 @@ import torch
 from swarmcore.scenario import OriginConfig
 
 __all__ = [
+    "attitude_ned_from_thrust_dir_np",
     "body_axes_from_q_ned",
     "enu_to_geodetic",
     "enu_to_ned",
@@ -29,6 +30,7 @@ __all__ = [
     "q_ned_from_thrust_dir",
     "q_ned_from_thrust_dir_np",
     "thrust_dir_yaw_from_q_ned",
+    "thrust_dir_yaw_from_q_ned_np",
 ]
 
 # ENU <-> NED swaps x and y and flips z; FLU <-> FRD flips y and z. Both are involutions.
@@ -150,12 +152,13 @@ def q_ned_from_thrust_dir(thrust_dir_enu: torch.Tensor, yaw_enu_rad: torch.Tenso
     return torch.from_numpy(q).to(thrust_dir_enu.dtype)
 
 
-def q_ned_from_thrust_dir_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray) -> np.ndarray:
-    """``q_ned_from_body_axes(body_axes(thrust_dir, yaw))`` in numpy float64, ``(..., 4)``.
+def _r_ned_frd_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The nine entries ``r00, r01, ... r22`` of the rotation NED <- FRD that puts body z
+    along ``thrust_dir_enu``, numpy float64.
 
     Body x is the heading projected onto the plane normal to body z (as
     :func:`swarmcore.kinematics.body_axes`); ENU <- FLU becomes NED <- FRD by swapping
-    rows x and y, negating row z and columns y and z; then Shepperd's method.
+    rows x and y, negating row z and columns y and z.
     """
     z = np.asarray(thrust_dir_enu, dtype=np.float64)
     yaw = np.asarray(yaw_enu_rad, dtype=np.float64)
@@ -165,9 +168,16 @@ def q_ned_from_thrust_dir_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray
     x /= np.maximum(np.sqrt((x * x).sum(-1, keepdims=True)), 1e-9)
     y = np.cross(z, x)
     # r[i][j] of NED <- FRD, from the ENU <- FLU columns (x, y, z): W R B.
-    r00, r01, r02 = x[..., 1], -y[..., 1], -z[..., 1]
-    r10, r11, r12 = x[..., 0], -y[..., 0], -z[..., 0]
-    r20, r21, r22 = -x[..., 2], y[..., 2], z[..., 2]
+    return (
+        *(x[..., 1], -y[..., 1], -z[..., 1]),
+        *(x[..., 0], -y[..., 0], -z[..., 0]),
+        *(-x[..., 2], y[..., 2], z[..., 2]),
+    )
+
+
+def _q_of_r_np(r: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Shepperd's method on :func:`_r_ned_frd_np`'s entries: ``(..., 4)``, ``w >= 0``."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
     trace = r00 + r11 + r22
     cands = np.stack(
         (
@@ -184,12 +194,47 @@ def q_ned_from_thrust_dir_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def q_ned_from_thrust_dir_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray) -> np.ndarray:
+    """``q_ned_from_body_axes(body_axes(thrust_dir, yaw))`` in numpy float64, ``(..., 4)``."""
+    return _q_of_r_np(_r_ned_frd_np(thrust_dir_enu, yaw_enu_rad))
+
+
+def attitude_ned_from_thrust_dir_np(
+    thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The quaternion ``(..., 4)`` of :func:`q_ned_from_thrust_dir_np` and the ZYX Euler
+    angles ``(..., 3)`` (roll, pitch, yaw) of :func:`euler_ned_from_q`, numpy float64,
+    both from one rotation matrix (a mock's ATTITUDE and ATTITUDE_QUATERNION of a step:
+    no quaternion-to-matrix round trip)."""
+    r = _r_ned_frd_np(thrust_dir_enu, yaw_enu_rad)
+    r00, _r01, _r02, r10, _r11, _r12, r20, r21, r22 = r
+    rpy = np.stack(
+        (np.arctan2(r21, r22), np.arcsin(np.clip(-r20, -1.0, 1.0)), np.arctan2(r10, r00)), -1
+    )
+    return _q_of_r_np(r), rpy
+
+
 def thrust_dir_yaw_from_q_ned(q_ned_frd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Thrust direction (ENU, body z up) and heading (ENU yaw) of an attitude quaternion."""
-    r = body_axes_from_q_ned(q_ned_frd)
-    thrust_dir = r[..., :, 2]
-    yaw = torch.atan2(r[..., 1, 0], r[..., 0, 0])
-    return thrust_dir, yaw
+    """Thrust direction (ENU, body z up) and heading (ENU yaw) of an attitude quaternion,
+    in its dtype; computed in numpy (:func:`thrust_dir_yaw_from_q_ned_np`)."""
+    d, yaw = thrust_dir_yaw_from_q_ned_np(q_ned_frd.detach().to(torch.float64).numpy())
+    dtype = q_ned_frd.dtype
+    return torch.from_numpy(d).to(dtype), torch.from_numpy(np.asarray(yaw)).to(dtype)
+
+
+def thrust_dir_yaw_from_q_ned_np(q_ned_frd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`thrust_dir_yaw_from_q_ned` in numpy float64: ``(..., 3)`` and ``(...)``.
+
+    Of the rotation NED <- FRD only what the answer needs: its column z (the body's down
+    axis, thrust along minus it) and column x (the nose), mapped to ENU."""
+    q = np.asarray(q_ned_frd, dtype=np.float64)
+    q = q / np.maximum(np.sqrt((q * q).sum(-1, keepdims=True)), 1e-12)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r02, r12, r22 = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+    r00, r10 = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z)
+    # ENU <- FLU is W R B: east from north's row, up from minus down's; FLU's z is -FRD's.
+    thrust_dir = np.stack((-r12, -r02, r22), -1)
+    return thrust_dir, np.arctan2(r00, r10)
 
 
 def euler_ned_from_q(q_ned_frd: torch.Tensor) -> torch.Tensor:

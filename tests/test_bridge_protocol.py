@@ -7,12 +7,19 @@ import asyncio
 import math
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmcore.clock import ScaledClock
-from swarmcore.frames import enu_to_geodetic, euler_ned_from_q, q_ned_from_thrust_dir
+from swarmcore.frames import (
+    attitude_ned_from_thrust_dir_np,
+    enu_to_geodetic,
+    euler_ned_from_q,
+    q_ned_from_thrust_dir,
+    q_ned_from_thrust_dir_np,
+)
 from swarmcore.kinematics import attitude_rpy, thrust_direction
 from swarmcore.scenario import load_scenario
 from swarmctl.autopilots import ArduPilotCopter, Px4
@@ -200,3 +207,21 @@ def test_mode_tables() -> None:
     assert apm.offboard_mode().custom_mode == 4 and apm.hold_mode().custom_mode == 5
     assert apm.is_offboard(20) and apm.is_hold(17) and apm.mode_name(20) == "GUIDED_NOGPS"
     assert apm.hover_param == "MOT_THST_HOVER"
+
+
+def test_the_mocks_attitude_from_one_matrix_matches_the_quaternion_path() -> None:
+    """``attitude_ned_from_thrust_dir_np`` (the mock's ATTITUDE and ATTITUDE_QUATERNION of
+    a step, from one rotation matrix) gives the quaternion of ``q_ned_from_thrust_dir`` and
+    the Euler angles ``euler_ned_from_q`` reads from it: level, tilted up to 80 degrees,
+    every heading."""
+    gen = torch.Generator().manual_seed(1)
+    theta = 0.2 + 1.4 * torch.rand(64, generator=gen)
+    psi = (torch.rand(64, generator=gen) * 2 - 1) * math.pi
+    dirs, yaws = thrust_direction(theta, psi).double(), psi.double()
+    dirs[:4] = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)  # level
+    q, rpy = attitude_ned_from_thrust_dir_np(dirs.numpy(), yaws.numpy())
+    assert q.shape == (64, 4) and rpy.shape == (64, 3) and q.dtype == rpy.dtype == np.float64
+    np.testing.assert_array_equal(q, q_ned_from_thrust_dir_np(dirs.numpy(), yaws.numpy()))
+    want = euler_ned_from_q(torch.from_numpy(q)).numpy()
+    np.testing.assert_allclose(rpy, want, atol=1e-6)  # the directions are float32 unit vectors
+    assert rpy[:4, :2] == pytest.approx(np.zeros((4, 2)), abs=1e-12)  # level: no roll, pitch

@@ -21,9 +21,10 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 
-from swarmcore.frames import thrust_dir_yaw_from_q_ned
+from swarmcore.frames import thrust_dir_yaw_from_q_ned_np
 from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, velocity_to_action
 from swarmcore.world import BatchedWorld
 
@@ -112,21 +113,24 @@ def autopilot_actions(
 
     att_idx = [i for i, k in enumerate(kinds) if k in ("attitude", "attitude_climb")]
     if att_idx:
-        q = torch.tensor([d.q_ned for d in demands], dtype=dtype)
-        thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned(q)
-        theta = torch.asin(thrust_dir[:, 2].clamp(-1.0, 1.0))
-        horiz = thrust_dir[:, :2].norm(dim=-1)
+        # numpy float64 for a handful of vehicles: torch's per-op cost made this branch
+        # a tenth of a lockstep engagement.
+        thrust_dir, sp_yaw = thrust_dir_yaw_from_q_ned_np(np.array([d.q_ned for d in demands]))
+        theta = np.arcsin(np.clip(thrust_dir[:, 2], -1.0, 1.0))
+        horiz = np.hypot(thrust_dir[:, 0], thrust_dir[:, 1])
         # A level setpoint has no thrust azimuth; the world's azimuth is the heading.
-        psi = torch.where(horiz > 1e-6, torch.atan2(thrust_dir[:, 1], thrust_dir[:, 0]), sp_yaw)
-        n_att = torch.tensor([d.load_factor for d in demands], dtype=dtype)
-        climb = torch.tensor([d.climb_m_s for d in demands], dtype=dtype)
-        n_climb = (1.0 + CLIMB_GAIN_1_S * (climb - vel[:, 2]) / GRAVITY_M_S2) / torch.sin(
-            theta
-        ).clamp_min(0.1)
-        is_climb = torch.tensor([k == "attitude_climb" for k in kinds])
-        n = torch.where(is_climb, n_climb, n_att)
-        out[att_idx] = torch.stack((theta, psi, n), dim=-1)[att_idx]
-        yaw_sp[att_idx] = sp_yaw.to(dtype)[att_idx]
+        psi = np.where(horiz > 1e-6, np.arctan2(thrust_dir[:, 1], thrust_dir[:, 0]), sp_yaw)
+        n_att = np.array([d.load_factor for d in demands], dtype=np.float64)
+        climb = np.array([d.climb_m_s for d in demands], dtype=np.float64)
+        v_up = vel[:, 2].double().numpy()
+        n_climb = (1.0 + CLIMB_GAIN_1_S * (climb - v_up) / GRAVITY_M_S2) / np.maximum(
+            np.sin(theta), 0.1
+        )
+        is_climb = np.array([k == "attitude_climb" for k in kinds])
+        n = np.where(is_climb, n_climb, n_att)
+        att = torch.from_numpy(np.stack((theta, psi, n), -1)).to(dtype)
+        out[att_idx] = att[att_idx]
+        yaw_sp[att_idx] = torch.from_numpy(sp_yaw).to(dtype)[att_idx]
 
     off_idx = [i for i, k in enumerate(kinds) if k == "off"]
     if off_idx:

@@ -30,6 +30,7 @@ import math
 from collections.abc import Callable, Mapping
 from typing import Any, Literal, TypeVar
 
+import numpy as np
 import torch
 
 from sitl_mock.mavlink.adsb import DEFAULT_ADSB_RATE_HZ, AdsbEvader
@@ -269,7 +270,7 @@ class MockSitl:
         # at one instant (dead links judge a message by the time it is stamped with).
         self._instant_s = 0.0
         self._next_step_s = 0.0
-        self._prev_rpy: torch.Tensor | None = None
+        self._prev_rpy: np.ndarray | None = None
         self.sim_steps = 0
         self.steps_run = 0  # every pass of the world's step, engaged or not (tests wait on it)
         self.free_flight_steps = 0

@@ -23,7 +23,7 @@ import torch
 
 from sitl_mock.mavlink.dialect import mavlink
 from sitl_mock.mavlink.geodetic import EnuToGeodetic
-from swarmcore.frames import euler_ned_from_q, q_ned_from_thrust_dir
+from swarmcore.frames import attitude_ned_from_thrust_dir_np
 from swarmcore.scenario import OriginConfig
 from swarmcore.world import BatchedWorld
 
@@ -257,29 +257,27 @@ def _to_geodetic(lat0_deg: float, lon0_deg: float, h0_m: float) -> EnuToGeodetic
 def world_snapshots(
     w: BatchedWorld,
     origin: OriginConfig,
-    prev_rpy: torch.Tensor | None,
+    prev_rpy: np.ndarray | None,
     landed: Callable[[int, float, float], bool],
-) -> tuple[list[Snapshot], torch.Tensor]:
+) -> tuple[list[Snapshot], np.ndarray]:
     """Every vehicle's snapshot (pursuers, then evaders) of episode 0 of ``w``, and the
     Euler angles to pass back next step (body rates are their differences).
 
     ``landed(k, up_m, speed_m_s)``: the land detector of vehicle ``k`` (it may keep
-    state: it is called once per vehicle per step).
+    state: it is called once per vehicle per step). The attitude is numpy float64 from
+    one rotation matrix (quaternion and Euler angles): a few small arrays, where torch's
+    per-op cost made the snapshot a seventh of a lockstep engagement.
     """
-    dirs = torch.cat((w.p_dir[0], w.e_dir[0]))
-    yaws = torch.cat((w.p_yaw[0], w.e_yaw[0]))
-    q = q_ned_from_thrust_dir(dirs, yaws)
-    rpy = euler_ned_from_q(q)
+    dirs = torch.cat((w.p_dir[0], w.e_dir[0])).double().numpy()
+    yaws = torch.cat((w.p_yaw[0], w.e_yaw[0])).double().numpy()
+    q, rpy = attitude_ned_from_thrust_dir_np(dirs, yaws)
     if prev_rpy is None:
-        rates = torch.zeros_like(rpy)
+        rates = np.zeros_like(rpy)
     else:
-        d = rpy - prev_rpy
-        rates = (torch.remainder(d + math.pi, 2 * math.pi) - math.pi) / w.dt_s
+        rates = (np.remainder(rpy - prev_rpy + math.pi, 2 * math.pi) - math.pi) / w.dt_s
     if w.multirotor is not None:  # its own body rates, FLU to FRD
-        flip = torch.tensor([1.0, -1.0, -1.0], dtype=rates.dtype)
-        rates = torch.cat(
-            (w.multirotor.rates_rad_s[0].to(rates.dtype) * flip, rates[len(w.p_pos[0]) :])
-        )
+        n_p = len(w.p_pos[0])
+        rates[:n_p] = w.multirotor.rates_rad_s[0].double().numpy() * (1.0, -1.0, -1.0)
     pos_t = torch.cat((w.p_pos[0], w.e_pos[0])).double().numpy()
     # pymap3d's arithmetic on arrays: one vectorised WGS-84 conversion per step, not one
     # per vehicle, the origin's part kept (``geodetic``: bit for bit pymap3d's).
