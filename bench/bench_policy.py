@@ -9,7 +9,7 @@ Prints measured figures, each beside a baseline measured in the same run:
 - one policy tick at batch 1 with 5 pursuers (5v2): observation builder, BRNN actor,
   action head, as the bridge calls it, against the rule-based pursuer's tick;
 - one step of an evolution-strategies population (``policy/es.py``: 33 BRNN candidates x
-  64 episodes of 3v1-fan): the one vmapped actor call against a Python loop over the
+  64 episodes of 3v1-fan): the one batched actor call against a Python loop over the
   candidates' actors, and the whole step (observations, actors, world).
 
 Run: ``.venv/bin/python bench/bench_policy.py [--threads 1]``.
@@ -26,9 +26,9 @@ from collections.abc import Callable
 import torch
 
 from policy.action_head import unit_to_action
+from policy.candidates import FlatActor
 from policy.ddpg import DDPGLearner, make_networks
 from policy.env import PursuitEnv
-from policy.es import _Flat
 from policy.heuristic import HeuristicPursuer
 from policy.learned import load_policy, shipped_checkpoint
 from policy.obs import build_observations
@@ -111,7 +111,7 @@ def main() -> None:
 
 
 def es_population_step(pol: object, sc: object, cands: int = 33, eps: int = 64) -> None:
-    flat = _Flat(pol.actor)  # type: ignore[attr-defined]
+    flat = FlatActor(pol.actor)  # type: ignore[attr-defined]
     theta = flat.vector()
     flats = theta + 0.01 * torch.randn(cands, theta.numel())
     world = BatchedWorld(sc, cands * eps, seed=0, copies=cands)  # type: ignore[arg-type]
@@ -120,21 +120,22 @@ def es_population_step(pol: object, sc: object, cands: int = 33, eps: int = 64) 
     actors = []
     for k in range(cands):
         a = copy.deepcopy(pol.actor)  # type: ignore[attr-defined]
-        _Flat(a).load(flats[k])
+        FlatActor(a).load(flats[k])
         actors.append(a)
     with torch.inference_mode():
-        t_vmap = statistics.median(_time(lambda: flat.forward_many(flats, obs_c), 20))
+        prepared = flat.prepare(flats)  # once a generation, as policy.es does
+        t_vmap = statistics.median(_time(lambda: flat.forward_prepared(prepared, obs_c), 20))
         t_loop = statistics.median(_time(lambda: [a(obs_c[k]) for k, a in enumerate(actors)], 20))
 
         def step() -> None:
             o = build_observations(world.team_state(), pol.spec)  # type: ignore[attr-defined]
-            u = flat.forward_many(flats, o.view(cands, eps, *o.shape[1:]))
+            u = flat.forward_prepared(prepared, o.view(cands, eps, *o.shape[1:]))
             world.step(unit_to_action(u.reshape(o.shape[0], -1, 3), pol.limits, pol.head))  # type: ignore[attr-defined]
 
         t_step = statistics.median(_time(step, 20))
-    print(f"ES population ({cands} candidates x {eps} episodes, 3v1-fan): vmapped actors "
+    print(f"ES population ({cands} candidates x {eps} episodes, 3v1-fan): batched actors "
           f"{1e3 * t_vmap:.1f} ms, loop over candidates {1e3 * t_loop:.1f} ms "
-          f"(loop/vmap {t_loop / t_vmap:.1f}x); whole step {1e3 * t_step:.1f} ms = "
+          f"(loop/batched {t_loop / t_vmap:.1f}x); whole step {1e3 * t_step:.1f} ms = "
           f"{cands * eps / t_step:,.0f} episode-steps/s")
 
 

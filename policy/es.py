@@ -28,16 +28,16 @@ the *worst* evader's (a policy is as good as its weakest cell), its capture time
 weighted mean of the per-evader means; ``metrics.csv`` has each evader's figures beside.
 
 All candidates are flown through one world of ``(population + 1) × episodes`` episodes
-and one vectorised actor call per step (``torch.func.vmap`` over the candidates'
-parameters); the BRNN's GRU runs as plain tensor operations here because ``nn.GRU`` has
-no batching rule.
+and one batched actor call per step (:class:`policy.candidates.FlatActor`), which computes
+each candidate's running episodes only.
 
 Spread over an :class:`~policy.executor.Executor` (``finetune --ray``), the candidates
 are cut into one contiguous slice per worker, and each slice flies its own world of the
 same episodes (same seed, ``copies`` = its size). A candidate's episodes do not depend
 on which others share its world (every draw is per episode and repeated per copy, every
-operation per episode or per candidate), so the scores, the step and the weights are the
-same bits however the population is cut (``tests/test_policy_es_ray.py`` checks it).
+operation per episode or per candidate, and so is the actor call: see
+``policy.candidates``), so the scores, the step and the weights are the same bits however
+the population is cut (``tests/test_policy_es_ray.py`` checks it).
 """
 
 from __future__ import annotations
@@ -54,14 +54,13 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from torch import nn
-from torch.func import functional_call, vmap
 
 from policy.action_head import unit_to_action
+from policy.candidates import FlatActor
 from policy.checkpoint import git_commit, write_checkpoint
 from policy.errors import TrainingError
 from policy.executor import Executor, LocalExecutor, cached, content_key, split
 from policy.learned import LearnedPolicy, load_policy
-from policy.networks import BRNNActor
 from policy.obs import build_observations
 from policy.probe import _probe_key, probe
 from swarmcore.evader import EVADER_STRATEGIES, with_evader
@@ -70,7 +69,8 @@ from swarmcore.scenario import Scenario
 from swarmcore.team_loss import TeamDropout
 from swarmcore.world import BatchedWorld, Outcome
 
-__all__ = ["ESConfig", "ESProgress", "brnn_actor_forward", "es_finetune", "es_gradient"]
+__all__ = ["ESConfig", "ESProgress", "es_finetune", "es_gradient"]
+
 
 #: Seed offset of the ``k``-th evader of a mixture (its episodes are not the others').
 EVADER_SEED_STRIDE = 100_000
@@ -168,82 +168,8 @@ _CSV_FIELDS = [
 ]
 
 
-def _linear(x: torch.Tensor, p: dict[str, torch.Tensor], name: str) -> torch.Tensor:
-    return x @ p[f"{name}.weight"].T + p[f"{name}.bias"]
-
-
-def _gru_dir(x: torch.Tensor, p: dict[str, torch.Tensor], sfx: str, reverse: bool) -> torch.Tensor:
-    """One direction of ``nn.GRU`` (gates r, z, n as PyTorch orders them) over dim -2."""
-    w_ih, w_hh = p[f"net.gru.weight_ih_l0{sfx}"], p[f"net.gru.weight_hh_l0{sfx}"]
-    b_ih, b_hh = p[f"net.gru.bias_ih_l0{sfx}"], p[f"net.gru.bias_hh_l0{sfx}"]
-    gi = x @ w_ih.T + b_ih  # (..., N, 3H)
-    n_agents, hidden = x.shape[-2], w_hh.shape[1]
-    h = x.new_zeros(*x.shape[:-2], hidden)
-    out: list[torch.Tensor] = [h] * n_agents
-    order = range(n_agents - 1, -1, -1) if reverse else range(n_agents)
-    for k in order:
-        gh = h @ w_hh.T + b_hh
-        i_r, i_z, i_n = gi[..., k, :].chunk(3, dim=-1)
-        h_r, h_z, h_n = gh.chunk(3, dim=-1)
-        r = torch.sigmoid(i_r + h_r)
-        z = torch.sigmoid(i_z + h_z)
-        n = torch.tanh(i_n + r * h_n)
-        h = (1 - z) * n + z * h
-        out[k] = h
-    return torch.stack(out, dim=-2)
-
-
-def brnn_actor_forward(p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-    """``BRNNActor.forward`` as plain tensor operations (so ``vmap`` can batch it)."""
-    h = torch.relu(_linear(obs, p, "net.encoder.0"))
-    h = torch.relu(_linear(h, p, "net.encoder.2"))
-    comm = torch.cat((_gru_dir(h, p, "", False), _gru_dir(h, p, "_reverse", True)), dim=-1)
-    y = torch.relu(_linear(torch.cat((h, comm), dim=-1), p, "net.head.0"))
-    return torch.tanh(_linear(y, p, "net.head.2"))
-
-
-class _Flat:
-    """An actor's parameters as one vector, and the batched forward of many such vectors."""
-
-    def __init__(self, actor: nn.Module) -> None:
-        self.actor = actor
-        self.names = [n for n, _ in actor.named_parameters()]
-        self.shapes = [p.shape for _, p in actor.named_parameters()]
-        self.sizes = [p.numel() for _, p in actor.named_parameters()]
-        if isinstance(actor, BRNNActor):
-            self._fwd: Callable[[dict[str, torch.Tensor], torch.Tensor], torch.Tensor] = (
-                brnn_actor_forward
-            )
-        else:
-
-            def fwd(p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-                return functional_call(actor, p, (obs,))
-
-            self._fwd = fwd
-
-    def vector(self) -> torch.Tensor:
-        return torch.cat([p.detach().reshape(-1) for p in self.actor.parameters()]).clone()
-
-    def unflatten(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``(..., D)`` -> name -> ``(..., *shape)``."""
-        parts = flat.split(self.sizes, dim=-1)
-        lead = flat.shape[:-1]
-        return {
-            n: t.reshape(*lead, *s) for n, t, s in zip(self.names, parts, self.shapes, strict=True)
-        }
-
-    def load(self, flat: torch.Tensor) -> None:
-        with torch.no_grad():
-            for p, t in zip(self.actor.parameters(), flat.split(self.sizes), strict=True):
-                p.copy_(t.view_as(p))
-
-    def forward_many(self, flats: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """``(C, D)`` parameter vectors and ``(C, B, N, F)`` observations -> ``(C, B, N, 3)``."""
-        return vmap(self._fwd)(self.unflatten(flats), obs)
-
-
 def fly_candidates(
-    flat: _Flat,
+    flat: FlatActor,
     lp: LearnedPolicy,
     scenario: Scenario,
     flats: torch.Tensor,
@@ -268,11 +194,15 @@ def fly_candidates(
         team_loss=dropout,
     )
     with torch.inference_mode():
+        prepared = flat.prepare(flats)
         for _ in range(world.max_steps):
-            if not bool(world.running.any()):
+            running = world.running
+            if not bool(running.any()):
                 break
             obs = build_observations(world.observed_state(), lp.spec)
-            unit = flat.forward_many(flats, obs.view(c, episodes, *obs.shape[1:]))
+            unit = flat.forward_prepared(
+                prepared, obs.view(c, episodes, *obs.shape[1:]), running.view(c, episodes)
+            )
             world.step(unit_to_action(unit.reshape(obs.shape[0], -1, 3), lp.limits, lp.head))
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
     t = world.capture_time_s().view(c, episodes)
@@ -307,10 +237,10 @@ class _Slice:
 def _fly_slice(flight: _Flight, part: _Slice) -> tuple[np.ndarray, ...]:
     """One slice of a generation (an executor task): :func:`fly_candidates` on it."""
 
-    def build() -> tuple[_Flat, LearnedPolicy, Scenario]:
+    def build() -> tuple[FlatActor, LearnedPolicy, Scenario]:
         sc = Scenario.model_validate_json(flight.scenario_json)
         lp = load_policy(flight.checkpoint, sc)
-        return _Flat(lp.actor), lp, sc
+        return FlatActor(lp.actor), lp, sc
 
     flat, lp, sc = cached(flight.key, build)
     flats = torch.tensor(part.flats)
@@ -392,7 +322,7 @@ def es_finetune(
     out.mkdir(parents=True, exist_ok=True)
     lp = load_policy(cfg.init, scenario)
     actor = lp.actor
-    flat = _Flat(actor)
+    flat = FlatActor(actor)
     theta0 = flat.vector()
     opt_param = nn.Parameter(theta0.clone())
     opt = torch.optim.Adam([opt_param], lr=cfg.lr)

@@ -36,8 +36,9 @@ from torch.func import functional_call, vmap
 
 from policy.action_head import unit_to_action
 from policy.base import Policy
+from policy.candidates import FlatActor
 from policy.checkpoint import git_commit, write_checkpoint
-from policy.es import _Flat, es_gradient
+from policy.es import es_gradient
 from policy.evader_net import EvaderMLP, LearnedEvader, evader_meta, save_evader
 from policy.learned import LearnedPolicy
 from policy.obs import build_observations
@@ -281,7 +282,7 @@ def train_pursuer(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     actor = copy.deepcopy(init.actor)  # the pool keeps the pursuer it was given
-    flat = _Flat(actor)
+    flat = FlatActor(actor)
     param, opt = _adam(flat.vector(), cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     half, e = cfg.population // 2, cfg.episodes
@@ -295,9 +296,12 @@ def train_pursuer(
         flats = torch.cat((centre[None], centre + cfg.sigma * eps, centre - cfg.sigma * eps))
         c = flats.shape[0]
 
-        def pursuer(state: Any, flats: torch.Tensor = flats, c: int = c) -> torch.Tensor:
+        with torch.inference_mode():
+            prepared = flat.prepare(flats)  # once: every step of the generation flies them
+
+        def pursuer(state: Any, prepared: Any = prepared, c: int = c) -> torch.Tensor:
             obs = build_observations(state, init.spec)
-            unit = flat.forward_many(flats, obs.view(c, e, *obs.shape[1:]))
+            unit = flat.forward_prepared(prepared, obs.view(c, e, *obs.shape[1:]))
             return unit_to_action(unit.reshape(obs.shape[0], -1, 3), init.limits, init.head)
 
         score = torch.zeros(c)

@@ -13,9 +13,10 @@ from policy_bytes import checkpoint_bytes
 from pydantic import ValidationError
 from typer.testing import CliRunner
 
+from policy.candidates import FlatActor
 from policy.checkpoint import read_checkpoint
 from policy.ddpg import make_networks
-from policy.es import ESConfig, _Flat, es_gradient
+from policy.es import ESConfig, es_gradient
 from policy.learned import load_policy
 from swarmcore import load_scenario
 from swarmcore.world import BatchedWorld
@@ -30,7 +31,7 @@ runner = CliRunner()
 def test_batched_forward_is_the_actor(algo: str, n_agents: int) -> None:
     torch.manual_seed(0)
     actor, _ = make_networks(algo, n_agents, 11, 16)  # type: ignore[arg-type]
-    flat = _Flat(actor)
+    flat = FlatActor(actor)
     theta = flat.vector()
     thetas = torch.stack((theta, theta + 0.05 * torch.randn_like(theta)))
     obs = torch.randn(2, 7, n_agents, 11)
@@ -129,11 +130,11 @@ def test_finetune_run_writes_loadable_checkpoints(tmp_path: Path) -> None:
     assert final.meta["training"]["config"]["population"] == 6
     assert final.meta["scenario"]["name"] == "3v1-fan"
     load_policy(out / "best.safetensors", sc)
-    moved = _Flat(load_policy(out / "final.safetensors", sc).actor).vector()
-    start = _Flat(load_policy(tmp_path / "init.safetensors", sc).actor).vector()
+    moved = FlatActor(load_policy(out / "final.safetensors", sc).actor).vector()
+    start = FlatActor(load_policy(tmp_path / "init.safetensors", sc).actor).vector()
     assert moved.ne(start).any()
     # The same seed gives the same run, step for step; the run directory is protected.
-    again = _Flat(load_policy(_finetune_again(tmp_path), sc).actor).vector()
+    again = FlatActor(load_policy(_finetune_again(tmp_path), sc).actor).vector()
     assert torch.equal(again, moved)
     args = ["finetune", "--scenario", "3v1-fan", "--init", str(tmp_path / "init.safetensors")]
     r = runner.invoke(app, [*args, "--out", str(out), "--generations", "1", "--quiet"])
@@ -217,8 +218,8 @@ def test_mixture_run_is_deterministic_and_scores_the_weighted_mean(tmp_path: Pat
     shuffled = "[evaders]\nzigzag = 2.0\nthreat = 1.0\nstraight = 1.0\n"
     again = _finetune(tmp_path, tmp_path / "mix2", toml=shuffled)
     assert rows == [{**r, "wall_s": a["wall_s"]} for r, a in zip(again, rows, strict=True)]
-    moved = _Flat(load_policy(tmp_path / "mix" / "final.safetensors", sc).actor).vector()
-    twin = _Flat(load_policy(tmp_path / "mix2" / "final.safetensors", sc).actor).vector()
+    moved = FlatActor(load_policy(tmp_path / "mix" / "final.safetensors", sc).actor).vector()
+    twin = FlatActor(load_policy(tmp_path / "mix2" / "final.safetensors", sc).actor).vector()
     assert torch.equal(moved, twin)
     for r in rows:
         mean = (
@@ -231,7 +232,7 @@ def test_mixture_run_is_deterministic_and_scores_the_weighted_mean(tmp_path: Pat
         assert float(r["probe_success"]) == min(probed)  # the worst evader's
     # The evaders are flown: their scores differ, and the step is not the threat-only one.
     assert len({r["threat_score_s"] for r in rows} | {r["zigzag_score_s"] for r in rows}) > 1
-    plain = _Flat(load_policy(_finetune_again(tmp_path), sc).actor).vector()
+    plain = FlatActor(load_policy(_finetune_again(tmp_path), sc).actor).vector()
     assert not torch.equal(plain, moved)
     best = read_checkpoint(tmp_path / "mix" / "best.safetensors")
     assert best.meta["training"]["config"]["evaders"] == {
@@ -248,6 +249,31 @@ def test_a_mixture_of_the_scenarios_own_evader_is_the_plain_run(tmp_path: Path) 
     rows = _finetune(tmp_path, tmp_path / "own", "--seed", "3", toml="[evaders]\nthreat = 2.0\n")
     plain = _finetune(tmp_path, tmp_path / "plain", "--seed", "3")
     assert [r["score_s"] for r in rows] == [r["score_s"] for r in plain]
-    a = _Flat(load_policy(tmp_path / "own" / "final.safetensors", sc).actor).vector()
-    b = _Flat(load_policy(tmp_path / "plain" / "final.safetensors", sc).actor).vector()
+    a = FlatActor(load_policy(tmp_path / "own" / "final.safetensors", sc).actor).vector()
+    b = FlatActor(load_policy(tmp_path / "plain" / "final.safetensors", sc).actor).vector()
     assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("algo", ["brnn", "maddpg"])
+def test_the_actor_computes_only_the_running_episodes(algo: str) -> None:
+    """``forward_many(..., running)``: each candidate's running episodes get the actions
+    the whole batch would give them, bit for bit (a product's row does not depend on how
+    many rows it has, from ``MIN_ROWS`` up), ended ones zeros; a candidate with none
+    running, or a batch smaller than ``MIN_ROWS``, is no special case."""
+    torch.manual_seed(0)
+    actor, _ = make_networks(algo, 3, 11, 16)  # type: ignore[arg-type]
+    flat = FlatActor(actor)
+    theta = flat.vector()
+    thetas = theta + 0.05 * torch.randn(4, theta.numel())
+    obs = torch.randn(4, 20, 3, 11)
+    running = torch.rand(4, 20) < torch.tensor([[0.9], [0.3], [0.0], [0.6]])
+    running[0, :3] = True
+    with torch.inference_mode():
+        whole = flat.forward_many(thetas, obs)
+        got = flat.forward_many(thetas, obs, running)
+        assert torch.equal(got[running], whole[running])
+        assert torch.equal(got[~running], torch.zeros_like(got[~running]))
+        every = torch.ones(4, 20, dtype=torch.bool)
+        assert torch.equal(flat.forward_many(thetas, obs, every), whole)
+        few = running[:, :5]
+        assert torch.equal(flat.forward_many(thetas, obs[:, :5], few)[few], whole[:, :5][few])

@@ -21,7 +21,8 @@ import torch
 from policy_bytes import checkpoint_bytes
 from typer.testing import CliRunner
 
-from policy.es import _Flat, _Flight, fly_population
+from policy.candidates import FlatActor
+from policy.es import _Flight, fly_population
 from policy.evaluate import evaluate
 from policy.executor import LocalExecutor, RayExecutor, content_key, split
 from policy.heuristic import HeuristicPursuer, InterceptPursuer
@@ -88,20 +89,24 @@ def test_optional_ray_value_is_filled() -> None:
     assert fill_optional_values(["eval", "--ray=auto"]) == ["eval", "--ray=auto"]
 
 
+@pytest.mark.parametrize("episodes", [5, 24])
 @pytest.mark.parametrize("algo", ["brnn", "maddpg"])
-def test_slices_fly_like_the_whole_population(tmp_path: Path, algo: str) -> None:
+def test_slices_fly_like_the_whole_population(tmp_path: Path, algo: str, episodes: int) -> None:
     """Any cut of the candidates gives the same scores, bit for bit (odd episode counts
-    included, where vectorised loops leave tails)."""
+    included, where vectorised loops leave tails; with 24 episodes the actor computes only
+    the running ones, as many as the slice's busiest candidate has: a different number of
+    rows in every cut)."""
     sc = load_scenario(_close_fan(tmp_path))
     data = checkpoint_bytes(sc, algo=algo, hidden=8)
     lp = load_policy(data, sc)
-    centre = _Flat(lp.actor).vector()
+    centre = FlatActor(lp.actor).vector()
     eps = torch.randn(4, centre.numel(), generator=torch.Generator().manual_seed(1))
     flats = torch.cat((centre[None], centre + 0.5 * eps, centre - 0.5 * eps))
     js = sc.model_dump_json()
-    flight = _Flight(content_key(data, js), data, js, 5, 6.0)
+    flight = _Flight(content_key(data, js), data, js, episodes, 6.0)
     whole = fly_population(LocalExecutor(), flight, flats, seed=11)
     assert whole[0].shape == (9,) and whole[0].unique().numel() > 1
+    assert 0 < float(whole[1].min()) < 1 or episodes == 5  # some episodes end before others
     for workers in (2, 4, 9, 20):
         cut = fly_population(_Sliced(workers), flight, flats, seed=11)
         for got, want in zip(cut, whole, strict=True):
