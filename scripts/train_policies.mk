@@ -3,6 +3,7 @@
 # algorithms in lock step (the shorter one's core idled until the longer one ended). The
 # recipe is scripts/train_policies.sh's, which runs this file; see that script's header.
 #
+#   make -f scripts/train_policies.mk configs RUNS=runs     # first: see `all` below
 #   make -f scripts/train_policies.mk -j2 RUNS=runs          # then `ship` copies the results
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1   # every budget tiny
 #
@@ -61,8 +62,11 @@ BEST = $(1)/best.safetensors
 TRAIN = $(SWARMCTL) train --scenario $(1) --algo $(2) --demo $(3) --episodes $(4) --seed $(5) --out $(6) --quiet
 ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 
-.PHONY: all
-# The longest chain first (BRNN on 3v1-fan, stages 1-4), so -j2 starts it at once.
+.PHONY: all configs
+# The longest chain first (BRNN on 3v1-fan, stages 1-4), so -j2 starts it at once. Write
+# the configs first (`make configs`, as train_policies.sh does): while a prerequisite that
+# every chain shares is being written, make -j2 moves on to the later goals and gave the
+# two job slots to MADDPG's stage 1 (seen at 92e4b2b).
 all: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(foreach a,brnn maddpg,$(call BEST,$(R)/$(a)-3v1-fan-es) $(call BEST,$(R)/$(a)-5v2-es) $(call BEST,$(R)/$(a)-3v1-triangle-es))
 
 $(R)/.dir:
@@ -82,6 +86,7 @@ $(R)/dagger.toml: | $(R)/.dir
 	printf '$(TRAIN_EXTRA)$(DAGGER)' > $@
 
 ES_CFG_DEP = $(if $(SMOKE),$(R)/es_smoke.toml)
+configs: $(addprefix $(R)/,fan_stage1.toml strong_bc.toml fan_stage2.toml dagger.toml) $(ES_CFG_DEP)
 
 # 3v1-fan, stage 1: pure pursuit demonstrations, seeds 0 and 1; the better probe goes on.
 $(R)/%-3v1-fan/best.safetensors: $(R)/fan_stage1.toml

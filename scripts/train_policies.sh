@@ -43,6 +43,7 @@ PY=${PY:-.venv/bin/python}
 mkdir -p "$RUNS" docs/training
 # Every stage of both algorithms, as a dependency graph (scripts/train_policies.mk): any two
 # stages whose inputs are ready run at once, the longest chain first.
+make -f scripts/train_policies.mk configs RUNS="$RUNS"
 make -f scripts/train_policies.mk -j"${JOBS:-2}" RUNS="$RUNS" SWARMCTL="$SWARMCTL" PY="$PY"
 
 ship() {  # scenario algo run_dir...: the run with the highest best probe, and its metrics
