@@ -67,6 +67,24 @@ def test_every_stage_runs_once_after_what_it_reads(tmp_path: Path) -> None:
     assert order[:2] == ["brnn-3v1-fan", "brnn-3v1-fan-s1"]
 
 
+@pytest.mark.parametrize("smoke", ["", "SMOKE=1"])
+def test_the_configs_are_written_first_and_alone(tmp_path: Path, smoke: str) -> None:
+    """``make configs`` (train_policies.sh runs it before the graph: with -j2, make gave the
+    job slots to MADDPG's stage 1 while a config every chain reads was being written)
+    writes every stage's config and starts no stage; the graph then has nothing of it
+    left to write."""
+    runs = tmp_path / "runs"
+    args = ["make", "-s", "-f", "scripts/train_policies.mk", f"RUNS={runs}"]
+    args += [smoke] if smoke else []
+    subprocess.run([*args, "configs"], cwd=ROOT, check=True, capture_output=True)
+    written = {p.name for p in runs.glob("*.toml")}
+    want = {"fan_stage1.toml", "strong_bc.toml", "fan_stage2.toml", "dagger.toml"}
+    assert written == want | ({"es_smoke.toml"} if smoke else set())
+    assert not [p for p in runs.iterdir() if p.is_dir()]  # no stage ran
+    rest = subprocess.run([*args[:1], "-n", *args[2:]], cwd=ROOT, capture_output=True, text=True)
+    assert "printf" not in rest.stdout and "swarmctl train" in rest.stdout
+
+
 def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
     full = {_stage(line): line for line in _dry(tmp_path / "full")}
     assert "--generations 108 --population 32 --episodes 64 --sigma 0.01" in full["brnn-3v1-fan-es"]
