@@ -4,7 +4,8 @@
 # recipe is scripts/train_policies.sh's, which runs this file; see that script's header.
 #
 #   make -f scripts/train_policies.mk configs RUNS=runs     # first: see `all` below
-#   make -f scripts/train_policies.mk -j2 RUNS=runs          # then `ship` copies the results
+#   make -f scripts/train_policies.mk lane-a RUNS=runs & make -f scripts/train_policies.mk lane-b RUNS=runs
+#   make -f scripts/train_policies.mk -j2 RUNS=runs          # or the whole graph as make orders it
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1   # every budget tiny
 #
 # SMOKE=1 keeps the graph and every command and shrinks the budgets, to check the graph
@@ -62,12 +63,18 @@ BEST = $(1)/best.safetensors
 TRAIN = $(SWARMCTL) train --scenario $(1) --algo $(2) --demo $(3) --episodes $(4) --seed $(5) --out $(6) --quiet
 ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 
-.PHONY: all configs
-# The longest chain first (BRNN on 3v1-fan, stages 1-4), so -j2 starts it at once. Write
-# the configs first (`make configs`, as train_policies.sh does): while a prerequisite that
-# every chain shares is being written, make -j2 moves on to the later goals and gave the
-# two job slots to MADDPG's stage 1 (seen at 92e4b2b).
-all: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(foreach a,brnn maddpg,$(call BEST,$(R)/$(a)-3v1-fan-es) $(call BEST,$(R)/$(a)-5v2-es) $(call BEST,$(R)/$(a)-3v1-triangle-es))
+.PHONY: all configs lane-a lane-b
+# Every stage (`make -jN all`, train_policies.sh with JOBS=N). make -j runs a graph level
+# by level: every chain's first stage, then every second stage..., so the longest chain
+# (BRNN on 3v1-fan, five stages deep) ran last, its ES stage beside nothing at the end
+# (timed end to end at 093df08: BENCHMARKS). On two cores train_policies.sh runs the two
+# lanes below instead, each its own `make` (-j1: its stages in the order listed), balanced
+# by the stage walls of that run: lane a the longest chain first, about 80 minutes each.
+all: lane-a lane-b
+lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/brnn-3v1-triangle-es) $(call BEST,$(R)/maddpg-3v1-triangle-es)
+lane-b: $(call BEST,$(R)/brnn-5v2-es) $(call BEST,$(R)/maddpg-3v1-fan-es) $(call BEST,$(R)/maddpg-5v2-es)
+# Write the configs first (`make configs`): with -j2, while one that every chain reads is
+# being written, make moved on to later goals (MADDPG's stage 1 took both job slots).
 
 $(R)/.dir:
 	mkdir -p $(R) && touch $@

@@ -41,10 +41,20 @@ RUNS=${1:-runs}
 SWARMCTL=${SWARMCTL:-.venv/bin/swarmctl}
 PY=${PY:-.venv/bin/python}
 mkdir -p "$RUNS" docs/training
-# Every stage of both algorithms, as a dependency graph (scripts/train_policies.mk): any two
-# stages whose inputs are ready run at once, the longest chain first.
-make -f scripts/train_policies.mk configs RUNS="$RUNS"
-make -f scripts/train_policies.mk -j"${JOBS:-2}" RUNS="$RUNS" SWARMCTL="$SWARMCTL" PY="$PY"
+# Every stage of both algorithms, as a dependency graph (scripts/train_policies.mk), in two
+# lanes of stages, one a core, the longest chain first in lane a.
+MK=(make -f scripts/train_policies.mk RUNS="$RUNS" SWARMCTL="$SWARMCTL" PY="$PY")
+"${MK[@]}" configs
+if [[ -n "${JOBS:-}" ]]; then  # make's own order of the whole graph, JOBS stages at a time
+  "${MK[@]}" -j"$JOBS" all
+else  # two lanes, one a core, balanced by the walls measured end to end (see the .mk)
+  "${MK[@]}" lane-a & lane_a=$!
+  "${MK[@]}" lane-b & lane_b=$!
+  rc=0
+  wait "$lane_a" || rc=$?
+  wait "$lane_b" || rc=$?
+  ((rc == 0)) || { echo "a training lane failed (exit $rc): see $RUNS/*.log" >&2; exit "$rc"; }
+fi
 
 ship() {  # scenario algo run_dir...: the run with the highest best probe, and its metrics
   local sc=$1 algo=$2

@@ -67,6 +67,28 @@ def test_every_stage_runs_once_after_what_it_reads(tmp_path: Path) -> None:
     assert order[:2] == ["brnn-3v1-fan", "brnn-3v1-fan-s1"]
 
 
+def test_the_two_lanes_share_no_stage_and_hold_them_all(tmp_path: Path) -> None:
+    """train_policies.sh runs lane a and lane b, one `make` each: every stage in exactly
+    one of them, each after what it reads, the longest chain (BRNN on 3v1-fan) first in
+    lane a."""
+    lanes = {k: [_stage(line) for line in _dry(tmp_path, f"lane-{k}")] for k in "ab"}
+    assert not set(lanes["a"]) & set(lanes["b"])
+    assert sorted(lanes["a"] + lanes["b"]) == sorted(STAGES)
+    assert lanes["a"][:6] == [
+        "brnn-3v1-fan",
+        "brnn-3v1-fan-s1",
+        "brnn-3v1-fan-stage2",
+        "brnn-3v1-fan-es",
+        "brnn-3v1-fan-evaders",
+        "brnn-3v1-fan-evaders2",
+    ]
+    for order in lanes.values():
+        for stage in order:
+            algo, rest = stage.split("-", 1)
+            for needs in NEEDS.get(f"-{rest}", ()):
+                assert order.index(f"{algo}{needs}") < order.index(stage), (stage, needs)
+
+
 @pytest.mark.parametrize("smoke", ["", "SMOKE=1"])
 def test_the_configs_are_written_first_and_alone(tmp_path: Path, smoke: str) -> None:
     """``make configs`` (train_policies.sh runs it before the graph: with -j2, make gave the
