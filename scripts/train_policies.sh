@@ -26,12 +26,12 @@
 #   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
 #   32 candidates x 32 episodes (sigma 0.02, Adam 0.005).
 # The demonstrator is the better of the two scripted references in
-# docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk, two
-# at a time: JOBS=N for more). The walls recorded in docs/training/*.csv (the sessions that
-# ran the stages, at their loads) add up to 3.2 hours with both algorithms in lock step, as
-# this script ran before, and at least 2.1 hours as a graph (4.2 hours of work on two cores;
-# the longest chain 1.9), each plus 3v1-fan's stage 1, whose metrics are not kept. Not yet timed
-# end to end. The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
+# docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk), in
+# two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
+# 093df08 (make -j2, before the lanes): 88.4 minutes on this 2-core machine (BENCHMARKS,
+# "The training pipeline's wall time"); the stage walls of docs/training/*.csv, recorded
+# at the loads of the sessions that ran them, overstate it.
+# The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1
 #
 # Usage: scripts/train_policies.sh [RUNS_DIR]   (default runs/)
