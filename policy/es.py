@@ -71,7 +71,6 @@ from swarmcore.world import BatchedWorld, Outcome
 
 __all__ = ["ESConfig", "ESProgress", "es_finetune", "es_gradient"]
 
-
 #: Seed offset of the ``k``-th evader of a mixture (its episodes are not the others').
 EVADER_SEED_STRIDE = 100_000
 

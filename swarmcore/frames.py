@@ -21,21 +21,18 @@ from swarmcore.scenario import OriginConfig
 
 __all__ = [
     "attitude_ned_from_thrust_dir_np",
-    "body_axes_from_q_ned",
     "enu_to_geodetic",
     "enu_to_ned",
     "euler_ned_from_q",
     "geodetic_to_enu",
-    "q_ned_from_body_axes",
     "q_ned_from_thrust_dir",
     "q_ned_from_thrust_dir_np",
     "thrust_dir_yaw_from_q_ned",
     "thrust_dir_yaw_from_q_ned_np",
 ]
 
-# ENU <-> NED swaps x and y and flips z; FLU <-> FRD flips y and z. Both are involutions.
-_W = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-_B = torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+# ENU <-> NED swaps x and y and flips z; FLU <-> FRD flips y and z. Both are involutions:
+# a rotation ENU <- FLU is W R B of the rotation R NED <- FRD (W and B those two swaps).
 
 
 def enu_to_ned(v: torch.Tensor) -> torch.Tensor:
@@ -61,83 +58,6 @@ def geodetic_to_enu(
         lat_deg, lon_deg, alt_m, origin.lat_deg, origin.lon_deg, origin.alt_m
     )
     return float(e), float(n), float(u)
-
-
-def _rot_to_q(r: torch.Tensor) -> torch.Tensor:
-    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix ``(..., 3, 3)`` (Shepperd)."""
-    m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    trace = m00 + m11 + m22
-    cands = torch.stack(
-        (
-            torch.stack(
-                (
-                    1 + trace,
-                    r[..., 2, 1] - r[..., 1, 2],
-                    r[..., 0, 2] - r[..., 2, 0],
-                    r[..., 1, 0] - r[..., 0, 1],
-                ),
-                -1,
-            ),
-            torch.stack(
-                (
-                    r[..., 2, 1] - r[..., 1, 2],
-                    1 + m00 - m11 - m22,
-                    r[..., 0, 1] + r[..., 1, 0],
-                    r[..., 0, 2] + r[..., 2, 0],
-                ),
-                -1,
-            ),
-            torch.stack(
-                (
-                    r[..., 0, 2] - r[..., 2, 0],
-                    r[..., 0, 1] + r[..., 1, 0],
-                    1 - m00 + m11 - m22,
-                    r[..., 1, 2] + r[..., 2, 1],
-                ),
-                -1,
-            ),
-            torch.stack(
-                (
-                    r[..., 1, 0] - r[..., 0, 1],
-                    r[..., 0, 2] + r[..., 2, 0],
-                    r[..., 1, 2] + r[..., 2, 1],
-                    1 - m00 - m11 + m22,
-                ),
-                -1,
-            ),
-        ),
-        dim=-2,
-    )  # (..., 4 candidates, 4)
-    pick = torch.stack((trace, m00, m11, m22), dim=-1).argmax(dim=-1)
-    q = torch.gather(cands, -2, pick[..., None, None].expand(*pick.shape, 1, 4)).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True)
-    return q * torch.where(q[..., :1] < 0, -1.0, 1.0)
-
-
-def _q_to_rot(q: torch.Tensor) -> torch.Tensor:
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        (
-            torch.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)), -1),
-            torch.stack((2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)), -1),
-            torch.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), -1),
-        ),
-        dim=-2,
-    )
-
-
-def q_ned_from_body_axes(r_enu_flu: torch.Tensor) -> torch.Tensor:
-    """Attitude quaternion NED <- FRD ``(w, x, y, z)`` of a rotation ENU <- FLU."""
-    w = _W.to(r_enu_flu)
-    b = _B.to(r_enu_flu)
-    return _rot_to_q(w @ r_enu_flu @ b)
-
-
-def body_axes_from_q_ned(q_ned_frd: torch.Tensor) -> torch.Tensor:
-    """Rotation ENU <- FLU ``(..., 3, 3)`` of an attitude quaternion NED <- FRD."""
-    r = _q_to_rot(q_ned_frd)
-    return _W.to(r) @ r @ _B.to(r)
 
 
 def q_ned_from_thrust_dir(thrust_dir_enu: torch.Tensor, yaw_enu_rad: torch.Tensor) -> torch.Tensor:
@@ -195,7 +115,8 @@ def _q_of_r_np(r: tuple[np.ndarray, ...]) -> np.ndarray:
 
 
 def q_ned_from_thrust_dir_np(thrust_dir_enu: np.ndarray, yaw_enu_rad: np.ndarray) -> np.ndarray:
-    """``q_ned_from_body_axes(body_axes(thrust_dir, yaw))`` in numpy float64, ``(..., 4)``."""
+    """The attitude quaternion NED <- FRD ``(w, x, y, z)`` of body axes
+    ``body_axes(thrust_dir, yaw)`` (:mod:`swarmcore.kinematics`), numpy float64, ``(..., 4)``."""
     return _q_of_r_np(_r_ned_frd_np(thrust_dir_enu, yaw_enu_rad))
 
 
@@ -207,11 +128,28 @@ def attitude_ned_from_thrust_dir_np(
     both from one rotation matrix (a mock's ATTITUDE and ATTITUDE_QUATERNION of a step:
     no quaternion-to-matrix round trip)."""
     r = _r_ned_frd_np(thrust_dir_enu, yaw_enu_rad)
+    return _q_of_r_np(r), _rpy_of_r_np(r)
+
+
+def _q_to_r_np(q_ned_frd: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The nine entries ``r00 ... r22`` of the rotation NED <- FRD of a quaternion
+    ``(w, x, y, z)`` (normalised first), numpy float64."""
+    q = np.asarray(q_ned_frd, dtype=np.float64)
+    q = q / np.maximum(np.sqrt((q * q).sum(-1, keepdims=True)), 1e-12)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return (
+        *(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        *(2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        *(2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
+def _rpy_of_r_np(r: tuple[np.ndarray, ...]) -> np.ndarray:
+    """ZYX Euler angles ``(..., 3)`` (roll, pitch, yaw) of a rotation's nine entries."""
     r00, _r01, _r02, r10, _r11, _r12, r20, r21, r22 = r
-    rpy = np.stack(
+    return np.stack(
         (np.arctan2(r21, r22), np.arcsin(np.clip(-r20, -1.0, 1.0)), np.arctan2(r10, r00)), -1
     )
-    return _q_of_r_np(r), rpy
 
 
 def thrust_dir_yaw_from_q_ned(q_ned_frd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -227,23 +165,17 @@ def thrust_dir_yaw_from_q_ned_np(q_ned_frd: np.ndarray) -> tuple[np.ndarray, np.
 
     Of the rotation NED <- FRD only what the answer needs: its column z (the body's down
     axis, thrust along minus it) and column x (the nose), mapped to ENU."""
-    q = np.asarray(q_ned_frd, dtype=np.float64)
-    q = q / np.maximum(np.sqrt((q * q).sum(-1, keepdims=True)), 1e-12)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    r02, r12, r22 = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
-    r00, r10 = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z)
+    r00, _r01, r02, r10, _r11, r12, _r20, _r21, r22 = _q_to_r_np(q_ned_frd)
     # ENU <- FLU is W R B: east from north's row, up from minus down's; FLU's z is -FRD's.
     thrust_dir = np.stack((-r12, -r02, r22), -1)
     return thrust_dir, np.arctan2(r00, r10)
 
 
 def euler_ned_from_q(q_ned_frd: torch.Tensor) -> torch.Tensor:
-    """``(roll, pitch, yaw)`` NED/FRD ZYX Euler angles (radians), as ATTITUDE reports them."""
-    r = _q_to_rot(q_ned_frd)
-    pitch = torch.asin((-r[..., 2, 0]).clamp(-1.0, 1.0))
-    roll = torch.atan2(r[..., 2, 1], r[..., 2, 2])
-    yaw = torch.atan2(r[..., 1, 0], r[..., 0, 0])
-    return torch.stack((roll, pitch, yaw), dim=-1)
+    """``(roll, pitch, yaw)`` NED/FRD ZYX Euler angles (radians), as ATTITUDE reports them,
+    in the quaternion's dtype (computed in numpy float64)."""
+    r = _q_to_r_np(q_ned_frd.detach().to(torch.float64).numpy())
+    return torch.from_numpy(_rpy_of_r_np(r)).to(q_ned_frd.dtype)
 
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
