@@ -22,7 +22,7 @@ from torch.func import functional_call, vmap
 
 from policy.networks import BRNNActor
 
-__all__ = ["MIN_ROWS", "FlatActor", "brnn_forward_many", "brnn_prepare"]
+__all__ = ["MIN_ROWS", "FlatActor", "brnn_forward_many", "brnn_prepare", "running_rows"]
 
 #: The fewest episodes a candidate's actor call computes (``FlatActor.forward_prepared``):
 #: a product of fewer rows may take another kernel whose rounding differs (MKL here: below
@@ -158,14 +158,40 @@ class FlatActor:
         most any candidate has running (at least :data:`MIN_ROWS`), so a generation's
         tail, where most episodes have ended, costs what its running ones cost.
         """
-        many = brnn_forward_many if self._brnn else self._vmapped
-        if running is None or bool(running.all()):
+        rows = None if running is None else running_rows(running)
+        if rows is None:
+            many = brnn_forward_many if self._brnn else self._vmapped
             return many(prepared, obs)
-        keep = max(int(running.sum(dim=1).max()), min(MIN_ROWS, obs.shape[1]))
-        # Running episodes first, in order (a stable sort of "ended"), then ended ones.
-        idx = torch.argsort((~running).to(torch.uint8), dim=1, stable=True)[:, :keep]
-        rows = idx.view(*idx.shape, 1, 1).expand(-1, -1, *obs.shape[2:])
-        unit = many(prepared, torch.gather(obs, 1, rows))
-        out = unit.new_zeros(*obs.shape[:3], unit.shape[-1])
-        out.scatter_(1, idx.view(*idx.shape, 1, 1).expand_as(unit), unit)
+        assert running is not None
+        picked = rows.view(*rows.shape, 1, 1).expand(-1, -1, *obs.shape[2:])
+        return self.forward_rows(prepared, torch.gather(obs, 1, picked), rows, running)
+
+    def forward_rows(
+        self,
+        prepared: dict[str, torch.Tensor],
+        obs_rows: torch.Tensor,
+        rows: torch.Tensor,
+        running: torch.Tensor,
+    ) -> torch.Tensor:
+        """The actions ``(C, B, N, 3)`` of observations built for :func:`running_rows`'s
+        episodes only: ``obs_rows`` ``(C, K, N, F)`` are episodes ``rows`` ``(C, K)`` of
+        each candidate; every other episode's actions, and the padding's, are zeros.
+        A caller that builds the observations of those rows only (``fly_candidates``)
+        saves their cost for the ended episodes too."""
+        many = brnn_forward_many if self._brnn else self._vmapped
+        unit = many(prepared, obs_rows)
+        out = unit.new_zeros(*running.shape, *unit.shape[2:])
+        out.scatter_(1, rows.view(*rows.shape, 1, 1).expand_as(unit), unit)
         return out.masked_fill_(~running.view(*running.shape, 1, 1), 0.0)  # the padding
+
+
+def running_rows(running: torch.Tensor) -> torch.Tensor | None:
+    """The episodes of each candidate that a step computes: ``(C, K)`` indices into
+    ``running``'s ``(C, B)`` episodes, each candidate's running ones first (in order) and
+    then ended ones as padding, ``K`` the most any candidate has running and at least
+    :data:`MIN_ROWS` (or ``B``); None when every episode runs (compute them all)."""
+    if bool(running.all()):
+        return None
+    keep = max(int(running.sum(dim=1).max()), min(MIN_ROWS, running.shape[1]))
+    # Running episodes first, in order (a stable sort of "ended"), then ended ones.
+    return torch.argsort((~running).to(torch.uint8), dim=1, stable=True)[:, :keep]

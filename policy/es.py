@@ -28,8 +28,10 @@ the *worst* evader's (a policy is as good as its weakest cell), its capture time
 weighted mean of the per-evader means; ``metrics.csv`` has each evader's figures beside.
 
 All candidates are flown through one world of ``(population + 1) × episodes`` episodes
-and one batched actor call per step (:class:`policy.candidates.FlatActor`), which computes
-each candidate's running episodes only.
+and one batched actor call per step (:class:`policy.candidates.FlatActor`); each step
+builds the observations of, and computes actions for, each candidate's running episodes
+only (``policy.candidates.running_rows``: in a 5v2 generation most episode-steps are of
+episodes that have ended).
 
 Spread over an :class:`~policy.executor.Executor` (``finetune --ray``), the candidates
 are cut into one contiguous slice per worker, and each slice flies its own world of the
@@ -56,7 +58,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from torch import nn
 
 from policy.action_head import unit_to_action
-from policy.candidates import FlatActor
+from policy.candidates import FlatActor, running_rows
 from policy.checkpoint import git_commit, write_checkpoint
 from policy.errors import TrainingError
 from policy.executor import Executor, LocalExecutor, cached, content_key, split
@@ -198,11 +200,17 @@ def fly_candidates(
             running = world.running
             if not bool(running.any()):
                 break
-            obs = build_observations(world.observed_state(), lp.spec)
-            unit = flat.forward_prepared(
-                prepared, obs.view(c, episodes, *obs.shape[1:]), running.view(c, episodes)
-            )
-            world.step(unit_to_action(unit.reshape(obs.shape[0], -1, 3), lp.limits, lp.head))
+            state = world.observed_state()
+            rows = running_rows(running.view(c, episodes))
+            if rows is None:
+                obs = build_observations(state, lp.spec)
+                unit = flat.forward_prepared(prepared, obs.view(c, episodes, *obs.shape[1:]))
+            else:  # observations of the running episodes only (and the rows' padding)
+                first = torch.arange(c).unsqueeze(1) * episodes
+                obs = build_observations(state.rows((rows + first).view(-1)), lp.spec)
+                obs_rows = obs.view(*rows.shape, *obs.shape[1:])
+                unit = flat.forward_rows(prepared, obs_rows, rows, running.view(c, episodes))
+            world.step(unit_to_action(unit.reshape(world.batch, -1, 3), lp.limits, lp.head))
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
     t = world.capture_time_s().view(c, episodes)
     score = torch.where(ok, t, torch.full_like(t, fail_cost_s)).mean(dim=1)

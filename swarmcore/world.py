@@ -75,6 +75,10 @@ class TeamState:
     e_active: torch.Tensor  # (B, Ne) bool
     t_s: torch.Tensor  # (B,) episode time
 
+    def rows(self, idx: torch.Tensor) -> TeamState:
+        """The episodes ``idx`` ``(K,)`` of this batch, in that order (a copy)."""
+        return TeamState(**{k: v.index_select(0, idx) for k, v in vars(self).items()})
+
 
 @dataclass(frozen=True)
 class StepResult:

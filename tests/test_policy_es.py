@@ -277,3 +277,40 @@ def test_the_actor_computes_only_the_running_episodes(algo: str) -> None:
         assert torch.equal(flat.forward_many(thetas, obs, every), whole)
         few = running[:, :5]
         assert torch.equal(flat.forward_many(thetas, obs[:, :5], few)[few], whole[:, :5][few])
+
+
+def test_observations_of_the_running_rows_are_the_whole_batchs_rows() -> None:
+    """``fly_candidates`` builds the observations of ``running_rows``'s episodes only:
+    each row is the one the whole batch's observations have, bit for bit (every feature is
+    per episode), on a randomised world mid-flight (noise, stale telemetry, lost pursuers,
+    captured evaders); each candidate's running episodes come first, in order."""
+    from policy.candidates import MIN_ROWS, running_rows
+    from policy.obs import build_observations
+    from swarmcore.randomization import RandomizationConfig
+    from swarmcore.team_loss import TeamDropout
+
+    sc = load_scenario("5v2")
+    c, e = 3, 24
+    world = BatchedWorld(
+        sc, c * e, seed=5, copies=c, randomization=RandomizationConfig(), team_loss=TeamDropout()
+    )
+    torch.manual_seed(2)
+    for _ in range(150):
+        world.step(torch.randn(c * e, 5, 3) * 5)
+    world.e_active[::3, 0] = False  # some evaders captured
+    state = world.observed_state()
+    assert not bool(state.p_active.all())  # the dropout took some pursuers out
+    whole = build_observations(state, sc)
+    running = torch.rand(c, e) < torch.tensor([[0.8], [0.2], [0.0]])  # the last: none left
+    one = torch.zeros(c, e, dtype=torch.bool)
+    one[0, 5] = True
+    for sub in (running, one):
+        rows = running_rows(sub)
+        assert rows is not None
+        assert rows.shape == (c, max(int(sub.sum(dim=1).max()), MIN_ROWS))
+        for k in range(c):
+            n = int(sub[k].sum())
+            assert torch.equal(rows[k, :n], sub[k].nonzero().view(-1))
+        idx = (rows + torch.arange(c).unsqueeze(1) * e).view(-1)
+        assert torch.equal(build_observations(state.rows(idx), sc), whole[idx])
+    assert running_rows(torch.ones(c, e, dtype=torch.bool)) is None
