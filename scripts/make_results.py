@@ -54,7 +54,7 @@ METHOD = """## How the learned policies were trained
   Each checkpoint records its training config and git commit (an ES checkpoint also
   the training record of the actor it started from).
 - Recipe: the same for both algorithms in a scenario, with the same budget
-  (`scripts/train_policies.sh` runs it all: 88 minutes timed end to end here, BENCHMARKS):
+  (`scripts/train_policies.sh` runs it all: 86.5 minutes timed end to end here, BENCHMARKS):
   - 3v1-fan: (1) demonstrations by pure pursuit, behaviour cloning, critic warm-up and
     DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes,
     actor every 2nd update, noise 0.2 → 0.03, actor loss

@@ -70,7 +70,8 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # (timed end to end at 093df08: BENCHMARKS). On two cores train_policies.sh runs the two
 # lanes below instead, each its own `make` (-j1: its stages in the order listed), balanced
 # by the stage walls of that run (88.4 minutes in all; two stages at once, each up to 1.3x
-# slower than alone): lane a the longest chain first, about 82 and 79 minutes by them.
+# slower than alone): lane a the longest chain first, about 82 and 79 minutes by them;
+# timed at 74c24a7: 86.5 and 84.5 minutes (two stages at once from first to last).
 all: lane-a lane-b
 lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-3v1-triangle-es) $(call BEST,$(R)/maddpg-5v2-es)
 lane-b: $(call BEST,$(R)/brnn-5v2-es) $(call BEST,$(R)/maddpg-3v1-fan-es) $(call BEST,$(R)/brnn-3v1-triangle-es)

@@ -28,7 +28,7 @@
 # The demonstrator is the better of the two scripted references in
 # docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk), in
 # two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
-# 093df08 (make -j2, before the lanes): 88.4 minutes on this 2-core machine (BENCHMARKS,
+# 74c24a7: 86.5 minutes on this 2-core machine (88.4 at 093df08 with make -j2; BENCHMARKS,
 # "The training pipeline's wall time"); the stage walls of docs/training/*.csv, recorded
 # at the loads of the sessions that ran them, overstate it.
 # The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
