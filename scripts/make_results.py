@@ -231,6 +231,16 @@ METHOD = """## How the learned policies were trained
   "When the pursuer is lost" above shows why that figure is hard: the same BRNN captures
   92.5 % with four pursuers spread evenly and 46.5 % with the same four from the
   encirclement less one; the hole, not the team size, is what a policy must learn to close.
+- Why the zigzag trades against the threat evader (issue 12, a diagnostic, nothing
+  shipped): the BRNN sees each evader's velocity of this step only. Lead pursuit fed a
+  moving average of the evader's observed velocity (`scripts/velocity_memory.py`, the
+  matrix's 200 episodes, seed 0; time constant 8 s, one zigzag leg, and a 16 s
+  time-to-go horizon) catches the 5v2 zigzag evader 90.5 % against the instantaneous
+  velocity's 81.0 % (3v1-triangle: 80.0 % against 61.0 %), at 97.5 % and 72.2 s against
+  99.0 % and 68.4 s on the threat evader (3v1-triangle 100.0 % and 39.3 s against 97.5 %
+  and 33.7 s): a memory of the evader's course is worth 10-19 points on the zigzag, and
+  the best memory differs by evader, which a policy given both velocities could learn. An
+  observation with that feature (and a retrain) is the lever left for the zigzag target.
 """
 
 
