@@ -5,8 +5,10 @@ flies ``C`` parameter vectors at once on ``(C, B, N, F)`` observations: the BRNN
 matrix products over parameters laid out once a generation (:func:`brnn_prepare`,
 :func:`brnn_forward_many`; ``nn.GRU`` has no ``vmap`` rule), other actors through
 ``torch.func.vmap``. Given which episodes still run, each call computes only those
-(:meth:`FlatActor.forward_prepared`): most of a 5v2 generation's episode-steps are of
-episodes that have ended.
+(:meth:`FlatActor.forward_prepared`), and :meth:`FlatActor.act` builds the observations of
+those episodes only, from the world's state: most of a 5v2 generation's episode-steps are
+of episodes that have ended. Both the pursuers' ES (``policy.es``) and the pursuer rounds
+of co-evolution (``policy.evader_es``) fly their candidates through it.
 
 A candidate's actions do not depend on which other candidates or episodes share its call
 (every operation is per candidate and per episode, and a matrix product's row does not
@@ -21,6 +23,8 @@ from torch import nn
 from torch.func import functional_call, vmap
 
 from policy.networks import BRNNActor
+from policy.obs import ObsSpec, build_observations
+from swarmcore.world import TeamState
 
 __all__ = ["MIN_ROWS", "FlatActor", "brnn_forward_many", "brnn_prepare", "running_rows"]
 
@@ -165,6 +169,28 @@ class FlatActor:
         assert running is not None
         picked = rows.view(*rows.shape, 1, 1).expand(-1, -1, *obs.shape[2:])
         return self.forward_rows(prepared, torch.gather(obs, 1, picked), rows, running)
+
+    def act(
+        self,
+        prepared: dict[str, torch.Tensor],
+        state: TeamState,
+        running: torch.Tensor,
+        spec: ObsSpec,
+    ) -> torch.Tensor:
+        """The unit actions ``(C * B, N, 3)`` of :meth:`prepare`'s ``C`` candidates on a
+        world of ``C`` copies of ``B`` episodes (``state``, ``running`` ``(C * B,)``):
+        observations built and actions computed for each candidate's running rows only
+        (:func:`running_rows`), zeros for the ended episodes."""
+        c = next(iter(prepared.values())).shape[0]
+        run = running.view(c, -1)
+        rows = running_rows(run)
+        if rows is None:
+            obs = build_observations(state, spec)
+            return self.forward_prepared(prepared, obs.view(c, -1, *obs.shape[1:])).flatten(0, 1)
+        first = torch.arange(c).unsqueeze(1) * run.shape[1]
+        obs = build_observations(state.rows((rows + first).view(-1)), spec)
+        obs_rows = obs.view(*rows.shape, *obs.shape[1:])
+        return self.forward_rows(prepared, obs_rows, rows, run).flatten(0, 1)
 
     def forward_rows(
         self,

@@ -58,12 +58,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from torch import nn
 
 from policy.action_head import unit_to_action
-from policy.candidates import FlatActor, running_rows
+from policy.candidates import FlatActor
 from policy.checkpoint import git_commit, write_checkpoint
 from policy.errors import TrainingError
 from policy.executor import Executor, LocalExecutor, cached, content_key, split
 from policy.learned import LearnedPolicy, load_policy
-from policy.obs import build_observations
 from policy.probe import _probe_key, probe
 from swarmcore.evader import EVADER_STRATEGIES, with_evader
 from swarmcore.randomization import RandomizationConfig
@@ -200,17 +199,8 @@ def fly_candidates(
             running = world.running
             if not bool(running.any()):
                 break
-            state = world.observed_state()
-            rows = running_rows(running.view(c, episodes))
-            if rows is None:
-                obs = build_observations(state, lp.spec)
-                unit = flat.forward_prepared(prepared, obs.view(c, episodes, *obs.shape[1:]))
-            else:  # observations of the running episodes only (and the rows' padding)
-                first = torch.arange(c).unsqueeze(1) * episodes
-                obs = build_observations(state.rows((rows + first).view(-1)), lp.spec)
-                obs_rows = obs.view(*rows.shape, *obs.shape[1:])
-                unit = flat.forward_rows(prepared, obs_rows, rows, running.view(c, episodes))
-            world.step(unit_to_action(unit.reshape(world.batch, -1, 3), lp.limits, lp.head))
+            unit = flat.act(prepared, world.observed_state(), running, lp.spec)
+            world.step(unit_to_action(unit, lp.limits, lp.head))
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
     t = world.capture_time_s().view(c, episodes)
     score = torch.where(ok, t, torch.full_like(t, fail_cost_s)).mean(dim=1)

@@ -41,10 +41,9 @@ from policy.checkpoint import git_commit, write_checkpoint
 from policy.es import es_gradient
 from policy.evader_net import EvaderMLP, LearnedEvader, evader_meta, save_evader
 from policy.learned import LearnedPolicy
-from policy.obs import build_observations
 from swarmcore.evader import with_evader
 from swarmcore.scenario import Scenario
-from swarmcore.world import BatchedWorld, Outcome
+from swarmcore.world import BatchedWorld, Outcome, TeamState
 
 __all__ = ["ESSettings", "Progress", "evader_fitness", "train_evader", "train_pursuer"]
 
@@ -136,7 +135,7 @@ class _EvaderFlat:
 
 def _fly(
     scenario: Scenario,
-    pursuer: Callable[[Any], torch.Tensor],
+    pursuer: Callable[[TeamState, torch.Tensor], torch.Tensor],
     evader: Callable[[torch.Tensor], torch.Tensor] | None,
     batch: int,
     seed: int,
@@ -147,8 +146,13 @@ def _fly(
         for _ in range(world.max_steps):
             if not bool(world.running.any()):
                 break
-            world.step(pursuer(world.observed_state()))
+            world.step(pursuer(world.observed_state(), world.running))
     return world.outcome, world.capture_time_s()
+
+
+def _acting(p: Policy) -> Callable[[TeamState, torch.Tensor], torch.Tensor]:
+    """A pool policy as :func:`_fly`'s pursuer: it acts on every episode."""
+    return lambda state, _running: p.act(state)
 
 
 def _adam(theta: torch.Tensor, lr: float) -> tuple[nn.Parameter, torch.optim.Adam]:
@@ -199,7 +203,7 @@ def train_evader(
         res: dict[str, float] = {}
         policy = flat.batched(param.detach().unsqueeze(0), cfg.probe_episodes)
         for p in pool:
-            o, t = _fly(sc, p.act, policy, cfg.probe_episodes, PROBE_SEED + cfg.seed, 1)
+            o, t = _fly(sc, _acting(p), policy, cfg.probe_episodes, PROBE_SEED + cfg.seed, 1)
             ok = o == int(Outcome.CAPTURED)
             res[f"{p.name}_capture"] = float(ok.float().mean())
             res[f"{p.name}_time_s"] = float(t[ok].mean()) if bool(ok.any()) else math.nan
@@ -251,7 +255,7 @@ def train_evader(
             fit = torch.zeros(c)
             row: dict[str, Any] = {"generation": g}
             for p in pool:
-                o, t = _fly(sc, p.act, policy, c * e, cfg.seed * 1_000_003 + g, c)
+                o, t = _fly(sc, _acting(p), policy, c * e, cfg.seed * 1_000_003 + g, c)
                 f = evader_fitness(o, t, sc.timing.max_time_s).view(c, e).mean(dim=1)
                 fit += f / len(pool)
                 row[f"{p.name}_fitness"] = round(float(f[0]), 4)
@@ -299,10 +303,11 @@ def train_pursuer(
         with torch.inference_mode():
             prepared = flat.prepare(flats)  # once: every step of the generation flies them
 
-        def pursuer(state: Any, prepared: Any = prepared, c: int = c) -> torch.Tensor:
-            obs = build_observations(state, init.spec)
-            unit = flat.forward_prepared(prepared, obs.view(c, e, *obs.shape[1:]))
-            return unit_to_action(unit.reshape(obs.shape[0], -1, 3), init.limits, init.head)
+        def pursuer(
+            state: TeamState, running: torch.Tensor, prepared: Any = prepared
+        ) -> torch.Tensor:
+            unit = flat.act(prepared, state, running, init.spec)  # the running episodes only
+            return unit_to_action(unit, init.limits, init.head)
 
         score = torch.zeros(c)
         for ev in evaders:
