@@ -162,11 +162,9 @@ class FlatActor:
         most any candidate has running (at least :data:`MIN_ROWS`), so a generation's
         tail, where most episodes have ended, costs what its running ones cost.
         """
-        rows = None if running is None else running_rows(running)
-        if rows is None:
+        if running is None or (rows := running_rows(running)) is None:
             many = brnn_forward_many if self._brnn else self._vmapped
             return many(prepared, obs)
-        assert running is not None
         picked = rows.view(*rows.shape, 1, 1).expand(-1, -1, *obs.shape[2:])
         return self.forward_rows(prepared, torch.gather(obs, 1, picked), rows, running)
 
@@ -187,7 +185,7 @@ class FlatActor:
         if rows is None:
             obs = build_observations(state, spec)
             return self.forward_prepared(prepared, obs.view(c, -1, *obs.shape[1:])).flatten(0, 1)
-        first = torch.arange(c).unsqueeze(1) * run.shape[1]
+        first = torch.arange(c, device=rows.device).unsqueeze(1) * run.shape[1]
         obs = build_observations(state.rows((rows + first).view(-1)), spec)
         obs_rows = obs.view(*rows.shape, *obs.shape[1:])
         return self.forward_rows(prepared, obs_rows, rows, run).flatten(0, 1)
