@@ -78,28 +78,39 @@ def observations_np(
     e_vel: np.ndarray,
     e_active: np.ndarray,
     spec: ObsSpec,
+    e_vel_avg: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(Np, F)`` float64 observations of one team: :func:`policy.obs.build_observations`.
 
     Written for numpy's per-call cost, which is all of its time at this size: one
     entity table, one relative-state array, one gather of the sorted slots, every block
     written into the output in place (some 40 numpy calls, where a call is a few
-    microseconds).
+    microseconds). ``e_vel_avg``: the evaders' averaged velocity, which an observation
+    with a velocity memory reads (``policy.memory``).
     """
     n_p = p_pos.shape[0]
     na, nes = spec.n_ally_slots, spec.n_evader_slots
     lay = _layout(n_p, e_pos.shape[0], na, nes)
     own_off, own_inv, ally_inv = _scales(spec)
     ent_p = np.concatenate((p_pos, lay.zeros_a, e_pos, lay.zeros_e))  # padding may be empty
+    memory = spec.vel_memory_s > 0
+    if memory and e_vel_avg is None:
+        raise ValueError(
+            f"this observation reads the evaders' velocity averaged over "
+            f"{spec.vel_memory_s:g} s: give e_vel_avg"
+        )
     ent_v = np.concatenate((p_vel, lay.zeros_a, e_vel, lay.zeros_e))
     ent_ok = np.concatenate((p_active, lay.false_a, e_active, lay.false_e))
     radial = np.hypot(ent_p[:, 0], ent_p[:, 1])
     present = ent_ok & lay.not_self  # (Np, M): another active pursuer, an active evader
 
     # Every entity from every pursuer: relative position, distance, velocity, presence.
-    raw = np.empty((n_p, ent_p.shape[0], 8))
+    raw = np.empty((n_p, ent_p.shape[0], 11 if memory else 8))
     np.subtract(ent_p, p_pos[:, None], out=raw[..., :3])
     np.subtract(ent_v, p_vel[:, None], out=raw[..., 4:7])
+    if e_vel_avg is not None and memory:  # the evaders' averaged velocity (allies: unused)
+        ent_a = np.concatenate((p_vel, lay.zeros_a, e_vel_avg, lay.zeros_e))
+        np.subtract(ent_a, p_vel[:, None], out=raw[..., 8:11])
     rel_p = raw[..., :3]
     np.sqrt(np.einsum("ijk,ijk->ij", rel_p, rel_p), out=raw[..., 3])
     raw[..., 7] = present
@@ -122,19 +133,21 @@ def observations_np(
     own *= own_inv
 
     allies = obs[:, 10 : 10 + 8 * na].reshape(n_p, na, 8, copy=False)
-    np.multiply(slots[:, :na], ally_inv, out=allies)
+    np.multiply(slots[:, :na, :8], ally_inv, out=allies)
     allies[..., :7] *= allies[..., 7:]
 
     ev = slots[:, na:]
-    pf, e_d = ev[..., 7:], ev[..., 3:4]
-    evaders = obs[:, 10 + 8 * na :].reshape(n_p, nes, 13, copy=False)
+    pf, e_d = ev[..., 7:8], ev[..., 3:4]
+    evaders = obs[:, 10 + 8 * na :].reshape(n_p, nes, len(spec.evader_features), copy=False)
     np.multiply(ev[..., :4], 1.0 / spec.pos_scale_m, out=evaders[..., :4])
     np.divide(ev[..., :3], np.maximum(e_d, 1e-6), out=evaders[..., 4:7])
     np.exp(e_d * (-1.0 / spec.near_scale_m), out=evaders[..., 7:8])
     np.multiply(ev[..., 4:7], 1.0 / spec.vel_scale_m_s, out=evaders[..., 8:11])
     np.multiply(radial[order[:, na:]], 1.0 / spec.pos_scale_m, out=evaders[..., 11])
     evaders[..., :12] *= pf
-    evaders[..., 12:] = pf
+    evaders[..., 12:13] = pf
+    if memory:
+        np.multiply(ev[..., 8:11], pf * (1.0 / spec.vel_scale_m_s), out=evaders[..., 13:16])
     obs *= p_active[:, None]
     return obs
 

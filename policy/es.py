@@ -59,10 +59,11 @@ from torch import nn
 
 from policy.action_head import unit_to_action
 from policy.candidates import FlatActor
-from policy.checkpoint import git_commit, write_checkpoint
+from policy.checkpoint import git_commit, read_checkpoint, write_checkpoint
 from policy.errors import TrainingError
 from policy.executor import Executor, LocalExecutor, cached, content_key, split
 from policy.learned import LearnedPolicy, load_policy
+from policy.memory import VelocityMemory, widen_checkpoint
 from policy.probe import _probe_key, probe
 from swarmcore.evader import EVADER_STRATEGIES, with_evader
 from swarmcore.randomization import RandomizationConfig
@@ -110,6 +111,14 @@ class ESConfig(BaseModel):
     )
     save_probes: bool = Field(
         False, description="keep every probe's actor as probe-gNNNN.safetensors"
+    )
+    vel_memory_s: float | None = Field(
+        None,
+        gt=0,
+        description="give the init's observation the evaders' velocity averaged over this "
+        "time constant (policy.memory; its inputs start at zero weight, so generation 0 "
+        "flies as the init; the widened start is kept as init.safetensors); None: the "
+        "init's observation as it is",
     )
 
     @field_validator("evaders")
@@ -193,13 +202,14 @@ def fly_candidates(
         randomization=randomization,
         team_loss=dropout,
     )
+    memory = VelocityMemory(lp.spec)  # every episode's, ended or not (it is cheap)
     with torch.inference_mode():
         prepared = flat.prepare(flats)
         for _ in range(world.max_steps):
             running = world.running
             if not bool(running.any()):
                 break
-            unit = flat.act(prepared, world.observed_state(), running, lp.spec)
+            unit = flat.act(prepared, memory(world.observed_state()), running, lp.spec)
             world.step(unit_to_action(unit, lp.limits, lp.head))
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
     t = world.capture_time_s().view(c, episodes)
@@ -317,7 +327,12 @@ def es_finetune(
     if (out / "metrics.csv").exists():
         raise TrainingError(f"{out} holds an ES run already: choose another --out")
     out.mkdir(parents=True, exist_ok=True)
-    lp = load_policy(cfg.init, scenario)
+    init_bytes = Path(cfg.init).read_bytes()
+    if cfg.vel_memory_s is not None:
+        start = read_checkpoint(init_bytes, source=str(cfg.init))
+        tensors, meta = widen_checkpoint(start, cfg.vel_memory_s)
+        init_bytes = write_checkpoint(out / "init.safetensors", tensors, meta).read_bytes()
+    lp = LearnedPolicy(read_checkpoint(init_bytes, source=str(cfg.init)), scenario)
     actor = lp.actor
     flat = FlatActor(actor)
     theta0 = flat.vector()
@@ -331,7 +346,6 @@ def es_finetune(
     probe_last = (math.nan, math.nan)
     probe_each: dict[str, tuple[float, float]] = {}
     init_meta = lp.meta
-    init_bytes = Path(cfg.init).read_bytes()
     mixture = _mixture(scenario, cfg.evaders)
     flights = []
     for _name, w, sc in mixture:

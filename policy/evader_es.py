@@ -41,6 +41,7 @@ from policy.checkpoint import git_commit, write_checkpoint
 from policy.es import es_gradient
 from policy.evader_net import EvaderMLP, LearnedEvader, evader_meta, save_evader
 from policy.learned import LearnedPolicy
+from policy.memory import VelocityMemory
 from swarmcore.evader import with_evader
 from swarmcore.scenario import Scenario
 from swarmcore.world import BatchedWorld, Outcome, TeamState
@@ -292,6 +293,7 @@ def train_pursuer(
     half, e = cfg.population // 2, cfg.episodes
     fail_cost = 1.5 * scenario.timing.max_time_s
     t0 = time.monotonic()
+    memory = VelocityMemory(init.spec)  # each flight restarts it (its rows start at t 0)
     g = 0
     while not _done(cfg, g, t0):
         g += 1
@@ -306,7 +308,7 @@ def train_pursuer(
         def pursuer(
             state: TeamState, running: torch.Tensor, prepared: Any = prepared
         ) -> torch.Tensor:
-            unit = flat.act(prepared, state, running, init.spec)  # the running episodes only
+            unit = flat.act(prepared, memory(state), running, init.spec)  # running rows only
             return unit_to_action(unit, init.limits, init.head)
 
         score = torch.zeros(c)

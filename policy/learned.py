@@ -22,6 +22,7 @@ from policy.batch1 import Batch1Actor, observations_np, unit_to_action_np
 from policy.checkpoint import Checkpoint, read_checkpoint
 from policy.ddpg import Algo, make_networks
 from policy.errors import CheckpointIncompatible
+from policy.memory import VelocityMemory
 from policy.obs import ObsSpec, build_observations
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
@@ -89,6 +90,9 @@ class LearnedPolicy:
         self.limits = limits_of(scenario.pursuer)
         self.n_pursuers = n_agents
         self._batch1 = Batch1Actor(self.actor) if self.algo == "brnn" else None
+        #: the evaders' averaged velocity when the observation reads it (policy.memory):
+        #: this policy's state across calls, restarted by a row whose time goes back
+        self.memory = VelocityMemory(self.spec)
 
     def _check_scenario(self, source: str, scenario: Scenario, n_agents: int) -> None:
         act = self.meta["action"]
@@ -111,6 +115,7 @@ class LearnedPolicy:
             )
 
     def act(self, state: TeamState) -> torch.Tensor:
+        state = self.memory(state)
         if self.batch1 and self._batch1 is not None and state.p_pos.shape[0] == 1:
             return self._act_batch1(state)
         with torch.inference_mode():
@@ -132,6 +137,7 @@ class LearnedPolicy:
             f64(state.e_vel),
             state.e_active.numpy()[0],
             self.spec,
+            None if state.e_vel_avg is None else f64(state.e_vel_avg),
         )
         act = unit_to_action_np(self._batch1(obs), self.limits, self.head)
         return torch.from_numpy(act[None]).to(state.p_pos.dtype)

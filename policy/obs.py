@@ -14,7 +14,11 @@ features are not rotated into the body frame):
   relative velocity, a ``present`` flag;
 - evaders, nearest first, ``n_evader_slots`` slots: relative position and distance,
   unit line of sight, a close-range feature, relative velocity, the evader's own radial
-  distance (how near it is to escaping), a ``present`` flag.
+  distance (how near it is to escaping), a ``present`` flag; with a velocity memory
+  (``ObsSpec.vel_memory_s`` > 0) also the evader's *averaged* velocity relative to
+  self (``mdvx``, ``mdvy``, ``mdvz``, after ``present``), which the state must carry
+  (:class:`policy.memory.VelocityMemory` fills ``TeamState.e_vel_avg``). Without one
+  (every checkpoint before it, whose metadata lacks the field) the layout is unchanged.
 
 Normalisation (a decision; the paper divides relative positions by the capture radius,
 which makes features of order 50 in a 1200 m arena and saturates a network): positions
@@ -42,7 +46,14 @@ import torch
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState
 
-__all__ = ["ALLY_FEATURES", "EVADER_FEATURES", "SELF_FEATURES", "ObsSpec", "build_observations"]
+__all__ = [
+    "ALLY_FEATURES",
+    "EVADER_FEATURES",
+    "EVADER_MEMORY_FEATURES",
+    "SELF_FEATURES",
+    "ObsSpec",
+    "build_observations",
+]
 
 SELF_FEATURES = ("x", "y", "z", "roll", "pitch", "vx", "vy", "vz", "r", "active")
 ALLY_FEATURES = ("dx", "dy", "dz", "d", "dvx", "dvy", "dvz", "present")
@@ -61,6 +72,8 @@ EVADER_FEATURES = (
     "r",
     "present",
 )
+#: An evader slot's features after ``present`` when the observation has a velocity memory.
+EVADER_MEMORY_FEATURES = ("mdvx", "mdvy", "mdvz")
 
 
 @dataclass(frozen=True)
@@ -75,6 +88,12 @@ class ObsSpec:
     vel_scale_m_s: float
     near_scale_m: float
     angle_scale_rad: float = math.pi / 2
+    #: time constant of the evaders' averaged velocity (s); 0: no memory, the old layout
+    vel_memory_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.vel_memory_s) and self.vel_memory_s >= 0):
+            raise ValueError(f"vel_memory_s {self.vel_memory_s}: a time constant >= 0 s")
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> ObsSpec:
@@ -90,11 +109,16 @@ class ObsSpec:
         )
 
     @property
+    def evader_features(self) -> tuple[str, ...]:
+        """One evader slot's features, in order."""
+        return EVADER_FEATURES + (EVADER_MEMORY_FEATURES if self.vel_memory_s > 0 else ())
+
+    @property
     def n_features(self) -> int:
         return (
             len(SELF_FEATURES)
             + self.n_ally_slots * len(ALLY_FEATURES)
-            + self.n_evader_slots * len(EVADER_FEATURES)
+            + self.n_evader_slots * len(self.evader_features)
         )
 
     def feature_names(self) -> list[str]:
@@ -102,7 +126,7 @@ class ObsSpec:
         for k in range(self.n_ally_slots):
             names += [f"ally{k}.{f}" for f in ALLY_FEATURES]
         for k in range(self.n_evader_slots):
-            names += [f"evader{k}.{f}" for f in EVADER_FEATURES]
+            names += [f"evader{k}.{f}" for f in self.evader_features]
         return names
 
     def to_meta(self) -> dict[str, Any]:
@@ -122,21 +146,22 @@ def _sorted_slots(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sort ``(B, Np, M, .)`` others nearest first (absent last) and keep ``n_slots``.
 
-    Returns relative positions, velocities, distances and presence, each padded with
-    zeros (absent) to ``n_slots`` along dim 2.
+    Returns relative positions, velocities (``rel_vel``'s width: the instantaneous ones,
+    then any averaged ones), distances and presence, each padded with zeros (absent) to
+    ``n_slots`` along dim 2.
     """
     dist = rel_pos.norm(dim=-1)
     key = torch.where(present, dist, torch.full_like(dist, math.inf))
     order = torch.argsort(key, dim=-1, stable=True)[..., :n_slots]
     pos = torch.gather(rel_pos, 2, order.unsqueeze(-1).expand(-1, -1, -1, 3))
-    vel = torch.gather(rel_vel, 2, order.unsqueeze(-1).expand(-1, -1, -1, 3))
+    vel = torch.gather(rel_vel, 2, order.unsqueeze(-1).expand(-1, -1, -1, rel_vel.shape[-1]))
     d = torch.gather(dist, 2, order)
     pres = torch.gather(present, 2, order)
     missing = n_slots - order.shape[-1]
     if missing > 0:
         b, n = rel_pos.shape[:2]
         pos = torch.cat((pos, pos.new_zeros(b, n, missing, 3)), dim=2)
-        vel = torch.cat((vel, vel.new_zeros(b, n, missing, 3)), dim=2)
+        vel = torch.cat((vel, vel.new_zeros(b, n, missing, vel.shape[-1])), dim=2)
         d = torch.cat((d, d.new_zeros(b, n, missing)), dim=2)
         pres = torch.cat((pres, pres.new_zeros(b, n, missing)), dim=2)
     return pos, vel, d, pres
@@ -180,6 +205,16 @@ def build_observations(state: TeamState, spec: ObsSpec | Scenario) -> torch.Tens
     # Evaders: every active one, nearest first.
     rel_e = state.e_pos.unsqueeze(1) - p_pos.unsqueeze(2)  # (B, Np, Ne, 3)
     rel_ev = state.e_vel.unsqueeze(1) - p_vel.unsqueeze(2)
+    memory = spec.vel_memory_s > 0
+    if memory:
+        if state.e_vel_avg is None:
+            raise ValueError(
+                f"this observation reads the evaders' velocity averaged over "
+                f"{spec.vel_memory_s:g} s, and the state has none: pass it through "
+                "policy.memory.VelocityMemory"
+            )
+        rel_avg = state.e_vel_avg.unsqueeze(1) - p_vel.unsqueeze(2)
+        rel_ev = torch.cat((rel_ev, rel_avg), dim=-1)
     e_ok = state.e_active.unsqueeze(1).expand(b, n_p, -1)
     e_pos_rel, e_vel_rel, e_d, e_pres = _sorted_slots(rel_e, rel_ev, e_ok, spec.n_evader_slots)
     abs_e = e_pos_rel + p_pos.unsqueeze(2)  # the evader's own position, for its radial
@@ -192,12 +227,15 @@ def build_observations(state: TeamState, spec: ObsSpec | Scenario) -> torch.Tens
             e_dd / pos_s,
             e_pos_rel / e_dd.clamp_min(1e-6),
             torch.exp(-e_dd / spec.near_scale_m),
-            e_vel_rel / vel_s,
+            e_vel_rel[..., :3] / vel_s,
             e_r,
         ),
         dim=-1,
     )
-    evaders = torch.cat((evaders * e_pf, e_pf), dim=-1).flatten(2)
+    parts = [evaders * e_pf, e_pf]
+    if memory:
+        parts.append(e_vel_rel[..., 3:] * (e_pf / vel_s))
+    evaders = torch.cat(parts, dim=-1).flatten(2)
 
     obs = torch.cat((own, allies, evaders), dim=-1)
     return obs * active.to(dtype).unsqueeze(-1)

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from policy.action_head import ActionHead, unit_to_action
+from policy.memory import VelocityMemory
 from policy.obs import ObsSpec, build_observations
 from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
@@ -35,11 +36,12 @@ def probe(
         scenario, n, seed=seed, device=device, randomization=randomization, team_loss=dropout
     )
     limits = limits_of(scenario.pursuer)
+    memory = VelocityMemory(spec)
     with torch.inference_mode():
         for _ in range(world.max_steps):
             if not bool(world.running.any()):
                 break
-            obs = build_observations(world.observed_state(), spec)
+            obs = build_observations(memory(world.observed_state()), spec)
             world.step(unit_to_action(actor(obs), limits, head))
     ok = world.outcome == int(Outcome.CAPTURED)
     t = world.capture_time_s()[ok]

@@ -74,10 +74,18 @@ class TeamState:
     e_vel: torch.Tensor  # (B, Ne, 3)
     e_active: torch.Tensor  # (B, Ne) bool
     t_s: torch.Tensor  # (B,) episode time
+    #: (B, Ne, 3) each evader's observed velocity averaged over time, or None: filled by
+    #: the policy side (``policy.memory.VelocityMemory``) for an observation that
+    #: reads it; neither the world nor the bridge computes it.
+    e_vel_avg: torch.Tensor | None = None
 
     def rows(self, idx: torch.Tensor) -> TeamState:
         """The episodes ``idx`` ``(K,)`` of this batch, in that order (a copy)."""
-        return TeamState(**{k: v.index_select(0, idx) for k, v in vars(self).items()})
+
+        def pick(v: torch.Tensor | None) -> Any:
+            return None if v is None else v.index_select(0, idx)
+
+        return TeamState(**{k: pick(v) for k, v in vars(self).items()})
 
 
 @dataclass(frozen=True)

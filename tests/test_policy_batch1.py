@@ -125,7 +125,9 @@ def test_batches_and_maddpg_take_the_torch_path() -> None:
     pol = _shipped("5v2")
     rng = np.random.default_rng(0)
     states = [_state(rng, 5, 2) for _ in range(3)]
-    fields = [f.name for f in dataclasses.fields(TeamState)]
+    fields = [
+        f.name for f in dataclasses.fields(TeamState) if getattr(states[0], f.name) is not None
+    ]
     batch = TeamState(**{k: torch.cat([getattr(s, k) for s in states]) for k in fields})
     with torch.inference_mode():
         got = pol.act(batch)

@@ -55,6 +55,9 @@ def finetune_cmd(
     A mixture of evaders: an \\[evaders] table in --config (scripted strategy = weight,
     e.g. threat = 1, zigzag = 1): each candidate flies its episodes against each, scored
     by the weighted mean; the probe's success is then the worst evader's.
+    A memory of the evaders' course: vel_memory_s = 8 in --config gives the init's
+    observation each evader's velocity averaged over 8 s, its new inputs at zero weight
+    (generation 0 flies as the init; OUT/init.safetensors is that widened start).
     """
     from pydantic import ValidationError
     from rich.console import Console
