@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from test_engage_cli import _run, _short_scenario
 from test_policy_batch1 import _close_actions, _np, _state
 from test_policy_es import _finetune
 
@@ -146,10 +148,8 @@ def test_a_widened_policy_flies_as_the_original(algo: str) -> None:
         for _ in range(60):
             st = world.observed_state()
             a_old, a_new = old.act(st), new.act(st)
-            if batch == 1:
-                _close_actions(a_new.numpy(), a_old.numpy())
-            else:
-                assert torch.equal(a_new, a_old)
+            # The same numbers, up to the order of float32 sums (zero products added).
+            _close_actions(a_new.numpy(), a_old.numpy())
             world.step(a_old)
         assert new.memory.avg is not None  # it was kept all along
 
@@ -189,3 +189,27 @@ def test_finetune_with_a_memory_starts_from_the_widened_init(tmp_path: Path) -> 
     cols = [i for i, n in enumerate(names) if ".mdv" in n]
     w0 = start.tensors["actor.net.encoder.0.weight"][:, cols]
     assert not w0.any() and pol.actor.net.encoder[0].weight[:, cols].any()
+
+
+async def test_the_bridge_flies_a_widened_policy_as_the_original(tmp_path: Path) -> None:
+    """Through the real bridge and the embedded mock in lockstep: the memory is kept from
+    the engagement's telemetry, and a widened policy's engagement is the original's."""
+    path = shipped_checkpoint("brnn", "3v1-fan")
+    assert path is not None
+    tensors, meta = widen_checkpoint(read_checkpoint(path), 8.0)
+    wide = write_checkpoint(tmp_path / "wide.safetensors", tensors, meta)
+    sc = _short_scenario(tmp_path)
+    results = []
+    for policy in (path, wide):
+        args = ["engage", "--scenario", str(sc), "--policy", str(policy), "--seed", "3"]
+        code, out, err = await _run(*args, "--speedup", "max", "--json")
+        assert code == 0, err
+        results.append(json.loads(out))
+    old, new = results
+    assert new["policy"] == "brnn:wide.safetensors" and new["outcome"] == "captured"
+    # The same engagement (a last-bit difference of a float32 sum could move it a tick).
+    for a, b in zip(new["evaders"], old["evaders"], strict=True):
+        assert a["id"] == b["id"]
+        assert a["captured_at_s"] == pytest.approx(b["captured_at_s"], abs=0.25)
+    assert abs(new["loop"]["ticks"] - old["loop"]["ticks"]) <= 2
+    assert new["loop"]["policy_errors"] == 0
