@@ -54,7 +54,8 @@ METHOD = """## How the learned policies were trained
   Each checkpoint records its training config and git commit (an ES checkpoint also
   the training record of the actor it started from).
 - Recipe: the same for both algorithms in a scenario, with the same budget
-  (`scripts/train_policies.sh` runs it all: 86.5 minutes timed end to end here, BENCHMARKS):
+  (`scripts/train_policies.sh` runs it all: 86.5 minutes timed end to end here, BENCHMARKS,
+  before the 5v2 BRNN's velocity-memory stage, which adds an estimated 20-25 minutes):
   - 3v1-fan: (1) demonstrations by pure pursuit, behaviour cloning, critic warm-up and
     DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes,
     actor every 2nd update, noise 0.2 → 0.03, actor loss
@@ -71,7 +72,8 @@ METHOD = """## How the learned policies were trained
     cloning (5000 updates), then 4 DAgger rounds (the clone flies 900 steps with noise
     0.05, `intercept` labels every state it visits, 3000 cloning updates on all labels
     so far; about 900 episodes in all, no DDPG), then 60 generations of evolution
-    strategies from the best DAgger round.
+    strategies from the best DAgger round; the BRNN then a velocity-memory stage against
+    the threat and zigzag evaders (below; MADDPG has not been given it).
   - The shipped actor of every stage is chosen by greedy probes on 200 episodes of seeds
     disjoint from the evaluation seeds: the most successful, or, in the second DDPG
     stage and the ES stage, the fastest with at least 97 % success.
@@ -97,11 +99,12 @@ METHOD = """## How the learned policies were trained
   DAgger, with demonstrations of the first 60 or 120 s only, reached 94.5 % (BRNN) and
   96.2 % (MADDPG); DAgger took the BRNN clone to 98.1 % and 68.3 s (the demonstrator:
   97.7 %, 68.2 s) and MADDPG's to 96.4 %, 69.0 s; ES took BRNN to 100 % and 51.6 s
-  (0.68 x) and MADDPG to 98.8 % and 61.3 s (0.81 x). 3v1-triangle: ES took the BRNN
-  clone from 95.7 % and 32.5 s (0.69 x) to 100 % and 30.4 s (0.64 x), MADDPG's from
-  94.1 % and 33.6 s to 99.3 % and 31.8 s (0.67 x).
+  (0.68 x) and MADDPG to 98.8 % and 61.3 s (0.81 x); the BRNN's velocity-memory stage
+  cost 0.6 s here (100 % and 52.2 s, 0.69 x) for 26 points on the zigzag evader.
+  3v1-triangle: ES took the BRNN clone from 95.7 % and 32.5 s (0.69 x) to 100 % and
+  30.4 s (0.64 x), MADDPG's from 94.1 % and 33.6 s to 99.3 % and 31.8 s (0.67 x).
 - BRNN against MADDPG, same recipe and budget: on 5v2 BRNN leads on both counts
-  (100 % against 98.8 %, the intervals apart; 51.6 s against 61.3 s); on 3v1-fan
+  (100 % against 98.8 %, the intervals apart; 52.2 s against 61.3 s); on 3v1-fan
   MADDPG reaches BRNN's success (99.9 % against 100 %: one episode) and flies a second
   faster; on 3v1-triangle BRNN leads on both counts, by 0.7 points within (barely)
   overlapping intervals and by 1.4 s. The paper's wide gap on 3v1-fan (80.2 % against
@@ -239,8 +242,49 @@ METHOD = """## How the learned policies were trained
   velocity's 81.0 % (3v1-triangle: 80.0 % against 61.0 %), at 97.5 % and 72.2 s against
   99.0 % and 68.4 s on the threat evader (3v1-triangle 100.0 % and 39.3 s against 97.5 %
   and 33.7 s): a memory of the evader's course is worth 10-19 points on the zigzag, and
-  the best memory differs by evader, which a policy given both velocities could learn. An
-  observation with that feature (and a retrain) is the lever left for the zigzag target.
+  the best memory differs by evader, which a policy given both velocities could learn.
+  That observation was then built and shipped on 5v2 (the next item).
+- The evaders' velocity memory (issue 12), **shipped** as
+  `policy/checkpoints/brnn-5v2.safetensors` (BRNN only; the one shipped before it is kept
+  as `policy/checkpoints/candidates/brnn-5v2-without-memory.safetensors`): the observation
+  gains, per evader slot, the evader's velocity averaged over 8 s (an exponential average
+  kept on the policy's side, `policy/memory.py`; relative to self and scaled as the
+  instantaneous one), and `swarmctl finetune` with `vel_memory_s = 8` starts from the
+  previous BRNN with those inputs at zero weight, so generation 0 flies as it did. ES
+  against the threat and zigzag evaders, threat weighted 4 (population 16, 16 episodes per
+  evader, σ 0.02, step 0.005, a 100-episode probe per evader every 3 generations, seed 42;
+  `docs/training/brnn-5v2-memory-es.toml`, metrics in `.csv` beside; 2 Ray workers on this
+  2-core machine, run at the code of 63ed8d1): stopped by hand at generation 141 (27
+  minutes); the probe's zigzag went 56 % at generation 0 to 84-89 % from 48 to 81 with
+  the threat capture time at 51.3-53.1 s (generation 0: 100 % and 51.3 s), then the threat
+  time rose (53-54.5 s from 114). The shipped actor is the generation-72 probe, chosen by
+  the shipping bar's rule on the probe's seeds: the most zigzag captures (89 %) among the
+  probes that lose at most 1 s of threat capture time against generation 0 (52.2 s); it
+  is also the best probe of the first 72 generations by the ES's own ranking, so the
+  pipeline's stage (72 generations, its `best.safetensors`) makes it again. The run's
+  best probe overall (generation 96, zigzag 90 %) flies the frozen table at 99.8 % and
+  53.7 s, over the bar. On the evaluation seeds: the frozen 5v2 table (1000 episodes)
+  100.0 % and 52.2 s (51.8-52.6) against 100.0 % and 51.6 s, within the shipping bar;
+  on the robustness matrix's episodes (200, seed 0) zigzag 53.5 % -> 79.5 % (73-85) on the
+  point mass, 41.5 % -> 66.0 % randomized, 6.5 % -> 54.5 % multirotor (8.5 % -> 57.5 %
+  with drag feed-forward), straight and hover as before or faster; the price is the team
+  loss: one pursuer out at 10 s 55.0 % -> 41.5 % (35-48) on the point mass, and lower in
+  every column of "When the pursuer is lost", and the multirotor threat capture time,
+  52.8 -> 60.7 s (48.0 -> 52.5 s with drag feed-forward). Three runs beside it, not
+  shipped: (1) the same at equal weights (seed 41, stopped at 25 generations): the probe's
+  zigzag rose faster (86 % at 24) while the threat time rose from 52.9 to 57.5 s; its
+  generations 3, 6, 12 and 24 on the evaluation seeds cost 0.7, 1.3, 1.9 and 4.4 s of
+  threat capture time for 12, 15, 19.5 and 25.5 points of zigzag. (2) The control: the
+  shipped recipe without the memory (threat 4, zigzag 1, seed 42, 72 generations): on the
+  evaluation seeds zigzag 79.0 %, as with the memory, but threat 54.4 s against 51.8 s on
+  the same 200 episodes (the previous BRNN: 50.7 s), over the bar, and team loss 43.0 %:
+  the memory is what lets the zigzag gain keep the frozen table, not what raises it. (3) The
+  memory with pursuer dropout in half the episodes (`[dropout]` one pursuer out at 5-20 s,
+  seed 43, one process): 33 generations in 11 minutes, its probe's zigzag 41 -> 57 % while
+  the threat episodes slowed (60.7 -> 63.4 s) and their success stayed at 75 %; stopped.
+  The probes of the shipped run lose the team-loss captures early (generations 12, 24, 48,
+  72: 48.0, 42.5, 43.0, 41.5 %): whatever the ES learns against the zigzag, it costs the
+  encirclement's reallocation after a loss.
 """
 
 

@@ -24,6 +24,8 @@ TRI_ES_GENERATIONS := 60
 V52_ES_GENERATIONS := 60
 FAN_EVADERS_GENERATIONS := 4
 FAN_EVADERS2_GENERATIONS := 20
+V52_MEMORY_GENERATIONS := 72
+MEMORY_EXTRA := --population 16 --episodes 16
 ES_POPULATION := 32
 FAN_ES_EPISODES := 64
 V52_ES_EPISODES := 32
@@ -45,6 +47,8 @@ TRI_ES_GENERATIONS := 1
 V52_ES_GENERATIONS := 1
 FAN_EVADERS_GENERATIONS := 1
 FAN_EVADERS2_GENERATIONS := 1
+V52_MEMORY_GENERATIONS := 1
+MEMORY_EXTRA := --population 2 --episodes 2
 ES_POPULATION := 2
 FAN_ES_EPISODES := 2
 V52_ES_EPISODES := 2
@@ -74,7 +78,7 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # timed at 74c24a7: 86.5 and 84.5 minutes (two stages at once from first to last).
 all: lane-a lane-b
 lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-3v1-triangle-es) $(call BEST,$(R)/maddpg-5v2-es)
-lane-b: $(call BEST,$(R)/brnn-5v2-es) $(call BEST,$(R)/maddpg-3v1-fan-es) $(call BEST,$(R)/brnn-3v1-triangle-es)
+lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/maddpg-3v1-fan-es) $(call BEST,$(R)/brnn-3v1-triangle-es)
 # Write the configs first (`make configs`): with -j2, while one that every chain reads is
 # being written, make moved on to later goals (MADDPG's stage 1 took both job slots).
 
@@ -127,6 +131,10 @@ $(R)/%-5v2-dagger/best.safetensors: $(R)/dagger.toml
 	$(call TRAIN,5v2,$*,intercept,1,0,$(R)/$*-5v2-dagger) --config $< > $(R)/$*-5v2-dagger.log 2>&1
 $(R)/%-5v2-es/best.safetensors: $(R)/%-5v2-dagger/best.safetensors $(ES_CFG_DEP)
 	$(call ES,5v2,$<,$(R)/$*-5v2-es) --generations $(V52_ES_GENERATIONS) --population $(ES_POPULATION) --episodes $(V52_ES_EPISODES) --sigma 0.02 --lr 0.005 $(ES_EXTRA) > $(R)/$*-5v2-es.log 2>&1
+# Then (BRNN only, issue 12): the evaders' velocity memory added to the observation (zero
+# weights at the start) and ES against the threat and zigzag evaders, threat weighted 4.
+$(R)/brnn-5v2-memory/best.safetensors: $(R)/brnn-5v2-es/best.safetensors
+	$(call ES,5v2,$<,$(R)/brnn-5v2-memory) --config docs/training/brnn-5v2-memory-es.toml --generations $(V52_MEMORY_GENERATIONS) --seed 42 --sigma 0.02 --lr 0.005 $(MEMORY_EXTRA) > $(R)/brnn-5v2-memory.log 2>&1
 
 # Keep every stage's result: they are the pipeline's products, not intermediates.
 .SECONDARY:

@@ -24,13 +24,16 @@
 # - 5v2: demonstrator intercept, seed 0: cloning on 1800 demonstration steps (5000
 #   updates), then 4 DAgger rounds (the clone flies 900 steps, intercept labels them,
 #   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
-#   32 candidates x 32 episodes (sigma 0.02, Adam 0.005).
+#   32 candidates x 32 episodes (sigma 0.02, Adam 0.005); BRNN only, then a stage with the
+#   evaders' velocity memory against the threat and zigzag evaders (below).
 # The demonstrator is the better of the two scripted references in
 # docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk), in
 # two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
 # 74c24a7: 86.5 minutes on this 2-core machine (88.4 at 093df08 with make -j2; BENCHMARKS,
-# "The training pipeline's wall time"); the stage walls of docs/training/*.csv, recorded
-# at the loads of the sessions that ran them, overstate it.
+# "The training pipeline's wall time"), before the 5v2 memory stage, which adds about 20-25
+# minutes to lane b (72 generations at 17-21 s on one core beside another stage; not timed
+# in the pipeline); the stage walls of docs/training/*.csv, recorded at the loads of the
+# sessions that ran them, overstate it.
 # The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1
 #
@@ -85,3 +88,11 @@ done
 # (generation 20). Not re-run end to end: the shipped one came from a --budget run
 # (RESULTS.md, training section).
 cp "$RUNS/brnn-3v1-fan-evaders2/best.safetensors" policy/checkpoints/brnn-3v1-fan.safetensors
+# 5v2, a stage after ES (issue 12; BRNN only: MADDPG has not been given it): the evaders'
+# velocity memory (policy/memory.py) added to the observation at zero weight, then 72
+# generations of ES against the threat and zigzag evaders, threat weighted 4 (16 candidates
+# x 16 episodes per evader, seed 42; docs/training/brnn-5v2-memory-es.toml); the shipped
+# actor was that run's generation-72 probe (a --budget run stopped by hand at 141, from the
+# BRNN shipped before it: RESULTS.md, training section). Not re-run end to end.
+cp "$RUNS/brnn-5v2-memory/best.safetensors" policy/checkpoints/brnn-5v2.safetensors
+cp "$RUNS/brnn-5v2-memory/metrics.csv" docs/training/brnn-5v2-memory-es.csv

@@ -84,8 +84,12 @@ def test_shipped_brnn_batch1_is_the_torch_path(name: str) -> None:
         for n_p, n_e in sizes:
             for _ in range(40):
                 state = _state(rng, n_p, n_e)
-                obs_t = build_observations(state, pol.spec)[0].numpy()
-                obs_n = observations_np(*_np(state), pol.spec)
+                # An observation with a velocity memory (the 5v2 BRNN's) reads its average:
+                # here a random one.
+                seen = dataclasses.replace(state, e_vel_avg=_state(rng, n_p, n_e).e_vel)
+                avg = seen.e_vel_avg[0].numpy().astype(np.float64)  # type: ignore[union-attr]
+                obs_t = build_observations(seen, pol.spec)[0].numpy()
+                obs_n = observations_np(*_np(seen), pol.spec, avg)
                 np.testing.assert_allclose(obs_n, obs_t, rtol=RTOL, atol=ATOL)
                 pol.batch1 = False
                 want = pol.act(state)

@@ -75,10 +75,11 @@ def _spec(memory_s: float = 8.0) -> ObsSpec:
 def test_the_layout_without_memory_is_the_old_one() -> None:
     spec = ObsSpec.from_scenario(load_scenario("5v2"))
     assert spec.vel_memory_s == 0 and spec.evader_features == EVADER_FEATURES
-    path = shipped_checkpoint("brnn", "5v2")
+    path = shipped_checkpoint("maddpg", "5v2")
     assert path is not None
     meta = read_checkpoint(path).meta["observation"]
     assert "vel_memory_s" not in meta  # shipped before the memory: read as none
+    assert ObsSpec.from_meta(meta) == spec
     assert ObsSpec.from_meta(meta).feature_names() == meta["feature_names"]
     wide = _spec()
     assert wide.n_features == spec.n_features + 3 * spec.n_evader_slots
@@ -128,8 +129,12 @@ def test_batch1_reads_the_memory_as_the_torch_path() -> None:
         observations_np(*_np(st), spec)
 
 
-def _widened(source: str = "brnn", memory_s: float = 8.0) -> tuple[Checkpoint, Checkpoint]:
-    path = shipped_checkpoint(source, "5v2")
+#: Shipped checkpoints trained without the memory (the 5v2 BRNN ships with one).
+WITHOUT = {"brnn": "3v1-triangle", "maddpg": "5v2"}
+
+
+def _widened(algo: str = "brnn", memory_s: float = 8.0) -> tuple[Checkpoint, Checkpoint]:
+    path = shipped_checkpoint(algo, WITHOUT[algo])
     assert path is not None
     ckpt = read_checkpoint(path)
     tensors, meta = widen_checkpoint(ckpt, memory_s)
@@ -138,10 +143,12 @@ def _widened(source: str = "brnn", memory_s: float = 8.0) -> tuple[Checkpoint, C
 
 @pytest.mark.parametrize("algo", ["brnn", "maddpg"])
 def test_a_widened_policy_flies_as_the_original(algo: str) -> None:
-    sc = load_scenario("5v2")
+    sc = load_scenario(WITHOUT[algo])
     ckpt, wide = _widened(algo)
+    assert "vel_memory_s" not in ckpt.meta["observation"]
     assert wide.meta["observation"]["vel_memory_s"] == 8.0
-    assert wide.meta["architecture"]["n_features"] == ObsSpec.from_scenario(sc).n_features + 6
+    n_more = 3 * sc.n_evaders
+    assert wide.meta["architecture"]["n_features"] == ObsSpec.from_scenario(sc).n_features + n_more
     old, new = LearnedPolicy(ckpt, sc), LearnedPolicy(wide, sc)
     for batch in (4, 1):  # the torch path, then (BRNN) batch 1 in numpy
         world = BatchedWorld(sc, batch, seed=2)
@@ -167,7 +174,7 @@ def test_widening_twice_and_a_different_memory() -> None:
 def test_hot_swap_takes_a_policy_with_memory(tmp_path: Path) -> None:
     _, wide = _widened()
     path = write_checkpoint(tmp_path / "wide.safetensors", wide.tensors, wide.meta)
-    sc = load_scenario("5v2")
+    sc = load_scenario(WITHOUT["brnn"])
     pol = validate_checkpoint(path.read_bytes(), sc)  # metadata, weights, a trial inference
     assert pol.spec.vel_memory_s == 8.0 and pol.memory.avg is not None
     assert load_policy(path, sc).spec.vel_memory_s == 8.0
@@ -213,3 +220,19 @@ async def test_the_bridge_flies_a_widened_policy_as_the_original(tmp_path: Path)
         assert a["captured_at_s"] == pytest.approx(b["captured_at_s"], abs=0.25)
     assert abs(new["loop"]["ticks"] - old["loop"]["ticks"]) <= 2
     assert new["loop"]["policy_errors"] == 0
+
+
+def test_batch1_averages_as_the_batched_path() -> None:
+    """The bridge's batch-1 numpy path and the batched torch path: the same numbers, step
+    by step, through a restart."""
+    world = BatchedWorld(load_scenario("5v2"), 2, seed=3)
+    one, many = VelocityMemory(8.0), VelocityMemory(8.0)
+    for k in range(80):
+        if k == 50:
+            world = BatchedWorld(load_scenario("5v2"), 2, seed=4)  # t back to 0
+        st = world.observed_state()
+        a = one(st.rows(torch.tensor([1]))).e_vel_avg
+        b = many(st).e_vel_avg
+        assert a is not None and b is not None and a.dtype == b.dtype
+        torch.testing.assert_close(a[0], b[1], rtol=1e-6, atol=1e-6)
+        world.step(torch.zeros_like(st.p_pos) + torch.tensor([0.3, 0.0, 1.0]))
