@@ -55,7 +55,7 @@ METHOD = """## How the learned policies were trained
   the training record of the actor it started from).
 - Recipe: the same for both algorithms in a scenario, with the same budget
   (`scripts/train_policies.sh` runs it all: 86.5 minutes timed end to end here, BENCHMARKS,
-  before the 5v2 BRNN's velocity-memory stage, which adds an estimated 20-25 minutes):
+  before the BRNN's two velocity-memory stages, with which it is an estimated 111 minutes):
   - 3v1-fan: (1) demonstrations by pure pursuit, behaviour cloning, critic warm-up and
     DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes,
     actor every 2nd update, noise 0.2 → 0.03, actor loss
@@ -73,7 +73,8 @@ METHOD = """## How the learned policies were trained
     0.05, `intercept` labels every state it visits, 3000 cloning updates on all labels
     so far; about 900 episodes in all, no DDPG), then 60 generations of evolution
     strategies from the best DAgger round; the BRNN then a velocity-memory stage against
-    the threat and zigzag evaders (below; MADDPG has not been given it).
+    the threat and zigzag evaders (below; MADDPG has not been given it), as on
+    3v1-triangle.
   - The shipped actor of every stage is chosen by greedy probes on 200 episodes of seeds
     disjoint from the evaluation seeds: the most successful, or, in the second DDPG
     stage and the ES stage, the fastest with at least 97 % success.
@@ -102,12 +103,13 @@ METHOD = """## How the learned policies were trained
   (0.68 x) and MADDPG to 98.8 % and 61.3 s (0.81 x); the BRNN's velocity-memory stage
   cost 0.6 s here (100 % and 52.2 s, 0.69 x) for 26 points on the zigzag evader.
   3v1-triangle: ES took the BRNN clone from 95.7 % and 32.5 s (0.69 x) to 100 % and
-  30.4 s (0.64 x), MADDPG's from 94.1 % and 33.6 s to 99.3 % and 31.8 s (0.67 x).
+  30.4 s (0.64 x), MADDPG's from 94.1 % and 33.6 s to 99.3 % and 31.8 s (0.67 x); the
+  BRNN's velocity-memory stage cost 0.2 s (100 % and 30.6 s) for 13.5 zigzag points.
 - BRNN against MADDPG, same recipe and budget: on 5v2 BRNN leads on both counts
   (100 % against 98.8 %, the intervals apart; 52.2 s against 61.3 s); on 3v1-fan
   MADDPG reaches BRNN's success (99.9 % against 100 %: one episode) and flies a second
   faster; on 3v1-triangle BRNN leads on both counts, by 0.7 points within (barely)
-  overlapping intervals and by 1.4 s. The paper's wide gap on 3v1-fan (80.2 % against
+  overlapping intervals and by 1.2 s. The paper's wide gap on 3v1-fan (80.2 % against
   94.8 %) appears here only before the ES stage.
 - Tried and not shipped (earlier sessions): plain DDPG from the clone (75 % → 6 % probe
   within 3000 updates; the anchor weight 0.2 keeps it flying, 1.0 keeps it at the clone);
@@ -245,8 +247,9 @@ METHOD = """## How the learned policies were trained
   the best memory differs by evader, which a policy given both velocities could learn.
   That observation was then built and shipped on 5v2 (the next item).
 - The evaders' velocity memory (issue 12), **shipped** as
-  `policy/checkpoints/brnn-5v2.safetensors` (BRNN only; the one shipped before it is kept
-  as `policy/checkpoints/candidates/brnn-5v2-without-memory.safetensors`): the observation
+  `policy/checkpoints/brnn-5v2.safetensors` and `brnn-3v1-triangle.safetensors` (BRNN
+  only; the ones shipped before them are kept as
+  `policy/checkpoints/candidates/brnn-<scenario>-without-memory.safetensors`). 5v2: the observation
   gains, per evader slot, the evader's velocity averaged over 8 s (an exponential average
   kept on the policy's side, `policy/memory.py`; relative to self and scaled as the
   instantaneous one), and `swarmctl finetune` with `vel_memory_s = 8` starts from the
@@ -284,7 +287,22 @@ METHOD = """## How the learned policies were trained
   the threat episodes slowed (60.7 -> 63.4 s) and their success stayed at 75 %; stopped.
   The probes of the shipped run lose the team-loss captures early (generations 12, 24, 48,
   72: 48.0, 42.5, 43.0, 41.5 %): whatever the ES learns against the zigzag, it costs the
-  encirclement's reallocation after a loss.
+  encirclement's reallocation after a loss. 3v1-triangle, the same stage at that
+  scenario's ES scale (σ 0.01, step 0.002, seed 44;
+  `docs/training/brnn-3v1-triangle-memory-es.toml`, metrics in `.csv` beside; run at
+  88b4ec4): 582 generations in its 30-minute budget; the probe's zigzag went 75 % at
+  generation 0 to 82 % by 108, 84 % by 210 and 86 % at 513, the threat capture time
+  within 30.0-30.9 s throughout (generation 0: 30.4 s). The shipped actor is the
+  generation-219 probe, the best of the first 219 generations (by the ES's ranking and by
+  the 1 s rule above); generation 513 was within the probe's noise of it (on the
+  evaluation seeds zigzag 82.0 % against 81.5 %, the frozen table 30.3 s against 30.6 s)
+  at 2.3 times the pipeline stage's cost. On the evaluation seeds: the frozen table 100.0 %
+  and 30.6 s (30.5-30.8) against 100.0 % and 30.4 s, within the bar; zigzag 68.0 % ->
+  81.5 % (76-86) on the point mass, 58.5 % -> 68.5 % randomized, 19.5 % -> 43.0 %
+  multirotor (60.0 % -> 66.5 % with drag feed-forward); the multirotor threat evader 82.0 %
+  -> 95.5 % (with drag feed-forward 100.0 % and 32.1 s -> 99.5 % and 36.7 s); team loss
+  18.0 % -> 16.5 % on the point mass (26.0 % -> 12.0 % multirotor with drag feed-forward);
+  the learned evader 5.5 % -> 9.3 %, the dash 7.6 % -> 11.8 %.
 """
 
 

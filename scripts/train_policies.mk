@@ -25,6 +25,7 @@ V52_ES_GENERATIONS := 60
 FAN_EVADERS_GENERATIONS := 4
 FAN_EVADERS2_GENERATIONS := 20
 V52_MEMORY_GENERATIONS := 72
+TRI_MEMORY_GENERATIONS := 219
 MEMORY_EXTRA := --population 16 --episodes 16
 ES_POPULATION := 32
 FAN_ES_EPISODES := 64
@@ -48,6 +49,7 @@ V52_ES_GENERATIONS := 1
 FAN_EVADERS_GENERATIONS := 1
 FAN_EVADERS2_GENERATIONS := 1
 V52_MEMORY_GENERATIONS := 1
+TRI_MEMORY_GENERATIONS := 1
 MEMORY_EXTRA := --population 2 --episodes 2
 ES_POPULATION := 2
 FAN_ES_EPISODES := 2
@@ -75,10 +77,14 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # lanes below instead, each its own `make` (-j1: its stages in the order listed), balanced
 # by the stage walls of that run (88.4 minutes in all; two stages at once, each up to 1.3x
 # slower than alone): lane a the longest chain first, about 82 and 79 minutes by them;
-# timed at 74c24a7: 86.5 and 84.5 minutes (two stages at once from first to last).
+# timed at 74c24a7: 86.5 and 84.5 minutes (two stages at once from first to last). The two
+# velocity-memory stages (BRNN 5v2 and 3v1-triangle, about 22 minutes each, estimated from
+# runs on two Ray workers: not timed in lanes) went to lane b, after the stages they read,
+# and MADDPG's 3v1-fan chain (24.7 minutes) to lane a: about 111 and 104 minutes by those
+# walls.
 all: lane-a lane-b
-lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-3v1-triangle-es) $(call BEST,$(R)/maddpg-5v2-es)
-lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/maddpg-3v1-fan-es) $(call BEST,$(R)/brnn-3v1-triangle-es)
+lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-3v1-triangle-es) $(call BEST,$(R)/maddpg-5v2-es) $(call BEST,$(R)/maddpg-3v1-fan-es)
+lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/brnn-3v1-triangle-memory)
 # Write the configs first (`make configs`): with -j2, while one that every chain reads is
 # being written, make moved on to later goals (MADDPG's stage 1 took both job slots).
 
@@ -125,6 +131,9 @@ $(R)/%-3v1-triangle/best.safetensors: $(R)/strong_bc.toml
 	$(call TRAIN,3v1-triangle,$*,intercept,$(TRI_EPISODES),0,$(R)/$*-3v1-triangle) --config $< > $(R)/$*-3v1-triangle.log 2>&1
 $(R)/%-3v1-triangle-es/best.safetensors: $(R)/%-3v1-triangle/best.safetensors $(ES_CFG_DEP)
 	$(call ES,3v1-triangle,$<,$(R)/$*-3v1-triangle-es) --generations $(TRI_ES_GENERATIONS) --population $(ES_POPULATION) --episodes $(FAN_ES_EPISODES) --sigma 0.01 --lr 0.002 $(ES_EXTRA) > $(R)/$*-3v1-triangle-es.log 2>&1
+# Then (BRNN only, issue 12): the velocity memory, as on 5v2 below, at this scenario's ES scale.
+$(R)/brnn-3v1-triangle-memory/best.safetensors: $(R)/brnn-3v1-triangle-es/best.safetensors
+	$(call ES,3v1-triangle,$<,$(R)/brnn-3v1-triangle-memory) --config docs/training/brnn-3v1-triangle-memory-es.toml --generations $(TRI_MEMORY_GENERATIONS) --seed 44 --sigma 0.01 --lr 0.002 $(MEMORY_EXTRA) > $(R)/brnn-3v1-triangle-memory.log 2>&1
 
 # 5v2: cloning and DAgger rounds of lead pursuit (no DDPG), then ES.
 $(R)/%-5v2-dagger/best.safetensors: $(R)/dagger.toml

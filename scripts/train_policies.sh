@@ -20,7 +20,8 @@
 # - 3v1-fan, stage 4 (BRNN only): evolution strategies against scripted evaders (below);
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
 #   longer cloning phase (1200 demonstration steps, 5000 cloning updates); then
-#   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations;
+#   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations; BRNN only, then a
+#   velocity-memory stage as on 5v2 (below);
 # - 5v2: demonstrator intercept, seed 0: cloning on 1800 demonstration steps (5000
 #   updates), then 4 DAgger rounds (the clone flies 900 steps, intercept labels them,
 #   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
@@ -30,9 +31,9 @@
 # docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk), in
 # two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
 # 74c24a7: 86.5 minutes on this 2-core machine (88.4 at 093df08 with make -j2; BENCHMARKS,
-# "The training pipeline's wall time"), before the 5v2 memory stage, which adds about 20-25
-# minutes to lane b (72 generations at 17-21 s on one core beside another stage; not timed
-# in the pipeline); the stage walls of docs/training/*.csv, recorded at the loads of the
+# "The training pipeline's wall time"), before the two velocity-memory stages (BRNN 5v2 and
+# 3v1-triangle), which make it an estimated 111 minutes (the stages' walls from runs on
+# two Ray workers, doubled; not timed in the pipeline: see the .mk); the stage walls of docs/training/*.csv, recorded at the loads of the
 # sessions that ran them, overstate it.
 # The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1
@@ -96,3 +97,9 @@ cp "$RUNS/brnn-3v1-fan-evaders2/best.safetensors" policy/checkpoints/brnn-3v1-fa
 # BRNN shipped before it: RESULTS.md, training section). Not re-run end to end.
 cp "$RUNS/brnn-5v2-memory/best.safetensors" policy/checkpoints/brnn-5v2.safetensors
 cp "$RUNS/brnn-5v2-memory/metrics.csv" docs/training/brnn-5v2-memory-es.csv
+# 3v1-triangle, the same stage at this scenario's ES scale (sigma 0.01, Adam 0.002), 219
+# generations, seed 44 (docs/training/brnn-3v1-triangle-memory-es.toml): the shipped actor
+# was that run's generation-219 probe (a --budget run of 582 generations). Not re-run end
+# to end.
+cp "$RUNS/brnn-3v1-triangle-memory/best.safetensors" policy/checkpoints/brnn-3v1-triangle.safetensors
+cp "$RUNS/brnn-3v1-triangle-memory/metrics.csv" docs/training/brnn-3v1-triangle-memory-es.csv

@@ -26,6 +26,7 @@ STAGES = [
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("3v1-triangle", "3v1-triangle-es")),
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("5v2-dagger", "5v2-es")),
     "brnn-5v2-memory",
+    "brnn-3v1-triangle-memory",
 ]
 #: What each stage reads: the stages before it.
 NEEDS = {
@@ -65,6 +66,7 @@ def test_every_stage_runs_once_after_what_it_reads(tmp_path: Path) -> None:
     assert order.index("brnn-3v1-fan-es") < order.index("brnn-3v1-fan-evaders")
     assert order.index("brnn-3v1-fan-evaders") < order.index("brnn-3v1-fan-evaders2")
     assert order.index("brnn-5v2-es") < order.index("brnn-5v2-memory")
+    assert order.index("brnn-3v1-triangle-es") < order.index("brnn-3v1-triangle-memory")
     # The longest chain (BRNN on 3v1-fan) is started first.
     assert order[:2] == ["brnn-3v1-fan", "brnn-3v1-fan-s1"]
 
@@ -120,6 +122,8 @@ def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
     assert "--init " + str(tmp_path / "full" / "brnn-5v2-es" / "best.safetensors") in memory
     assert "brnn-5v2-memory-es.toml --generations 72 --seed 42" in memory
     assert "--population 16 --episodes 16" in memory
+    tri = full["brnn-3v1-triangle-memory"]
+    assert "brnn-3v1-triangle-memory-es.toml --generations 219 --seed 44 --sigma 0.01" in tri
     assert "--config" not in full["brnn-3v1-fan-es"]  # no smoke config in the recipe
     smoke = {_stage(line): line for line in _dry(tmp_path / "smoke", "SMOKE=1")}
     assert smoke.keys() == full.keys()

@@ -129,8 +129,8 @@ def test_batch1_reads_the_memory_as_the_torch_path() -> None:
         observations_np(*_np(st), spec)
 
 
-#: Shipped checkpoints trained without the memory (the 5v2 BRNN ships with one).
-WITHOUT = {"brnn": "3v1-triangle", "maddpg": "5v2"}
+#: Shipped checkpoints trained without the memory (the 5v2 and 3v1-triangle BRNNs have one).
+WITHOUT = {"brnn": "3v1-fan", "maddpg": "5v2"}
 
 
 def _widened(algo: str = "brnn", memory_s: float = 8.0) -> tuple[Checkpoint, Checkpoint]:
