@@ -1,10 +1,11 @@
 """A memory of each evader's course: its observed velocity averaged over time (issue 12).
 
 The BRNN's observation is of one step (``policy.obs``), and a policy without memory cannot
-tell the zigzag evader's leg from its course: against it on 5v2 the shipped BRNN captures
-53.5 % (RESULTS.md), where lead pursuit on an 8 s average of the evader's velocity gets
-90.5 % (``scripts/velocity_memory.py``). An observation with ``ObsSpec.vel_memory_s`` > 0
-reads, beside the instantaneous velocity, that average:
+tell the zigzag evader's leg from its course: against it on 5v2 the BRNN without one
+captured 53.5 %, where lead pursuit on an 8 s average of the evader's velocity gets 90.5 %
+(``scripts/velocity_memory.py``), and the BRNN shipped with one 79.5 % (RESULTS.md). An
+observation with ``ObsSpec.vel_memory_s`` > 0 reads, beside the instantaneous velocity,
+that average:
 
     avg <- avg + (1 - exp(-dt / tau)) (v - avg),   dt: the state's time since the last call
 
@@ -18,9 +19,9 @@ An episode (a row) restarts its average when its time does not move forward (a n
 episode at ``t_s`` 0, a first call, a hot-swapped policy's first tick).
 
 :func:`widen_checkpoint` gives a checkpoint trained without the memory the memory's
-inputs, with zero weights: the widened policy flies exactly as the original (the new
-columns add nothing) until training moves them, which is how an ES fine-tune starts from
-a shipped policy (``ESConfig.vel_memory_s``).
+inputs, with zero weights: the widened policy flies as the original (the new columns add
+nothing but the order of float32 sums) until training moves them, which is how an ES
+fine-tune starts from a shipped policy (``ESConfig.vel_memory_s``).
 """
 
 from __future__ import annotations
@@ -55,9 +56,6 @@ class VelocityMemory:
         self.tau_s = tau
         self.avg: torch.Tensor | None = None
         self.t_s: torch.Tensor | None = None
-
-    def reset(self) -> None:
-        self.avg = self.t_s = None
 
     def __call__(self, state: TeamState) -> TeamState:
         if self.tau_s == 0:

@@ -3,9 +3,10 @@
     .venv/bin/python scripts/velocity_memory.py                       # 5v2 and 3v1-triangle
     .venv/bin/python scripts/velocity_memory.py --scenario 5v2 --episodes 1000
 
-The BRNN sees each evader's velocity of this step only (``policy.obs``: no memory across
-steps), and against the zigzag evader on 5v2 it captures less often than the rule-based
-pursuers (RESULTS.md's robustness matrix). A diagnostic, before any retraining: lead
+A BRNN without a velocity memory sees each evader's velocity of this step only
+(``policy.obs``), and against the zigzag evader on 5v2 it captured less often than the
+rule-based pursuers (53.5 %; the 5v2 and 3v1-triangle BRNNs now ship with the memory this
+script argued for, ``policy/memory.py``). The diagnostic, run before that retraining: lead
 pursuit (``policy.heuristic.InterceptPursuer``) fed an exponential moving average of
 each evader's observed velocity (time constant ``tau``; a zigzag leg lasts
 ``zigzag_period_s``, 8 s in the built-in scenarios) instead of the instantaneous one, with
