@@ -78,10 +78,10 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # by the stage walls of that run (88.4 minutes in all; two stages at once, each up to 1.3x
 # slower than alone): lane a the longest chain first, about 82 and 79 minutes by them;
 # timed at 74c24a7: 86.5 and 84.5 minutes (two stages at once from first to last). The two
-# velocity-memory stages (BRNN 5v2 and 3v1-triangle, about 22 minutes each, estimated from
-# runs on two Ray workers: not timed in lanes) went to lane b, after the stages they read,
-# and MADDPG's 3v1-fan chain (24.7 minutes) to lane a: about 111 and 104 minutes by those
-# walls.
+# velocity-memory stages (BRNN 5v2 and 3v1-triangle: 20.4 and 6.4 s a generation with both
+# running at once, so about 24.5 and 23 minutes; not timed in the pipeline) went to lane b,
+# after the stages they read, and MADDPG's 3v1-fan chain (24.7 minutes) to lane a: about
+# 111 and 107 minutes by those walls.
 all: lane-a lane-b
 lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-3v1-triangle-es) $(call BEST,$(R)/maddpg-5v2-es) $(call BEST,$(R)/maddpg-3v1-fan-es)
 lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/brnn-3v1-triangle-memory)

@@ -32,8 +32,9 @@
 # two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
 # 74c24a7: 86.5 minutes on this 2-core machine (88.4 at 093df08 with make -j2; BENCHMARKS,
 # "The training pipeline's wall time"), before the two velocity-memory stages (BRNN 5v2 and
-# 3v1-triangle), which make it an estimated 111 minutes (the stages' walls from runs on
-# two Ray workers, doubled; not timed in the pipeline: see the .mk); the stage walls of docs/training/*.csv, recorded at the loads of the
+# 3v1-triangle), which make it an estimated 111 minutes (their generations timed two at a
+# time, the rest from the 74c24a7 walls; not timed in the pipeline: see the .mk); the
+# stage walls of docs/training/*.csv, recorded at the loads of the
 # sessions that ran them, overstate it.
 # The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1
