@@ -60,13 +60,13 @@ class VelocityMemory:
     def __call__(self, state: TeamState) -> TeamState:
         if self.tau_s == 0:
             return state
-        vel = state.e_vel
-        avg, last = self.avg, self.t_s
-        fresh = avg is None or last is None or avg.shape != vel.shape or avg.dtype != vel.dtype
+        vel, avg, last = state.e_vel, self.avg, self.t_s
+        if avg is not None and (avg.shape != vel.shape or avg.dtype != vel.dtype):
+            avg = last = None  # another batch: every row restarts
         if vel.shape[0] == 1 and vel.device.type == "cpu":
-            return self._one(state, fresh)
+            return self._one(state, avg, last)
         t = state.t_s.to(torch.float64)
-        if fresh or avg is None or last is None:
+        if avg is None or last is None:
             avg = vel.clone()
         else:
             dt = t - last  # (B,); <= 0: a new episode in this row
@@ -76,18 +76,20 @@ class VelocityMemory:
         self.avg, self.t_s = avg, t
         return replace(state, e_vel_avg=avg)
 
-    def _one(self, state: TeamState, fresh: bool) -> TeamState:
+    def _one(
+        self, state: TeamState, avg: torch.Tensor | None, last: torch.Tensor | None
+    ) -> TeamState:
         """Batch 1 (the bridge's tick) in numpy: the same float32 arithmetic, without
         torch's per-op cost (some 45 us a tick, against a 1.5 ms budget)."""
         vel = state.e_vel.numpy()
         t = float(state.t_s.numpy()[0])
-        dt = 0.0 if fresh or self.t_s is None else t - float(self.t_s.numpy()[0])
-        if dt <= 0 or self.avg is None:
-            avg = vel.copy()
+        dt = 0.0 if avg is None or last is None else t - float(last.numpy()[0])
+        if avg is None or dt <= 0:
+            new = vel.copy()
         else:
-            old = self.avg.numpy()
-            avg = old + vel.dtype.type(-math.expm1(-dt / self.tau_s)) * (vel - old)
-        self.avg = torch.from_numpy(avg)
+            old = avg.numpy()
+            new = old + vel.dtype.type(-math.expm1(-dt / self.tau_s)) * (vel - old)
+        self.avg = torch.from_numpy(new)
         self.t_s = torch.from_numpy(np.array([t]))
         return replace(state, e_vel_avg=self.avg)
 

@@ -81,11 +81,11 @@ class TeamState:
 
     def rows(self, idx: torch.Tensor) -> TeamState:
         """The episodes ``idx`` ``(K,)`` of this batch, in that order (a copy)."""
+        return self.map(lambda v: v.index_select(0, idx))
 
-        def pick(v: torch.Tensor | None) -> Any:
-            return None if v is None else v.index_select(0, idx)
-
-        return TeamState(**{k: pick(v) for k, v in vars(self).items()})
+    def map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> TeamState:
+        """``fn`` of every field that is set (``e_vel_avg`` may be None): ``map(Tensor.clone)``."""
+        return TeamState(**{k: None if v is None else fn(v) for k, v in vars(self).items()})  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)

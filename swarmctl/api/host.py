@@ -232,7 +232,7 @@ class EngagementHost:
         st = tel.team_state(ctl.team_mask & fresh, ctl.e_active, ctl.t_engagement_s)
         if not bool(st.p_active.any()):
             return None
-        return TeamState(**{k: _clone(v) for k, v in vars(st).items()})
+        return st.map(torch.Tensor.clone)
 
     def info(self) -> EngagementInfo:
         ctl = self.controller()
@@ -344,8 +344,3 @@ class EngagementHost:
 
 def _row(a: np.ndarray) -> list[float]:
     return [round(float(x), 3) for x in a]
-
-
-def _clone(v: torch.Tensor | None) -> Any:
-    """A TeamState field's copy (an optional field may be None)."""
-    return None if v is None else v.clone()
