@@ -5,7 +5,11 @@ Why a second learner: DDPG's critic looks ``1 / (1 - Î³)`` steps ahead (2 s at Î
 5v2 engagement is decided over 40-70 s. The ES gradient (Salimans et al., 2017) needs no
 critic and no discount: it scores a perturbed actor by whole episodes. Here the score of
 an episode is its capture time, or ``fail_cost_s`` when it is not captured, so success
-and speed are one objective in seconds (lower is better).
+and speed are one objective in seconds (lower is better). With ``fail_score =
+"distance"`` a failure also pays the distance it still had to close at its end over the
+pursuers' top speed (:func:`distance_left_m`), so that failures are ranked too: a
+population none of whose candidates captures an evader (the shipped MADDPG against a
+hovering one) has no gradient from a constant cost.
 
 One generation, every step batched:
 
@@ -50,7 +54,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -71,7 +75,10 @@ from swarmcore.scenario import Scenario
 from swarmcore.team_loss import TeamDropout
 from swarmcore.world import BatchedWorld, Outcome
 
-__all__ = ["ESConfig", "ESProgress", "es_finetune", "es_gradient"]
+__all__ = ["ESConfig", "ESProgress", "distance_left_m", "es_finetune", "es_gradient"]
+
+#: How an episode not captured is scored (``ESConfig.fail_score``).
+FailScore = Literal["constant", "distance"]
 
 #: Seed offset of the ``k``-th evader of a mixture (its episodes are not the others').
 EVADER_SEED_STRIDE = 100_000
@@ -90,12 +97,24 @@ class ESConfig(BaseModel):
     fail_cost_s: float | None = Field(
         None, gt=0, description="score of an episode not captured; None: 1.5 x max_time_s"
     )
+    fail_score: FailScore = Field(
+        "constant",
+        description="an episode not captured scores fail_cost_s (constant) or fail_cost_s "
+        "plus the distance it still had to close, over the pursuers' top speed (distance: "
+        "failures ranked by how near they came, a gradient where no candidate captures)",
+    )
     generations: int | None = Field(None, ge=1)
     budget_minutes: float | None = Field(None, gt=0)
     probe_every: int = Field(5, ge=1, description="generations between greedy probes")
     probe_episodes: int = Field(200, ge=1)
     min_success: float | None = Field(
         0.97, ge=0, le=1, description="best actor: the fastest probe at or above this success"
+    )
+    shipping_bar: bool = Field(
+        False,
+        description="a probe can be the best actor only if, against the scenario's own "
+        "evader, it loses at most one point of success and one second of capture time to "
+        "generation 0's probe (the shipping bar of RESULTS.md, on the probe's seeds)",
     )
     randomization: RandomizationConfig | None = Field(
         None, description="[randomization] of the candidates' episodes and the probes"
@@ -187,12 +206,17 @@ def fly_candidates(
     fail_cost_s: float,
     randomization: RandomizationConfig | None = None,
     dropout: TeamDropout | None = None,
+    fail_score: FailScore = "constant",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Fly each of ``flats`` ``(C, D)`` on the same ``episodes`` deployments.
 
     Returns per candidate: mean score in seconds ``(C,)``, success rate ``(C,)`` and
-    mean capture time of the captured episodes ``(C,)`` (NaN if none).
+    mean capture time of the captured episodes ``(C,)`` (NaN if none). An episode not
+    captured scores ``fail_cost_s``, plus with ``fail_score="distance"`` its
+    :func:`distance_left_m` over the pursuers' top speed.
     """
+    if fail_score not in ("constant", "distance"):
+        raise ValueError(f"fail_score {fail_score!r}: expected 'constant' or 'distance'")
     c = flats.shape[0]
     world = BatchedWorld(
         scenario,
@@ -213,9 +237,26 @@ def fly_candidates(
             world.step(unit_to_action(unit, lp.limits, lp.head))
     ok = (world.outcome == int(Outcome.CAPTURED)).view(c, episodes)
     t = world.capture_time_s().view(c, episodes)
-    score = torch.where(ok, t, torch.full_like(t, fail_cost_s)).mean(dim=1)
+    fail = torch.full_like(t, fail_cost_s)
+    if fail_score == "distance":
+        fail = fail + distance_left_m(world).view(c, episodes) / scenario.pursuer.v_max_m_s
+    score = torch.where(ok, t, fail).mean(dim=1)
     # capture_time_s() is NaN for every episode not captured.
     return score, ok.float().mean(dim=1), t.nanmean(dim=1)
+
+
+def distance_left_m(world: BatchedWorld) -> torch.Tensor:
+    """Per episode ``(B,)``, what the capture rule still had to close when it ended: for
+    each evader not captured, how far its ``capture.count``-th nearest active pursuer was
+    beyond the capture radius, summed over those evaders (0 for a captured episode)."""
+    sc = world.scenario
+    d = torch.linalg.vector_norm(world.e_pos.unsqueeze(2) - world.p_pos.unsqueeze(1), dim=-1)
+    # A pursuer out of the team closes nothing: as far as the arena is wide.
+    d = torch.where(world.p_active.unsqueeze(1), d, 2.0 * sc.arena.radius_m)
+    k = min(sc.capture.count, d.shape[-1])
+    kth = d.topk(k, dim=-1, largest=False).values[..., -1]
+    left = (kth - sc.capture.radius_m).clamp_min(0.0)
+    return torch.where(world.e_active, left, 0.0).sum(dim=1)
 
 
 @dataclass(frozen=True)
@@ -231,6 +272,7 @@ class _Flight:
     fail_cost_s: float
     randomization: RandomizationConfig | None = None
     dropout: TeamDropout | None = None
+    fail_score: FailScore = "constant"
 
 
 @dataclass(frozen=True)
@@ -261,6 +303,7 @@ def _fly_slice(flight: _Flight, part: _Slice) -> tuple[np.ndarray, ...]:
         flight.fail_cost_s,
         flight.randomization,
         flight.dropout,
+        flight.fail_score,
     )
     return tuple(t.numpy() for t in out)
 
@@ -288,6 +331,18 @@ def _mixture(
     names = [k for k in EVADER_STRATEGIES if k in evaders]
     total = sum(evaders[k] for k in names)
     return [(k, evaders[k] / total, with_evader(scenario, k)) for k in names]
+
+
+def _within_bar(probe: tuple[float, float], start: tuple[float, float]) -> bool:
+    """A probe's ``(success, capture time)`` against the start's: at most one point of
+    success and one second of capture time lost (no capture time at the start: the
+    success alone; none now where the start had one: outside)."""
+    (s, t), (s0, t0) = probe, start
+    if s < s0 - 0.01 - 1e-9:
+        return False
+    if math.isnan(t0):
+        return True
+    return not math.isnan(t) and t <= t0 + 1.0
 
 
 def _centred_ranks(x: torch.Tensor) -> torch.Tensor:
@@ -347,6 +402,13 @@ def es_finetune(
     probe_each: dict[str, tuple[float, float]] = {}
     init_meta = lp.meta
     mixture = _mixture(scenario, cfg.evaders)
+    own = scenario.evader.strategy
+    if cfg.shipping_bar and own not in [name for name, _w, _sc in mixture]:
+        raise TrainingError(
+            f"shipping_bar compares the probes against the scenario's own evader ({own!r}), "
+            "which the [evaders] mixture leaves out: add it to the mixture"
+        )
+    bar: tuple[float, float] | None = None  # generation 0's own-evader probe
     flights = []
     for _name, w, sc in mixture:
         sc_json = sc.model_dump_json()
@@ -361,6 +423,7 @@ def es_finetune(
                     fail_cost,
                     cfg.randomization,
                     cfg.dropout,
+                    cfg.fail_score,
                 ),
             )
         )
@@ -399,7 +462,7 @@ def es_finetune(
         write_checkpoint(out / name, tensors, meta)
 
     def do_probe(g: int) -> None:
-        nonlocal best_key, probe_last
+        nonlocal best_key, probe_last, bar
         flat.load(opt_param.detach())
         for k, (name, _w, sc) in enumerate(mixture):
             probe_each[name] = probe(
@@ -426,9 +489,15 @@ def es_finetune(
             }
             if math.isnan(ct):
                 ev["probe_capture_time_s"] = None
+        key = _probe_key(sr, ct, cfg.min_success)
+        if cfg.shipping_bar:
+            if bar is None:
+                bar = probe_each[own]
+            ev["within_shipping_bar"] = _within_bar(probe_each[own], bar)
+            if not ev["within_shipping_bar"]:
+                key = (-math.inf,)  # never the best actor
         if cfg.save_probes:
             save(f"probe-g{g:04d}.safetensors", opt_param.detach(), ev, g)
-        key = _probe_key(sr, ct, cfg.min_success)
         if key > best_key:
             best_key = key
             save("best.safetensors", opt_param.detach(), ev, g)

@@ -5,6 +5,7 @@ estimate points downhill, and a short real run writes loadable checkpoints."""
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import pytest
@@ -16,7 +17,7 @@ from typer.testing import CliRunner
 from policy.candidates import FlatActor
 from policy.checkpoint import read_checkpoint
 from policy.ddpg import make_networks
-from policy.es import ESConfig, es_gradient
+from policy.es import ESConfig, _within_bar, distance_left_m, es_gradient, fly_candidates
 from policy.learned import load_policy
 from swarmcore import load_scenario
 from swarmcore.world import BatchedWorld
@@ -314,3 +315,72 @@ def test_observations_of_the_running_rows_are_the_whole_batchs_rows() -> None:
         idx = (rows + torch.arange(c).unsqueeze(1) * e).view(-1)
         assert torch.equal(build_observations(state.rows(idx), sc), whole[idx])
     assert running_rows(torch.ones(c, e, dtype=torch.bool)) is None
+
+
+def test_distance_left_is_what_the_capture_rule_still_had_to_close() -> None:
+    """5v2 needs two pursuers within 25 m: an evader's distance left is its second-nearest
+    active pursuer's beyond the radius; a captured evader, or one inside, adds nothing."""
+    sc = load_scenario("5v2")
+    world = BatchedWorld(sc, 2, seed=0)
+    world.p_pos = torch.zeros(2, 5, 3)
+    world.p_pos[:, :, 0] = torch.tensor([0.0, 100.0, 200.0, 300.0, 400.0])
+    world.e_pos = torch.zeros(2, 2, 3)
+    world.e_pos[:, 1, 0] = 400.0
+    world.p_active = torch.ones(2, 5, dtype=torch.bool)
+    world.p_active[1, 1] = False  # the second-nearest of evader 0 is now 200 m away
+    world.e_active = torch.tensor([[True, True], [True, False]])
+    left = distance_left_m(world)
+    assert torch.allclose(left, torch.tensor([(100 - 25) + (100 - 25), 200 - 25.0]))
+
+
+def test_the_distance_fail_score_ranks_failures() -> None:
+    """Constant: every failure scores ``fail_cost_s``, so candidates that all fail tie and
+    ES takes no step; distance: the same plus the distance left over top speed, so they
+    differ. The episodes and their successes are the same either way."""
+    fan = load_scenario("3v1-fan")  # 10 s from 825 m: no capture
+    sc = fan.model_copy(update={"timing": fan.timing.model_copy(update={"max_time_s": 10.0})})
+    lp = load_policy(checkpoint_bytes(sc, algo="maddpg", hidden=16), sc)
+    flat = FlatActor(lp.actor)
+    noise = torch.randn(4, flat.vector().numel(), generator=torch.Generator().manual_seed(0))
+    flats = flat.vector() + 0.05 * noise
+    const = fly_candidates(flat, lp, sc, flats, 4, 3, 270.0)
+    dist = fly_candidates(flat, lp, sc, flats, 4, 3, 270.0, fail_score="distance")
+    assert torch.equal(const[1], dist[1]) and not bool(const[1].any())
+    assert torch.equal(const[0], torch.full((4,), 270.0))
+    # Each failure pays its distance left, at most the arena's diameter per evader.
+    extra = (dist[0] - 270.0) * sc.pursuer.v_max_m_s
+    assert bool((extra > 0).all()) and bool((extra < 2 * sc.arena.radius_m).all())
+    assert len(set(dist[0].tolist())) == 4
+    with pytest.raises(ValidationError, match="fail_score"):
+        ESConfig(init="x", generations=1, fail_score="closest")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="fail_score 'closest'"):
+        fly_candidates(flat, lp, sc, flats, 4, 3, 270.0, fail_score="closest")  # type: ignore[arg-type]
+
+
+def test_the_shipping_bar_against_the_start() -> None:
+    """At most one point of success and one second of capture time lost to generation 0."""
+    start = (1.0, 51.3)
+    assert _within_bar((0.99, 52.3), start)
+    assert not _within_bar((0.985, 50.0), start)  # 1.5 points
+    assert not _within_bar((1.0, 52.4), start)  # 1.1 s
+    assert not _within_bar((0.5, math.nan), start)  # no capture where the start had some
+    assert _within_bar((0.2, math.nan), (0.2, math.nan))  # no capture time to lose
+
+
+def test_a_shipping_bar_run_keeps_only_probes_within_it(tmp_path: Path) -> None:
+    rows = _finetune(tmp_path, tmp_path / "bar", toml="save_probes = true\nshipping_bar = true\n")
+    assert rows
+    best = read_checkpoint(tmp_path / "bar" / "best.safetensors").meta["evaluation"]
+    assert best["within_shipping_bar"] is True
+    probes = sorted((tmp_path / "bar").glob("probe-g*.safetensors"))
+    flags = [read_checkpoint(p).meta["evaluation"]["within_shipping_bar"] for p in probes]
+    assert flags[0] is True  # generation 0 is the bar itself
+    sc = load_scenario("3v1-fan")
+    init = tmp_path / "init.safetensors"
+    conf = tmp_path / "zig.toml"
+    conf.write_text("shipping_bar = true\n[evaders]\nzigzag = 1.0\n")
+    args = ["finetune", "--scenario", str(_close_fan(tmp_path)), "--init", str(init)]
+    args += ["--out", str(tmp_path / "zig"), "--generations", "1", "--config", str(conf)]
+    assert sc.evader.strategy == "threat"
+    result = runner.invoke(app, [*args, "--quiet"])
+    assert result.exit_code != 0 and "leaves out" in result.output, result.output
