@@ -8,6 +8,8 @@ when that module is loaded and the modules stay small.
 from __future__ import annotations
 
 import importlib
+import inspect
+import re
 
 import typer
 
@@ -39,6 +41,38 @@ _COMMANDS = (
 
 for _name in _COMMANDS:
     importlib.import_module(f"swarmctl.commands.{_name}").register(app)
+
+# A line that starts a list item keeps its break.
+_ITEM = re.compile(r"^\s*(?:[-*]|\d+\.)\s")
+
+
+def reflow_help(doc: str) -> str:
+    """A command's docstring as ``--help`` shows it: each paragraph's lines joined, so that
+    the terminal wraps them (Typer keeps a docstring's line breaks, and lines written for
+    the source's width came out ragged at 80 columns); paragraphs stay apart at their blank
+    lines, and a list item keeps its own line."""
+    paragraphs = []
+    for para in inspect.cleandoc(doc).split("\n\n"):
+        lines: list[str] = []
+        for line in para.splitlines():
+            if lines and not _ITEM.match(line):
+                lines[-1] += " " + line.strip()
+            else:
+                lines.append(line.rstrip())
+        paragraphs.append("\n".join(lines))
+    return "\n\n".join(paragraphs)
+
+
+def _reflow_commands(typer_app: typer.Typer) -> None:
+    for info in typer_app.registered_commands:
+        if info.help is None and info.callback is not None and info.callback.__doc__:
+            info.help = reflow_help(info.callback.__doc__)
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _reflow_commands(group.typer_instance)
+
+
+_reflow_commands(app)
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ import pytest
 import typer.main
 from typer.testing import CliRunner
 
-from swarmctl.cli import app
+from swarmctl.cli import app, reflow_help
 
 _COMMAND = typer.main.get_command(app)
 _NAMES = sorted(_COMMAND.commands)  # type: ignore[attr-defined]
@@ -42,3 +42,37 @@ def test_finetune_help_names_the_evaders_table() -> None:
     result = CliRunner().invoke(app, ["finetune", "--help"], env={"COLUMNS": "200"})
     assert result.exit_code == 0
     assert "an [evaders] table" in result.output
+
+
+def test_help_paragraphs_are_reflowed_for_the_terminal() -> None:
+    """Typer keeps a docstring's line breaks, so lines written for the source's width came
+    out ragged at 80 columns: each paragraph is one line for the terminal to wrap, a list
+    item keeps its own, paragraphs keep their blank line."""
+    doc = """First line.
+
+        One paragraph
+        over two lines.
+        - an item
+        - another
+
+        Next paragraph."""
+    assert reflow_help(doc) == (
+        "First line.\n\nOne paragraph over two lines.\n- an item\n- another\n\nNext paragraph."
+    )
+    for name in _NAMES:
+        help_text = _COMMAND.commands[name].help or ""  # type: ignore[attr-defined]
+        for para in help_text.split("\n\n"):
+            for line in para.splitlines()[1:]:
+                assert line.lstrip().startswith(("-", "*")), (name, line)
+
+
+def test_finetune_help_wraps_at_80_columns() -> None:
+    result = CliRunner().invoke(app, ["finetune", "--help"], env={"COLUMNS": "80"})
+    assert result.exit_code == 0
+    text = result.output.split("Options")[0]
+    # The description's lines fill the width: none but a paragraph's last is short.
+    lines = [ln.strip() for ln in text.splitlines()]
+    assert "objective in seconds holds success and speed" in " ".join(lines)
+    for para in " \n".join(lines).split("\n \n"):
+        body = [ln for ln in para.splitlines() if ln.strip()]
+        assert all(len(ln) > 50 for ln in body[:-1]), body

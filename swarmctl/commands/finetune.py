@@ -48,13 +48,20 @@ def finetune_cmd(
 
     The score of an episode is its capture time, or a failure cost when the evaders are
     not all captured (1.5 x the time limit unless fail_cost_s is set), so one objective in
-    seconds holds success and speed. Every candidate flies the same episodes (common
+    seconds holds success and speed; fail_score = "distance" in --config adds to a
+    failure the distance it still had to close over the pursuers' top speed, so that
+    candidates that all fail are ranked too. Every candidate flies the same episodes (common
     random numbers); the fastest greedy probe with at least min_success (0.97) lands in
-    OUT/best.safetensors with the starting checkpoint's metadata and an "es" stage.
+    OUT/best.safetensors with the starting checkpoint's metadata and an "es" stage; with
+    shipping_bar = true only a probe within one point of success and one second of capture
+    time of generation 0's, on the scenario's own evader, can be it.
+
     With --ray each generation's candidates are cut into one slice per worker.
+
     A mixture of evaders: an \\[evaders] table in --config (scripted strategy = weight,
     e.g. threat = 1, zigzag = 1): each candidate flies its episodes against each, scored
     by the weighted mean; the probe's success is then the worst evader's.
+
     A memory of the evaders' course: vel_memory_s = 8 in --config gives the init's
     observation each evader's velocity averaged over 8 s, its new inputs at zero weight
     (generation 0 flies as the init; OUT/init.safetensors is that widened start).
