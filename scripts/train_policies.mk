@@ -74,17 +74,16 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # by level: every chain's first stage, then every second stage..., so the longest chain
 # (BRNN on 3v1-fan, five stages deep) ran last, its ES stage beside nothing at the end
 # (timed end to end at 093df08: BENCHMARKS). On two cores train_policies.sh runs the two
-# lanes below instead, each its own `make` (-j1: its stages in the order listed), balanced
-# by the stage walls of that run (88.4 minutes in all; two stages at once, each up to 1.3x
-# slower than alone): lane a the longest chain first, about 82 and 79 minutes by them;
-# timed at 74c24a7: 86.5 and 84.5 minutes (two stages at once from first to last). The two
-# velocity-memory stages (BRNN 5v2 and 3v1-triangle: 20.4 and 6.4 s a generation with both
-# running at once, so about 24.5 and 23 minutes; not timed in the pipeline) went to lane b,
-# after the stages they read, and MADDPG's 3v1-fan chain (24.7 minutes) to lane a: about
-# 111 and 107 minutes by those walls.
+# lanes below instead, each its own `make` (-j1: its stages in the order listed), each
+# chain whole in one lane (a stage in the other lane's chain would be built twice).
+# Timed end to end at 644b1ec with every stage of both algorithms, the memory stages
+# included: 75.9 minutes, lane a ending at 54.3 and lane b at 75.9 (BENCHMARKS, session
+# 26). By that run's chain walls (minutes: BRNN 3v1-fan 25.5, 5v2 33.3, 3v1-triangle 21.8;
+# MADDPG 5v2 18.6, 3v1-triangle 20.8, 3v1-fan 10.3) the lanes are now balanced at about
+# 64.9 and 65.4 (MADDPG's 3v1-triangle and 3v1-fan chains swapped since); not timed so.
 all: lane-a lane-b
-lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-3v1-triangle-es) $(call BEST,$(R)/maddpg-5v2-es) $(call BEST,$(R)/maddpg-3v1-fan-es)
-lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/brnn-3v1-triangle-memory)
+lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-5v2-memory) $(call BEST,$(R)/maddpg-3v1-triangle-memory)
+lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/brnn-3v1-triangle-memory) $(call BEST,$(R)/maddpg-3v1-fan-es)
 # Write the configs first (`make configs`): with -j2, while one that every chain reads is
 # being written, make moved on to later goals (MADDPG's stage 1 took both job slots).
 
@@ -131,19 +130,20 @@ $(R)/%-3v1-triangle/best.safetensors: $(R)/strong_bc.toml
 	$(call TRAIN,3v1-triangle,$*,intercept,$(TRI_EPISODES),0,$(R)/$*-3v1-triangle) --config $< > $(R)/$*-3v1-triangle.log 2>&1
 $(R)/%-3v1-triangle-es/best.safetensors: $(R)/%-3v1-triangle/best.safetensors $(ES_CFG_DEP)
 	$(call ES,3v1-triangle,$<,$(R)/$*-3v1-triangle-es) --generations $(TRI_ES_GENERATIONS) --population $(ES_POPULATION) --episodes $(FAN_ES_EPISODES) --sigma 0.01 --lr 0.002 $(ES_EXTRA) > $(R)/$*-3v1-triangle-es.log 2>&1
-# Then (BRNN only, issue 12): the velocity memory, as on 5v2 below, at this scenario's ES scale.
-$(R)/brnn-3v1-triangle-memory/best.safetensors: $(R)/brnn-3v1-triangle-es/best.safetensors
-	$(call ES,3v1-triangle,$<,$(R)/brnn-3v1-triangle-memory) --config docs/training/brnn-3v1-triangle-memory-es.toml --generations $(TRI_MEMORY_GENERATIONS) --seed 44 --sigma 0.01 --lr 0.002 $(MEMORY_EXTRA) > $(R)/brnn-3v1-triangle-memory.log 2>&1
+# Then (issue 12): the velocity memory, as on 5v2 below, at this scenario's ES scale.
+$(R)/%-3v1-triangle-memory/best.safetensors: $(R)/%-3v1-triangle-es/best.safetensors
+	$(call ES,3v1-triangle,$<,$(R)/$*-3v1-triangle-memory) --config docs/training/brnn-3v1-triangle-memory-es.toml --generations $(TRI_MEMORY_GENERATIONS) --seed 44 --sigma 0.01 --lr 0.002 $(MEMORY_EXTRA) > $(R)/$*-3v1-triangle-memory.log 2>&1
 
 # 5v2: cloning and DAgger rounds of lead pursuit (no DDPG), then ES.
 $(R)/%-5v2-dagger/best.safetensors: $(R)/dagger.toml
 	$(call TRAIN,5v2,$*,intercept,1,0,$(R)/$*-5v2-dagger) --config $< > $(R)/$*-5v2-dagger.log 2>&1
 $(R)/%-5v2-es/best.safetensors: $(R)/%-5v2-dagger/best.safetensors $(ES_CFG_DEP)
 	$(call ES,5v2,$<,$(R)/$*-5v2-es) --generations $(V52_ES_GENERATIONS) --population $(ES_POPULATION) --episodes $(V52_ES_EPISODES) --sigma 0.02 --lr 0.005 $(ES_EXTRA) > $(R)/$*-5v2-es.log 2>&1
-# Then (BRNN only, issue 12): the evaders' velocity memory added to the observation (zero
-# weights at the start) and ES against the threat and zigzag evaders, threat weighted 4.
-$(R)/brnn-5v2-memory/best.safetensors: $(R)/brnn-5v2-es/best.safetensors
-	$(call ES,5v2,$<,$(R)/brnn-5v2-memory) --config docs/training/brnn-5v2-memory-es.toml --generations $(V52_MEMORY_GENERATIONS) --seed 42 --sigma 0.02 --lr 0.005 $(MEMORY_EXTRA) > $(R)/brnn-5v2-memory.log 2>&1
+# Then (issue 12): the evaders' velocity memory added to the observation (zero weights at
+# the start) and ES against the threat and zigzag evaders, threat weighted 4. The config
+# files are named for the BRNN, whose runs they were written for; MADDPG flies the same.
+$(R)/%-5v2-memory/best.safetensors: $(R)/%-5v2-es/best.safetensors
+	$(call ES,5v2,$<,$(R)/$*-5v2-memory) --config docs/training/brnn-5v2-memory-es.toml --generations $(V52_MEMORY_GENERATIONS) --seed 42 --sigma 0.02 --lr 0.005 $(MEMORY_EXTRA) > $(R)/$*-5v2-memory.log 2>&1
 
 # Keep every stage's result: they are the pipeline's products, not intermediates.
 .SECONDARY:

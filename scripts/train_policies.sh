@@ -20,22 +20,22 @@
 # - 3v1-fan, stage 4 (BRNN only): evolution strategies against scripted evaders (below);
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
 #   longer cloning phase (1200 demonstration steps, 5000 cloning updates); then
-#   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations; BRNN only, then a
+#   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations; then a
 #   velocity-memory stage as on 5v2 (below);
 # - 5v2: demonstrator intercept, seed 0: cloning on 1800 demonstration steps (5000
 #   updates), then 4 DAgger rounds (the clone flies 900 steps, intercept labels them,
 #   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
-#   32 candidates x 32 episodes (sigma 0.02, Adam 0.005); BRNN only, then a stage with the
-#   evaders' velocity memory against the threat and zigzag evaders (below).
+#   32 candidates x 32 episodes (sigma 0.02, Adam 0.005); then a stage with the evaders'
+#   velocity memory against the threat and zigzag evaders (below).
 # The demonstrator is the better of the two scripted references in
 # docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk), in
 # two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
-# 74c24a7: 86.5 minutes on this 2-core machine (88.4 at 093df08 with make -j2; BENCHMARKS,
-# "The training pipeline's wall time"), before the two velocity-memory stages (BRNN 5v2 and
-# 3v1-triangle), which make it an estimated 111 minutes (their generations timed two at a
-# time, the rest from the 74c24a7 walls; not timed in the pipeline: see the .mk); the
-# stage walls of docs/training/*.csv, recorded at the loads of the
-# sessions that ran them, overstate it.
+# 644b1ec, every stage of both algorithms with the velocity-memory stages: 75.9 minutes on
+# this 2-core machine (BENCHMARKS, "The training pipeline's wall time"), on a host that ran
+# the same ES stages in about half session 24's walls (86.5 minutes then, without the
+# memory stages): the host's speed, not the code, decides the 90-minute goal; the lanes
+# were rebalanced after that run (see the .mk). The stage walls of docs/training/*.csv,
+# recorded at the loads of the sessions that ran them, overstate it.
 # The graph checked in minutes, every budget tiny (its checkpoints mean nothing):
 #   make -f scripts/train_policies.mk -j2 RUNS=/tmp/smoke SMOKE=1
 #
@@ -90,17 +90,20 @@ done
 # (generation 20). Not re-run end to end: the shipped one came from a --budget run
 # (RESULTS.md, training section).
 cp "$RUNS/brnn-3v1-fan-evaders2/best.safetensors" policy/checkpoints/brnn-3v1-fan.safetensors
-# 5v2, a stage after ES (issue 12; BRNN only: MADDPG has not been given it): the evaders'
-# velocity memory (policy/memory.py) added to the observation at zero weight, then 72
-# generations of ES against the threat and zigzag evaders, threat weighted 4 (16 candidates
-# x 16 episodes per evader, seed 42; docs/training/brnn-5v2-memory-es.toml); the shipped
-# actor was that run's generation-72 probe (a --budget run stopped by hand at 141, from the
-# BRNN shipped before it: RESULTS.md, training section). Not re-run end to end.
-cp "$RUNS/brnn-5v2-memory/best.safetensors" policy/checkpoints/brnn-5v2.safetensors
-cp "$RUNS/brnn-5v2-memory/metrics.csv" docs/training/brnn-5v2-memory-es.csv
+# 5v2, a stage after ES (issue 12), both algorithms: the evaders' velocity memory
+# (policy/memory.py) added to the observation at zero weight, then 72 generations of ES
+# against the threat and zigzag evaders, threat weighted 4 (16 candidates x 16 episodes per
+# evader, seed 42; docs/training/brnn-5v2-memory-es.toml). The shipped BRNN was that run's
+# generation-72 probe (a --budget run stopped by hand at 141, from the BRNN shipped before
+# it), the shipped MADDPG its best probe (generation 42) of a 72-generation run from the
+# MADDPG shipped before it (RESULTS.md, training section). Not re-run end to end.
 # 3v1-triangle, the same stage at this scenario's ES scale (sigma 0.01, Adam 0.002), 219
-# generations, seed 44 (docs/training/brnn-3v1-triangle-memory-es.toml): the shipped actor
-# was that run's generation-219 probe (a --budget run of 582 generations). Not re-run end
-# to end.
-cp "$RUNS/brnn-3v1-triangle-memory/best.safetensors" policy/checkpoints/brnn-3v1-triangle.safetensors
-cp "$RUNS/brnn-3v1-triangle-memory/metrics.csv" docs/training/brnn-3v1-triangle-memory-es.csv
+# generations, seed 44 (docs/training/brnn-3v1-triangle-memory-es.toml): the shipped BRNN
+# was that run's generation-219 probe (a --budget run of 582 generations), the shipped
+# MADDPG its best probe (generation 168). Not re-run end to end.
+for algo in brnn maddpg; do
+  for sc in 5v2 3v1-triangle; do
+    cp "$RUNS/$algo-$sc-memory/best.safetensors" "policy/checkpoints/$algo-$sc.safetensors"
+    cp "$RUNS/$algo-$sc-memory/metrics.csv" "docs/training/$algo-$sc-memory-es.csv"
+  done
+done

@@ -25,15 +25,16 @@ STAGES = [
     "brnn-3v1-fan-evaders2",
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("3v1-triangle", "3v1-triangle-es")),
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("5v2-dagger", "5v2-es")),
-    "brnn-5v2-memory",
-    "brnn-3v1-triangle-memory",
+    *(f"{a}-{s}-memory" for a in ("brnn", "maddpg") for s in ("5v2", "3v1-triangle")),
 ]
 #: What each stage reads: the stages before it.
 NEEDS = {
     "-3v1-fan-stage2": ("-3v1-fan", "-3v1-fan-s1"),
     "-3v1-fan-es": ("-3v1-fan-stage2",),
     "-3v1-triangle-es": ("-3v1-triangle",),
+    "-3v1-triangle-memory": ("-3v1-triangle-es",),
     "-5v2-es": ("-5v2-dagger",),
+    "-5v2-memory": ("-5v2-es",),
 }
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
@@ -65,8 +66,6 @@ def test_every_stage_runs_once_after_what_it_reads(tmp_path: Path) -> None:
             assert order.index(f"{algo}{needs}") < order.index(stage), (stage, needs)
     assert order.index("brnn-3v1-fan-es") < order.index("brnn-3v1-fan-evaders")
     assert order.index("brnn-3v1-fan-evaders") < order.index("brnn-3v1-fan-evaders2")
-    assert order.index("brnn-5v2-es") < order.index("brnn-5v2-memory")
-    assert order.index("brnn-3v1-triangle-es") < order.index("brnn-3v1-triangle-memory")
     # The longest chain (BRNN on 3v1-fan) is started first.
     assert order[:2] == ["brnn-3v1-fan", "brnn-3v1-fan-s1"]
 
@@ -124,6 +123,11 @@ def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
     assert "--population 16 --episodes 16" in memory
     tri = full["brnn-3v1-triangle-memory"]
     assert "brnn-3v1-triangle-memory-es.toml --generations 219 --seed 44 --sigma 0.01" in tri
+    # The same recipe for both algorithms: MADDPG's memory stages are the BRNN's commands.
+    for stage in ("5v2-memory", "3v1-triangle-memory"):
+        assert full[f"maddpg-{stage}"] == full[f"brnn-{stage}"].replace("brnn-", "maddpg-").replace(
+            "docs/training/maddpg-", "docs/training/brnn-"
+        )
     assert "--config" not in full["brnn-3v1-fan-es"]  # no smoke config in the recipe
     smoke = {_stage(line): line for line in _dry(tmp_path / "smoke", "SMOKE=1")}
     assert smoke.keys() == full.keys()

@@ -24,6 +24,8 @@ from swarmcore import load_scenario
 from swarmcore.world import BatchedWorld, TeamState
 from swarmctl.hotswap import validate_checkpoint
 
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "policy" / "checkpoints"
+
 torch.set_num_threads(1)
 
 
@@ -75,10 +77,8 @@ def _spec(memory_s: float = 8.0) -> ObsSpec:
 def test_the_layout_without_memory_is_the_old_one() -> None:
     spec = ObsSpec.from_scenario(load_scenario("5v2"))
     assert spec.vel_memory_s == 0 and spec.evader_features == EVADER_FEATURES
-    path = shipped_checkpoint("maddpg", "5v2")
-    assert path is not None
-    meta = read_checkpoint(path).meta["observation"]
-    assert "vel_memory_s" not in meta  # shipped before the memory: read as none
+    meta = read_checkpoint(WITHOUT_MEMORY["maddpg"]).meta["observation"]
+    assert "vel_memory_s" not in meta  # trained before the memory: read as none
     assert ObsSpec.from_meta(meta) == spec
     assert ObsSpec.from_meta(meta).feature_names() == meta["feature_names"]
     wide = _spec()
@@ -129,12 +129,18 @@ def test_batch1_reads_the_memory_as_the_torch_path() -> None:
         observations_np(*_np(st), spec)
 
 
-#: Shipped checkpoints trained without the memory (the 5v2 and 3v1-triangle BRNNs have one).
+#: Checkpoints trained without the memory, and their scenarios: the shipped 3v1-fan BRNN
+#: and the 5v2 MADDPG shipped before its memory stage (every 5v2 and 3v1-triangle
+#: checkpoint shipped now has one).
 WITHOUT = {"brnn": "3v1-fan", "maddpg": "5v2"}
+WITHOUT_MEMORY = {
+    "brnn": shipped_checkpoint("brnn", "3v1-fan"),
+    "maddpg": CHECKPOINTS / "candidates" / "maddpg-5v2-without-memory.safetensors",
+}
 
 
 def _widened(algo: str = "brnn", memory_s: float = 8.0) -> tuple[Checkpoint, Checkpoint]:
-    path = shipped_checkpoint(algo, WITHOUT[algo])
+    path = WITHOUT_MEMORY[algo]
     assert path is not None
     ckpt = read_checkpoint(path)
     tensors, meta = widen_checkpoint(ckpt, memory_s)
