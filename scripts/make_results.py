@@ -54,8 +54,9 @@ METHOD = """## How the learned policies were trained
   Each checkpoint records its training config and git commit (an ES checkpoint also
   the training record of the actor it started from).
 - Recipe: the same for both algorithms in a scenario, with the same budget
-  (`scripts/train_policies.sh` runs it all: 86.5 minutes timed end to end here, BENCHMARKS,
-  before the BRNN's two velocity-memory stages, with which it is an estimated 111 minutes):
+  (`scripts/train_policies.sh` runs it all: 75.9 minutes timed end to end here with every
+  stage of both algorithms, BENCHMARKS; the host's speed varies about 2x between sessions;
+  MADDPG has no 3v1-fan evader stage, the item on it below):
   - 3v1-fan: (1) demonstrations by pure pursuit, behaviour cloning, critic warm-up and
     DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes,
     actor every 2nd update, noise 0.2 → 0.03, actor loss
@@ -67,14 +68,14 @@ METHOD = """## How the learned policies were trained
   - 3v1-triangle: demonstrations by lead pursuit (`intercept`), cloning with a longer
     phase (1200 demonstration steps, 5000 updates) and DDPG, 1400 episodes (the best
     probe of both algorithms was the clone before DDPG); then 60 generations of
-    evolution strategies from that clone, as on 3v1-fan.
+    evolution strategies from that clone, as on 3v1-fan, and a velocity-memory stage
+    (below).
   - 5v2: demonstrations by `intercept` (1800 steps of 128 episodes: whole episodes),
     cloning (5000 updates), then 4 DAgger rounds (the clone flies 900 steps with noise
     0.05, `intercept` labels every state it visits, 3000 cloning updates on all labels
     so far; about 900 episodes in all, no DDPG), then 60 generations of evolution
-    strategies from the best DAgger round; the BRNN then a velocity-memory stage against
-    the threat and zigzag evaders (below; MADDPG has not been given it), as on
-    3v1-triangle.
+    strategies from the best DAgger round; then a velocity-memory stage against the
+    threat and zigzag evaders (below), as on 3v1-triangle, for both algorithms.
   - The shipped actor of every stage is chosen by greedy probes on 200 episodes of seeds
     disjoint from the evaluation seeds: the most successful, or, in the second DDPG
     stage and the ES stage, the fastest with at least 97 % success.
@@ -128,40 +129,55 @@ METHOD = """## How the learned policies were trained
   its first generation ended (4 minutes). The shipped ES stage took 60 generations of 2.6
   times as many episodes each; a team-loss stage of that size is a retraining job, not
   run here.
-- Scripted evaders (issue 12), **shipped** as `policy/checkpoints/brnn-3v1-fan.safetensors`
-  (BRNN only: MADDPG has not been given this stage, so on scripted evaders the two
-  algorithms' recipes differ): evolution strategies from the previously shipped 3v1-fan
-  BRNN scored on a mixture of evaders (`[evaders]` threat, straight and zigzag at equal
-  weights: every candidate flies 32 episodes against each, the same for every candidate;
-  population 32, σ 0.01, step 0.002; the probe's success is the worst evader's), in two
-  runs (`scripts/train_policies.sh`, 3v1-fan stage 4). The first (seed 21; config and
-  command in `docs/training/brnn-3v1-fan-evaders-es.toml`, metrics in `.csv` beside): 4
+- Scripted evaders (issue 12), **shipped** as
+  `policy/checkpoints/brnn-3v1-fan.safetensors` (BRNN only: MADDPG's run of this stage did
+  not move, the item after this one, so on 3v1-fan's scripted evaders the two algorithms'
+  recipes differ): evolution strategies from the previously shipped 3v1-fan BRNN scored on
+  a mixture of evaders (`[evaders]` threat, straight and zigzag at equal weights: every
+  candidate flies 32 episodes against each, the same for every candidate; population 32, σ
+  0.01, step 0.002; the probe's success is the worst evader's), in two runs
+  (`scripts/train_policies.sh`, 3v1-fan stage 4). The first (seed 21; config and command
+  in `docs/training/brnn-3v1-fan-evaders-es.toml`, metrics in `.csv` beside): 4
   generations (12,672 episodes) in 17 minutes, then starved of CPU on this 2-core machine
   and stopped; its greedy probe (200 episodes per evader, seeds disjoint from the
   evaluation's) went from threat 100 % and 35.3 s, straight 93.5 %, zigzag 90.5 % to 100 %
-  and 35.3 s, 95.0 %, 94.5 %. The second, from that generation-4 actor (seed 22,
-  `--budget 50`; `docs/training/brnn-3v1-fan-evaders2-es.toml` and `.csv`; the CSV's rows
-  end before the closing probe of generation 23, which is in that run's checkpoint
-  metadata): 23 generations (72,864 episodes) in 51 minutes. Its probe went from straight
-  95.5 % and zigzag 96.0 % (generation 0) to a worst evader of 97.0 % at generation 4,
-  98.5 % at 8 and 100 % against all three from 12 on, and the straight and zigzag captures
-  from 24.1 and 24.8 s to 22.4 and 23.1 s; the threat capture time rose meanwhile, 35.4 s
-  at generation 0, then 35.6, 35.6, 35.7, 35.9, 36.1 and 36.4 s at 4, 8, 12, 16, 20 and 23
+  and 35.3 s, 95.0 %, 94.5 %. The second, from that generation-4 actor (seed 22, `--budget
+  50`; `docs/training/brnn-3v1-fan-evaders2-es.toml` and `.csv`; the CSV's rows end before
+  the closing probe of generation 23, which is in that run's checkpoint metadata): 23
+  generations (72,864 episodes) in 51 minutes. Its probe went from straight 95.5 % and
+  zigzag 96.0 % (generation 0) to a worst evader of 97.0 % at generation 4, 98.5 % at 8
+  and 100 % against all three from 12 on, and the straight and zigzag captures from 24.1
+  and 24.8 s to 22.4 and 23.1 s; the threat capture time rose meanwhile, 35.4 s at
+  generation 0, then 35.6, 35.6, 35.7, 35.9, 36.1 and 36.4 s at 4, 8, 12, 16, 20 and 23
   (the objective is the mean over the three evaders). On the evaluation seeds (seed 0;
   `swarmctl eval -p CHECKPOINT`, threat 1000 episodes, `--evader straight` and `--evader
   zigzag` 200 each), against the previously shipped 100.0 % (99.6-100.0) and 35.3 s
   (35.1-35.5), 91.0 % (86-94) and 24.3 s, 90.0 % (85-93) and 25.4 s: the run's
   best.safetensors (generation 23) 100.0 % and 36.4 s (36.1-36.6), 99.5 % (97-100) and
   22.3 s, 100.0 % (98-100) and 23.6 s, 1.1 s slower on the frozen table, over the shipping
-  bar's one second; the generation-20 probe 100.0 % and 36.1 s (35.9-36.3), 99.5 % (97-100)
-  and 22.7 s, 99.5 % (97-100) and 24.0 s: within the bar (0.8 s slower), both scripted
-  cells 8.5-9.5 points up with the intervals apart (generation 16: 100.0 % and 35.7 s,
-  99.5 % and 23.4 s, 99.0 % and 24.4 s). Generation 20 shipped; it was preferred to 23 by
-  the evaluation seeds' threat figure (a choice made on the evaluation set), to 16 by its
-  faster probe. Every RESULTS part flown with the 3v1-fan BRNN was re-flown with it
-  (`scripts/robustness.py --part 3v1-fan --policy brnn`, `--part transfer --policy brnn`,
-  `scripts/learned_evader_results.py --scenario 3v1-fan`, `scripts/make_results.py
+  bar's one second; the generation-20 probe 100.0 % and 36.1 s (35.9-36.3), 99.5 %
+  (97-100) and 22.7 s, 99.5 % (97-100) and 24.0 s: within the bar (0.8 s slower), both
+  scripted cells 8.5-9.5 points up with the intervals apart (generation 16: 100.0 % and
+  35.7 s, 99.5 % and 23.4 s, 99.0 % and 24.4 s). Generation 20 shipped; it was preferred
+  to 23 by the evaluation seeds' threat figure (a choice made on the evaluation set), to
+  16 by its faster probe. Every RESULTS part flown with the 3v1-fan BRNN was re-flown with
+  it (`scripts/robustness.py --part 3v1-fan --policy brnn`, `--part transfer --policy
+  brnn`, `scripts/learned_evader_results.py --scenario 3v1-fan`, `scripts/make_results.py
   --scenario 3v1-fan`).
+- The same stage for MADDPG on 3v1-fan (issue 12), tried and not shipped: the shipped
+  MADDPG times out on every straight and hover episode (200 each, seed 0), ending them
+  about 165 m beyond the capture radius from an evader that does not come to it, and lets
+  every zigzag evader escape, so every candidate of the mixture fails those episodes alike
+  and the constant failure cost gives ES no gradient from them (the BRNN's stage started
+  from 93.5 % and 90.5 %). `finetune`'s `fail_score = "distance"` adds to a failure the
+  distance the capture rule still had to close at its end over the pursuers' top speed,
+  which ranks such failures. Two runs with it as the BRNN's
+  (`docs/training/maddpg-3v1-fan-evaders-es.toml` and `-evaders2-es.toml`, metrics in the
+  `.csv` beside each; 4 generations at seed 21, then 20 from the first's best at seed 22;
+  6.4 minutes beside another job): no candidate captured a straight or zigzag evader in
+  any generation; the distance left fell from 168 to 162 m (straight) and 166 to 164 m
+  (zigzag) over the 24 generations, and the threat probe stayed at 100 % and 34.2-34.6 s.
+  At σ 0.01 nothing near this actor captures them; not shipped.
 - Scripted evaders on 3v1-triangle and 5v2 (issue 12), candidates not shipped: the same
   recipe from the shipped BRNNs (`[evaders]` threat, straight and zigzag at equal weights;
   the probe's success is the worst evader's), one run each, side by side on this 2-core
@@ -247,8 +263,8 @@ METHOD = """## How the learned policies were trained
   the best memory differs by evader, which a policy given both velocities could learn.
   That observation was then built and shipped on 5v2 (the next item).
 - The evaders' velocity memory (issue 12), **shipped** as
-  `policy/checkpoints/brnn-5v2.safetensors` and `brnn-3v1-triangle.safetensors` (BRNN
-  only; the ones shipped before them are kept as
+  `policy/checkpoints/brnn-5v2.safetensors` and `brnn-3v1-triangle.safetensors` (MADDPG's
+  the item after this one; the ones shipped before them are kept as
   `policy/checkpoints/candidates/brnn-<scenario>-without-memory.safetensors`). 5v2: the observation
   gains, per evader slot, the evader's velocity averaged over 8 s (an exponential average
   kept on the policy's side, `policy/memory.py`; relative to self and scaled as the
@@ -303,6 +319,32 @@ METHOD = """## How the learned policies were trained
   -> 95.5 % (with drag feed-forward 100.0 % and 32.1 s -> 99.5 % and 36.7 s); team loss
   18.0 % -> 16.5 % on the point mass (26.0 % -> 12.0 % multirotor with drag feed-forward);
   the learned evader 5.5 % -> 9.3 %, the dash 7.6 % -> 11.8 %.
+- The same velocity-memory stages for MADDPG (issue 12), **shipped** as
+  `policy/checkpoints/maddpg-5v2.safetensors` and `maddpg-3v1-triangle.safetensors` (the
+  ones before them: `policy/checkpoints/candidates/maddpg-<scenario>-without-memory.safetensors`):
+  the BRNN's commands and configs from the shipped MADDPGs (widened at zero weight by
+  `vel_memory_s = 8`), the pipeline's budgets (72 and 219 generations), one process each
+  beside the pipeline's other lane; the shipped actor is each run's `best.safetensors`, as
+  the pipeline ships it. 5v2 (metrics in `docs/training/maddpg-5v2-memory-es.csv`): 12.3
+  minutes; the probe's zigzag went 68 % at generation 0 to 86 % at 42 and 83-85 % after,
+  its threat capture time 61.6 s at 0 and 59.5-62.4 s throughout; best probe generation
+  42. On the evaluation seeds: the frozen table 98.3 % and 62.2 s against 98.8 % and
+  61.3 s, within the bar (0.5 point, 0.9 s); zigzag 65.5 % -> 76.5 % on the point mass,
+  49.5 % -> 60.5 % randomized, 11.5 % -> 32.0 % multirotor; straight and hover faster
+  (71.5 -> 62.0 s, 54.6 -> 45.1 s); the multirotor threat evader 42.0 % -> 52.0 %; the
+  randomized one 85.5 % -> 82.0 %, and one pursuer lost at 10 s 39.5 % -> 36.0 %, lower in
+  every column of "When the pursuer is lost" (lost from 0, 30 and 50 s: 26.5, 73.0 and
+  94.5 % -> 24.0, 66.0 and 89.5 %): as for the BRNN, the zigzag gain costs team-loss
+  captures. The learned evader on 3v1-triangle: 5.3 % -> 6.9 %. 3v1-triangle (metrics in
+  `docs/training/maddpg-3v1-triangle-memory-es.csv`): 8.5 minutes; the probe's zigzag 73 %
+  -> 80 % (from generation 162), threat 99 % at 31.7-32.7 s; best probe generation 168. On
+  the evaluation seeds: the frozen table 99.6 % and 32.3 s against 99.3 % and 31.8 s,
+  within the bar; zigzag 69.5 % -> 77.0 % on the point mass, 49.0 % -> 61.5 % randomized,
+  0.0 % -> 6.0 % multirotor; the multirotor threat evader 36.0 % -> 67.5 %, randomized
+  91.0 % -> 94.5 %; team loss 15.0 % -> 14.5 %. The BRNN stays ahead of MADDPG on every
+  frozen table and in every cell of the 5v2 and 3v1-triangle matrices (more successes, or
+  as many and faster; on 3v1-triangle's straight and hover by 0.3-0.6 s on the point mass
+  and randomized dynamics).
 """
 
 
