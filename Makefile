@@ -10,7 +10,8 @@ ENGAGE_ARGS ?=
 # runs it in one process.
 TEST_WORKERS ?= 2
 
-.PHONY: install engage mosquitto chromium test test-fast lint calibration results robustness clean
+.PHONY: install engage mosquitto chromium test test-fast lint calibration results tables robustness \
+	learned-evader check-results clean
 
 install: $(STAMP)
 
@@ -55,18 +56,37 @@ calibration: install
 	$(VENV)/bin/swarmctl eval --scenario all --policy heuristic,intercept --episodes 1000 \
 	  --seed 0 --markdown docs/calibration-table.md
 
-# RESULTS.md and its figures (1000 episodes per policy and scenario, the shipped checkpoints).
-results: install
+# The results' targets write the same RESULTS.md: never in parallel (make -j).
+.NOTPARALLEL:
+
+# RESULTS.md whole, from the shipped checkpoints: the paper's tables and figures, the
+# robustness matrix and transfer table, team loss by time and the learned evader, then a
+# check that every saved row flew the checkpoints shipped now. About two hours of this 2-core
+# machine, most of it the matrix; each part has its own target below.
+results: tables robustness learned-evader
+	$(PY) scripts/check_results.py
+
+# The paper's Tables 2-4 and the figures (1000 episodes per policy and scenario, seed 0).
+tables: install
 	$(PY) scripts/make_results.py
 
 # The robustness matrix and the team-size transfer table (issue 12; docs/results/robustness.md
-# and docs/results/robustness/*.json), then RESULTS.md reassembled around them. Its own
-# target: it took 80 minutes of wall time here (200 episodes per cell, a shared 2-core machine).
-# The team-loss-by-time table (docs/results/team-loss.md) comes with it: a few minutes more.
+# and docs/results/robustness/*.json), then RESULTS.md reassembled around them: 200 episodes
+# per cell, about 105 minutes of worker time on this 2-core machine (two workers). The
+# team-loss-by-time table (docs/results/team-loss.md) comes with it: a minute more.
 robustness: install
 	$(PY) scripts/robustness.py
 	$(PY) scripts/team_loss_results.py
 	$(PY) scripts/make_results.py --assemble
+
+# Every pursuer against the threat evader, the dash and the shipped learned evaders.
+learned-evader: install
+	$(PY) scripts/learned_evader_results.py
+	$(PY) scripts/make_results.py --assemble
+
+# Whether every saved table is the shipped checkpoints' (flies nothing: seconds).
+check-results: install
+	$(PY) scripts/check_results.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -15,6 +15,7 @@ hold the critic, the target networks and the optimiser state; shipped ones the a
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import struct
@@ -54,6 +55,9 @@ class Checkpoint:
     meta: dict[str, Any]
     tensors: dict[str, torch.Tensor]
     source: str
+    #: sha256 of the file's bytes (the id the control plane gives a policy; results record
+    #: it as the checkpoint they were flown with); empty for one built in memory
+    sha256: str = ""
 
     def group(self, prefix: str) -> dict[str, torch.Tensor]:
         """The tensors under ``prefix.`` with the prefix removed (a module's state dict)."""
@@ -158,4 +162,6 @@ def read_checkpoint(src: str | Path | bytes, *, source: str | None = None) -> Ch
             )
         if not bool(torch.isfinite(t).all()):
             raise CheckpointNonFinite(name, key)
-    return Checkpoint(meta=meta, tensors=tensors, source=name)
+    return Checkpoint(
+        meta=meta, tensors=tensors, source=name, sha256=hashlib.sha256(data).hexdigest()
+    )

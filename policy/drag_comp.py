@@ -78,6 +78,7 @@ class DragCompensated:
             raise ValueError(f"{inner.name} cancels drag itself; drag-ff would add it twice")
         self.inner = inner
         self.name = inner.name + DRAG_FF_SUFFIX
+        self.sha256: str | None = getattr(inner, "sha256", None)  # the checkpoint it flies
         self.comp = DragCompensator(limits_of(scenario.pursuer))
         self.drag = self.comp.observer  # it cancels drag itself now: never wrapped twice
 

@@ -92,6 +92,8 @@ class LearnedEvader:
         self.meta = meta
         self.source = ckpt.source
         self.name = name or f"learned:{Path(ckpt.source).name}"
+        #: the checkpoint file's sha256 (None: built in memory), what results record
+        self.sha256: str | None = ckpt.sha256 or None
         if meta.get("algo") != EVADER_ALGO:
             raise CheckpointIncompatible(
                 ckpt.source,

@@ -85,6 +85,10 @@ class EvalResult:
     evader: str = "threat"
     dynamics: str = "pointmass"
     team_loss: str | None = None
+    #: sha256 of the checkpoint files flown (None: a scripted pursuer or evader), so that
+    #: a saved table says which shipped checkpoint it came from
+    checkpoint_sha256: str | None = None
+    evader_sha256: str | None = None
     capture_times_s: list[float] = field(default_factory=list, repr=False)
 
     def to_json(self) -> dict[str, object]:
@@ -288,6 +292,8 @@ def evaluate(
                     dynamics if dynamics != "pointmass" or randomization is None else "randomized"
                 ),
                 team_loss=None if team_loss is None else team_loss.label,
+                checkpoint_sha256=getattr(policy, "sha256", None),
+                evader_sha256=None if evader is None else evader.sha256,
                 capture_times_s=ct,
             )
         )

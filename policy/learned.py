@@ -60,6 +60,8 @@ class LearnedPolicy:
         self.meta = meta
         self.algo = str(meta["algo"])
         self.name = name or f"{self.algo}:{Path(ckpt.source).name}"
+        #: the checkpoint file's sha256 (None: built in memory), what results record
+        self.sha256: str | None = ckpt.sha256 or None
         try:
             self.spec = ObsSpec.from_meta(meta["observation"])
             arch = meta["architecture"]

@@ -3,7 +3,9 @@
 One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
 
 - Tables 2-4: every policy (rule-based, intercept, MADDPG, BRNN) on the same 1000
-  seeded episodes per scenario through ``policy.evaluate``, the paper's figures beside.
+  seeded episodes per scenario through ``policy.evaluate``, the paper's figures beside;
+  ``docs/results/<scenario>.json`` keeps the rows (with each checkpoint's sha256:
+  ``scripts/check_results.py`` says whether a saved table is the shipped checkpoints').
 - Training curves (paper Figs. 7, 9, 11): from ``docs/training/<algo>-<scenario>.csv``
   (and ``<algo>-<scenario>-es.csv`` for an evolution-strategies stage), the metrics of
   the runs that produced the shipped checkpoints.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -504,8 +507,9 @@ def trajectory(name: str, seed: int) -> Path | None:
     return out
 
 
-def scenario_section(name: str, episodes: int, seed: int) -> str:
-    """Evaluate every policy on ``name`` and render its section (table, targets, figures)."""
+def scenario_section(name: str, episodes: int, seed: int) -> tuple[str, list[dict[str, object]]]:
+    """Evaluate every policy on ``name``: its section (table, targets, figures) and the
+    rows it was rendered from (each with the checkpoint's sha256, for check_results.py)."""
     sc = load_scenario(name)
     pols = []
     for spec in POLICIES:
@@ -532,7 +536,7 @@ def scenario_section(name: str, episodes: int, seed: int) -> str:
     for path in (curves(name), trajectory(name, seed)):
         if path is not None:
             lines += [f"![{path.stem}](docs/figures/{path.name})", ""]
-    return "\n".join(lines)
+    return "\n".join(lines), [r.to_json() for r in res]
 
 
 def main() -> None:
@@ -549,20 +553,24 @@ def main() -> None:
     names = builtin_scenarios()
     todo = [] if args.assemble else (args.scenario or names)
     for name in todo:
-        (SECTIONS / f"{name}.md").write_text(
-            scenario_section(name, args.episodes, args.seed), encoding="utf-8"
-        )
+        section, rows = scenario_section(name, args.episodes, args.seed)
+        (SECTIONS / f"{name}.md").write_text(section, encoding="utf-8")
+        record = {"scenario": name, "episodes": args.episodes, "seed": args.seed, "rows": rows}
+        (SECTIONS / f"{name}.json").write_text(json.dumps(record, indent=1) + "\n", "utf-8")
         print(f"{name}: done", flush=True)
     lines = [
         "# Results",
         "",
-        "Regenerate everything: `.venv/bin/python scripts/make_results.py` (1000 episodes "
-        "per policy and scenario, evaluation seed 0, every policy on the same episodes "
-        "through `policy.evaluate`; one scenario: `--scenario NAME`). The paper's figures "
-        "are beside ours; `t / heuristic` is the mean capture time over the rule-based "
-        "pursuer's; `intercept` is the scripted lead-pursuit reference. The robustness "
-        "matrix and the team-size transfer table are flown by `make robustness` "
-        "(`scripts/robustness.py`, its own target: it is long) and put in here by either.",
+        "Regenerate everything: `make results` (about two hours here, most of it the "
+        "robustness matrix; it ends with `scripts/check_results.py`, `make check-results`, "
+        "which says whether every saved table flew the checkpoints shipped now). The "
+        "paper's tables alone: `make tables` (`.venv/bin/python scripts/make_results.py`: "
+        "1000 episodes per policy and scenario, evaluation seed 0, every policy on the same "
+        "episodes through `policy.evaluate`; one scenario: `--scenario NAME`). The paper's "
+        "figures are beside ours; `t / heuristic` is the mean capture time over the "
+        "rule-based pursuer's; `intercept` is the scripted lead-pursuit reference. The "
+        "robustness matrix and the team-size transfer table are flown by `make robustness` "
+        "(`scripts/robustness.py`) and put in here by either.",
         "",
     ]
     for name in names:

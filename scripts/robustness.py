@@ -1,9 +1,9 @@
 """The robustness matrix and the team-size transfer table of RESULTS.md.
 
 ``make robustness`` (``.venv/bin/python scripts/robustness.py``) flies them from the shipped
-checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_results.py``
-(``make results``) puts into RESULTS.md. Each part's figures are kept in
-``docs/results/robustness/<part>.json``, so one part can be re-run alone
+checkpoints and writes ``docs/results/robustness.md``, which ``scripts/make_results.py
+--assemble`` puts into RESULTS.md (``make results`` flies every table). Each part's figures
+are kept in ``docs/results/robustness/<part>.json``, so one part can be re-run alone
 (``--part 5v2``), one policy's rows re-flown beside the saved others (``--policy brnn``,
 after a new checkpoint ships; one kind of column alone, ``--column team-loss``, after a
 change to what it flies: every policy flies its own episodes of the same seeds, so a row
@@ -279,8 +279,8 @@ def render() -> str:
         _missing(),
         "",
         "Regenerate: `make robustness` (`.venv/bin/python scripts/robustness.py`; one part: "
-        "`--part 5v2`), then `make results` puts this page into RESULTS.md. It is its own "
-        f"target because it is long: {cpu / 60:.0f} minutes of worker wall time in all on this "
+        "`--part 5v2`), which puts this page into RESULTS.md; `make results` flies it with "
+        f"every other table. It is long: {cpu / 60:.0f} minutes of worker time in all on this "
         "2-core machine (shared with other jobs).",
         "",
     ]
