@@ -78,6 +78,8 @@ def test_eval_command_flies_the_options() -> None:
         ),
         (("--team-loss", "one@10"), "--team-loss: team loss 'one@10': expected K@S"),
         (("--team-loss", "2@10"), "team loss of 2 leaves 1 of 3v1-fan's 3 pursuers"),
+        (("--device", "tpu"), "--device 'tpu': expected cpu or cuda (cuda:N)"),
+        (("--device", "meta"), "--device 'meta': expected cpu or cuda (cuda:N)"),
     ],
 )
 def test_eval_command_refuses_bad_options_by_name(args: tuple[str, ...], message: str) -> None:
@@ -89,3 +91,20 @@ def test_eval_command_refuses_bad_options_by_name(args: tuple[str, ...], message
     argv = ["eval", "--episodes", "4", "--scenario", "3v1-fan", "--policy", "heuristic", *args]
     r = CliRunner().invoke(app, argv, env={"COLUMNS": "200"})
     assert r.exit_code == 2 and message in _flat(r.output), r.output
+
+
+@pytest.mark.skipif(
+    __import__("torch").cuda.is_available(), reason="this machine has a CUDA device"
+)
+@pytest.mark.parametrize("command", ["eval", "train"])
+def test_cuda_without_a_cuda_device_is_refused_before_any_work(command: str) -> None:
+    """Not a traceback from the world's generator: what is missing, and which torch."""
+    from typer.testing import CliRunner
+
+    from swarmctl.cli import app
+
+    rest = ["--policy", "heuristic", "--episodes", "4"] if command == "eval" else ["--out", "x"]
+    argv = [command, "--scenario", "3v1-fan", *rest, "--device", "cuda"]
+    r = CliRunner().invoke(app, argv, env={"COLUMNS": "200"})
+    assert r.exit_code == 2, r.output
+    assert "--device cuda: no CUDA device is available on this machine (torch" in _flat(r.output)

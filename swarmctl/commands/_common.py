@@ -28,6 +28,27 @@ def fail(message: str, code: int = 2) -> NoReturn:
     raise typer.Exit(code)
 
 
+DEVICE_HELP = "torch device: cpu, or cuda (cuda:N) where a CUDA GPU and a CUDA build of torch are."
+
+
+def device_or_exit(device: str) -> str:
+    """``--device`` checked before any work: a device torch names and this machine has."""
+    import torch
+
+    try:
+        kind = torch.device(device).type
+    except RuntimeError:
+        fail(f"--device {device!r}: expected cpu or cuda (cuda:N)")
+    if kind not in ("cpu", "cuda"):
+        fail(f"--device {device!r}: expected cpu or cuda (cuda:N)")
+    if kind == "cuda" and not torch.cuda.is_available():
+        fail(
+            f"--device {device}: no CUDA device is available on this machine "
+            f"(torch {torch.__version__}, built with CUDA {torch.version.cuda or 'none'})"
+        )
+    return device
+
+
 def scenario_or_exit(name_or_path: str) -> Scenario:
     try:
         return load_scenario(name_or_path)

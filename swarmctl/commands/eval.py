@@ -10,9 +10,11 @@ from rich.console import Console
 from rich.table import Table
 
 from swarmctl.commands._common import (
+    DEVICE_HELP,
     RAY_HELP,
     SCENARIO_HELP,
     WORKERS_HELP,
+    device_or_exit,
     executor_or_exit,
     fail,
     scenarios_or_exit,
@@ -64,7 +66,7 @@ def eval_cmd(
     ),
     episodes: int = typer.Option(1000, "--episodes", "-n", min=1, help="Episodes per policy."),
     seed: int = typer.Option(0, "--seed", help="Seed of the evaluation episodes."),
-    device: str = typer.Option("cpu", "--device", help="torch device (cpu or cuda)."),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     as_json: bool = typer.Option(False, "--json", help="One JSON object per scenario and policy."),
     markdown: Path | None = typer.Option(
         None, "--markdown", help="Also write the table as Markdown to this file."
@@ -128,6 +130,7 @@ def eval_cmd(
     from swarmcore.randomization import RandomizationConfig
     from swarmcore.team_loss import check_team_loss, parse_team_loss
 
+    device_or_exit(device)
     if evader is not None and evader not in EVADERS:
         fail(f"--evader {evader!r}: unknown evader; expected one of {', '.join(EVADERS)}")
     if evader_checkpoint is not None and evader not in (None, LEARNED_EVADER):

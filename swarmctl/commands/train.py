@@ -8,7 +8,9 @@ from pathlib import Path
 import typer
 
 from swarmctl.commands._common import (
+    DEVICE_HELP,
     SCENARIO_HELP,
+    device_or_exit,
     fail,
     invalid_options,
     scenario_or_exit,
@@ -21,7 +23,7 @@ def train_cmd(
     algo: str = typer.Option("brnn", "--algo", help="brnn (the paper's method) or maddpg"),
     out: Path = typer.Option(..., "--out", help="Run directory: metrics.csv and checkpoints."),
     seed: int = typer.Option(0, "--seed"),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda"),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     budget: float | None = typer.Option(None, "--budget", help="Wall-clock budget in minutes."),
     episodes: int | None = typer.Option(None, "--episodes", help="Budget in training episodes."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out."),
@@ -43,7 +45,6 @@ def train_cmd(
     Phases: demonstrations + behaviour cloning, critic warm-up, DDPG. Give a budget with
     --budget (minutes) or --episodes; --resume continues a run from OUT/resume.safetensors.
     """
-    import torch
     from pydantic import ValidationError
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -55,8 +56,7 @@ def train_cmd(
 
     if algo not in ("brnn", "maddpg"):
         fail(f"--algo must be brnn or maddpg, got {algo!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        fail("--device cuda: no CUDA device is available on this machine")
+    device_or_exit(device)
     sc = scenario_or_exit(scenario)
     overrides: dict[str, object] = toml_options_or_exit(config)
     if lr is not None:
