@@ -61,8 +61,8 @@ calibration: install
 
 # RESULTS.md whole, from the shipped checkpoints: the paper's tables and figures, the
 # robustness matrix and transfer table, team loss by time and the learned evader, then a
-# check that every saved row flew the checkpoints shipped now. About two hours of this 2-core
-# machine, most of it the matrix; each part has its own target below.
+# check that every saved row flew the checkpoints shipped now. 950 s (16 minutes) of this
+# 2-core machine, the matrix 9.3 of them (BENCHMARKS); each part has its own target below.
 results: tables robustness learned-evader
 	$(PY) scripts/check_results.py
 
@@ -72,8 +72,8 @@ tables: install
 
 # The robustness matrix and the team-size transfer table (issue 12; docs/results/robustness.md
 # and docs/results/robustness/*.json), then RESULTS.md reassembled around them: 200 episodes
-# per cell, about 105 minutes of worker time on this 2-core machine (two workers). The
-# team-loss-by-time table (docs/results/team-loss.md) comes with it: a minute more.
+# per cell, 18 minutes of worker time, 9.3 of wall with two workers here. The team-loss-by-time
+# table (docs/results/team-loss.md) comes with it: about two minutes more.
 robustness: install
 	$(PY) scripts/robustness.py
 	$(PY) scripts/team_loss_results.py

@@ -319,7 +319,7 @@ METHOD = """## How the learned policies were trained
   and 30.6 s (30.5-30.8) against 100.0 % and 30.4 s, within the bar; zigzag 68.0 % ->
   81.5 % (76-86) on the point mass, 58.5 % -> 68.5 % randomized, 19.5 % -> 43.0 %
   multirotor (60.0 % -> 66.5 % with drag feed-forward); the multirotor threat evader 82.0 %
-  -> 95.5 % (with drag feed-forward 100.0 % and 32.1 s -> 99.5 % and 36.7 s); team loss
+  -> 95.5 % (with drag feed-forward 100.0 % and 32.1 s -> 99.5 % and 36.6 s); team loss
   18.0 % -> 16.5 % on the point mass (26.0 % -> 12.0 % multirotor with drag feed-forward);
   the learned evader 5.5 % -> 9.3 %, the dash 7.6 % -> 11.8 %.
 - The same velocity-memory stages for MADDPG (issue 12), **shipped** as
@@ -561,9 +561,10 @@ def main() -> None:
     lines = [
         "# Results",
         "",
-        "Regenerate everything: `make results` (about two hours here, most of it the "
-        "robustness matrix; it ends with `scripts/check_results.py`, `make check-results`, "
-        "which says whether every saved table flew the checkpoints shipped now). The "
+        "Regenerate everything: `make results` (16 minutes on this 2-core machine, 9 of "
+        "them the robustness matrix; it ends with `scripts/check_results.py`, `make "
+        "check-results`, which says whether every saved table flew the checkpoints shipped "
+        "now). The "
         "paper's tables alone: `make tables` (`.venv/bin/python scripts/make_results.py`: "
         "1000 episodes per policy and scenario, evaluation seed 0, every policy on the same "
         "episodes through `policy.evaluate`; one scenario: `--scenario NAME`). The paper's "

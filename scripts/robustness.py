@@ -198,7 +198,9 @@ def fly(
                         for r in old["rows"]
                         if r["cell"] not in mine or _policy_of(r) not in policies
                     ]
-                done.append((old["cpu_s"], kept))
+                # The kept rows' share of the part's worker time is not known: a part
+                # re-flown in part records none (it once added the whole old figure).
+                done.append((0.0, kept))
                 fs = [None, *fs]  # type: ignore[list-item]
             for f in fs:
                 if f is None:
@@ -215,12 +217,13 @@ def fly(
                     >= {(c, p) for c in range(len(CELLS)) for p in POLICIES}
                     if part != "transfer"
                     else len(done) == len(fs),
-                    "cpu_s": round(sum(w for w, _ in done), 1),
+                    "cpu_s": None if partial else round(sum(w for w, _ in done), 1),
                     "rows": [r for _, rows in done for r in rows],
                 }
                 path = PARTS / f"{part}.json"
                 path.write_text(json.dumps(out, indent=1) + "\n", encoding="utf-8")
-            print(f"{part}: {out['cpu_s']:.0f} s of worker time, wrote {path}", flush=True)
+            flown_s = sum(w for w, _ in done)
+            print(f"{part}: {flown_s:.0f} s of worker time this run, wrote {path}", flush=True)
     print(f"flown in {time.perf_counter() - t0:.0f} s wall with {jobs} workers", flush=True)
 
 
@@ -259,7 +262,8 @@ def render() -> str:
     names = builtin_scenarios()
     data = {n: _load(n) for n in [*names, "transfer"]}
     flown = [d for d in data.values() if d is not None]
-    cpu = sum(d["cpu_s"] for d in flown)
+    cpus = [d["cpu_s"] for d in flown]
+    cpu = None if None in cpus else sum(cpus)
     eps = sorted({d["episodes"] for d in flown})
     lines = [
         "## Robustness: evaders, dynamics, team loss",
@@ -280,8 +284,12 @@ def render() -> str:
         "",
         "Regenerate: `make robustness` (`.venv/bin/python scripts/robustness.py`; one part: "
         "`--part 5v2`), which puts this page into RESULTS.md; `make results` flies it with "
-        f"every other table. It is long: {cpu / 60:.0f} minutes of worker time in all on this "
-        "2-core machine (shared with other jobs).",
+        "every other table. "
+        + (
+            "Some parts were last re-flown in part, so no worker time is recorded."
+            if cpu is None
+            else f"Flown in {cpu / 60:.0f} minutes of worker time in all on this 2-core machine."
+        ),
         "",
     ]
     verdicts = []

@@ -1,7 +1,8 @@
 """scripts/check_results.py: every saved table flew the checkpoints shipped now.
 
 A row of a learned policy records its checkpoint's sha256 (``policy.evaluate``); the
-script compares the saved rows with the shipped files, flying nothing.
+script compares the saved rows with the shipped files, flying nothing. The last test is
+the repository's own: a checkpoint shipped without re-flying the tables fails it.
 """
 
 from __future__ import annotations
@@ -87,3 +88,8 @@ def test_the_parts_and_their_sources(tmp_path: Path) -> None:
     assert check_results.check(tmp_path) == []
     assert check_results.algo_of({"policy": "brnn+drag-ff"}) == "brnn"
     assert check_results.algo_of({"policy": "intercept"}) is None
+
+
+def test_every_saved_table_flew_the_shipped_checkpoints() -> None:
+    """RESULTS.md's parts are the checkpoints shipped now (re-fly what this names)."""
+    assert check_results.main([]) == 0, "\n".join(check_results.check())

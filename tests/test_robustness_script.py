@@ -62,6 +62,10 @@ def test_one_policy_is_reflown_beside_the_saved_rows(robustness, tmp_path: Path)
     brnn = [r for r in again["rows"] if r["policy"].startswith("brnn")]
     assert [r["policy"] for r in brnn] == ["brnn (3v1-fan)", "brnn (5v2)", "brnn (5v2)"]
     assert again["complete"]
+    # A whole part records its worker time; one re-flown in part none (the kept rows'
+    # share is not known: it used to add the whole old figure to the new one).
+    assert first["cpu_s"] > 0 and again["cpu_s"] is None
+    assert "no worker time is recorded" in robustness.render()
     # Re-flying some rows needs saved figures of the same episodes and seed.
     with pytest.raises(SystemExit, match="4 episodes and seed 5"):
         robustness.fly(["transfer"], 4, 5, 1, policies=("heuristic",))
