@@ -73,10 +73,12 @@ tables: install
 # The robustness matrix and the team-size transfer table (issue 12; docs/results/robustness.md
 # and docs/results/robustness/*.json), then RESULTS.md reassembled around them: 200 episodes
 # per cell, 18 minutes of worker time, 9.3 of wall with two workers here. The team-loss-by-time
-# table (docs/results/team-loss.md) comes with it: about two minutes more.
+# table (docs/results/team-loss.md) comes with it: about two minutes more, and the reach
+# bound beside the matrix's scripted evaders (docs/results/reach-bound.md): about one.
 robustness: install
 	$(PY) scripts/robustness.py
 	$(PY) scripts/team_loss_results.py
+	$(PY) scripts/reach_bound.py
 	$(PY) scripts/make_results.py --assemble
 
 # Every pursuer against the threat evader, the dash and the shipped learned evaders.

@@ -15,6 +15,8 @@ One command from a clean clone: ``.venv/bin/python scripts/make_results.py``.
   ``scripts/team_loss_results.py``, put in as it is.
 - The learned evader against every pursuer: ``docs/results/learned-evader.md``, written by
   ``scripts/learned_evader_results.py``, put in as it is.
+- The reach bound (how often any pursuer could catch an evader that ignores it):
+  ``docs/results/reach-bound.md``, written by ``scripts/reach_bound.py``, put in as it is.
 - 3D trajectories (paper Figs. 8, 10, 12): episode 0 of the evaluation seeds flown by
   the shipped BRNN checkpoint, in 3D and the XY, XZ and YZ projections.
 """
@@ -598,6 +600,13 @@ def main() -> None:
         learned.read_text(encoding="utf-8")
         if learned.exists()
         else "## The learned evader\n\nNot flown yet: `scripts/learned_evader_results.py`.\n"
+    )
+    bound = SECTIONS / "reach-bound.md"  # scripts/reach_bound.py
+    lines.append(
+        bound.read_text(encoding="utf-8")
+        if bound.exists()
+        else "## How often could any pursuer catch them?\n\nNot flown yet: "
+        "`scripts/reach_bound.py`.\n"
     )
     lines.append(METHOD)
     sens = ROOT / "docs" / "sensitivity.md"

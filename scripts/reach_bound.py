@@ -1,0 +1,191 @@
+"""How often could any pursuer catch an evader that ignores it? An upper bound (issue 12).
+
+    .venv/bin/python scripts/reach_bound.py       # the table: docs/results/reach-bound.md
+    .venv/bin/python scripts/reach_bound.py --scenario 5v2 --evader zigzag --policy brnn
+
+The scripted evaders ``straight``, ``hover`` and ``zigzag`` (and the dash, zigzag at 0
+degrees) ignore the pursuers, so each episode's evader course is fixed by its seed alone
+(the world draws its noise for the whole batch at every step, whatever the pursuers do).
+This flies those courses with the capture and escape rules switched off, then asks of
+every evader whether ``capture.count`` pursuers could be within ``capture.radius_m`` of
+it at some step before it crosses the arena's rim (or the time limit), when a pursuer
+can be at most ``v t`` from where it started: the point mass caps its speed at
+``v_max_m_s`` (``v`` is the larger of that and the fastest pursuer step measured in this
+flight). An episode counts as catchable when every evader is. Anything the bound
+ignores (acceleration and turn limits, the initial velocity, the altitude band, sharing
+pursuers between evaders, catching both before the first escape) only makes capture
+harder, so no policy can capture more often than the bound on the same episodes: a
+target above it is out of the frozen geometry's reach.
+
+The episodes are the evaluation's (``policy.evaluate`` flies ``--episodes`` up to 2048
+in one world of seed ``--seed``), so the bound stands beside the robustness matrix's
+cells (200 episodes, seed 0, the point mass). Without ``--scenario`` / ``--evader`` it
+writes that table, every built-in against every evader above, as a section of
+RESULTS.md (``docs/results/reach-bound.md``, put in by ``make_results.py --assemble``);
+``--policy P`` prints P's success on the same episodes beside the bound instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from policy.evaluate import evaluate  # noqa: E402
+from policy.heuristic import HeuristicPursuer  # noqa: E402
+from policy.registry import PolicySpecError, resolve_policy  # noqa: E402
+from swarmcore import builtin_scenarios, load_scenario  # noqa: E402
+from swarmcore.errors import ScenarioError  # noqa: E402
+from swarmcore.evader import with_evader  # noqa: E402
+from swarmcore.scenario import Scenario  # noqa: E402
+from swarmcore.world import BatchedWorld  # noqa: E402
+
+#: The evaders whose course does not depend on the pursuers.
+OPEN_LOOP = ("straight", "hover", "zigzag", "dash")
+OUT = ROOT / "docs" / "results" / "reach-bound.md"
+#: Issue 12's target against every scripted evader.
+TARGET = 0.95
+
+
+def evader_scenario(scenario: Scenario, evader: str) -> Scenario:
+    """``scenario`` with ``evader`` (the dash: the zigzag evader at 0 degrees)."""
+    if evader not in OPEN_LOOP:
+        raise ValueError(f"evader {evader!r} reacts to the pursuers; expected one of {OPEN_LOOP}")
+    if evader != "dash":
+        return with_evader(scenario, evader)
+    data = with_evader(scenario, "zigzag").model_dump()
+    data["evader"]["zigzag_angle_deg"] = 0.0
+    return Scenario.model_validate(data)
+
+
+def catchable(scenario: Scenario, episodes: int, seed: int) -> torch.Tensor:
+    """Per episode ``(B,)``: could every evader be caught, by the reach bound?"""
+    sc = scenario
+    world = BatchedWorld(sc, episodes, seed=seed)
+    # The same world with no capture and no escape: the evaders fly their whole course.
+    world.scenario = sc.model_copy(
+        update={
+            "capture": sc.capture.model_copy(update={"radius_m": -1.0}),
+            "arena": sc.arena.model_copy(update={"radius_m": math.inf}),
+        }
+    )
+    pursuer = HeuristicPursuer(sc)
+    p0 = world.p_pos.clone()  # (B, Np, 3)
+    k = sc.capture.count
+    n_e = sc.n_evaders
+    escaped = torch.zeros(episodes, n_e, dtype=torch.bool)
+    caught = torch.zeros(episodes, n_e, dtype=torch.bool)
+    v = sc.pursuer.v_max_m_s
+    with torch.inference_mode():
+        for step in range(1, sc.timing.max_steps + 1):
+            before = world.p_pos.clone()
+            world.step(pursuer.act(world.team_state()))
+            v = max(v, float((world.p_pos - before).norm(dim=-1).max()) / sc.timing.dt_s)
+            t = step * sc.timing.dt_s
+            d = torch.linalg.vector_norm(world.e_pos.unsqueeze(2) - p0.unsqueeze(1), dim=-1)
+            kth = d.topk(k, dim=-1, largest=False).values[..., -1]  # (B, Ne)
+            reach = kth - sc.capture.radius_m <= v * t
+            caught |= reach & ~escaped
+            escaped |= world.e_pos[..., :2].norm(dim=-1) > sc.arena.radius_m
+    return caught.all(dim=1)
+
+
+def section(episodes: int, seed: int) -> str:
+    """The RESULTS.md section: the bound of every built-in against every open-loop evader."""
+    t0 = time.perf_counter()
+    names = builtin_scenarios()
+    cells = {
+        (n, e): catchable(evader_scenario(load_scenario(n), e), episodes, seed).float().mean()
+        for n in names
+        for e in OPEN_LOOP
+    }
+    rows = [
+        f"| {n} | " + " | ".join(f"{100 * float(cells[n, e]):.1f} %" for e in OPEN_LOOP) + " |"
+        for n in names
+    ]
+    below = [f"{n} {e}" for (n, e), b in cells.items() if e != "dash" and float(b) < TARGET]
+    verdict = (
+        "Against the scripted evaders the 95 % target is above the bound in: "
+        + ", ".join(below)
+        + ": out of reach there for any policy."
+        if below
+        else "The bound is above the 95 % target against every scripted evader in every "
+        "scenario: the geometry does not rule the target out anywhere, so what is missing "
+        "below it is the policies' (the matrix's cells); where the bound is near 95 % the "
+        "target asks for nearly a clairvoyant pursuer."
+    )
+    return "\n".join(
+        [
+            "## How often could any pursuer catch them? (the reach bound)",
+            "",
+            f"{episodes} episodes per cell, seed {seed}, point mass: the robustness matrix's "
+            "episodes. The evaders here ignore the pursuers, so each episode's course is "
+            "fixed by its seed; a cell is the share of episodes in which every evader has, "
+            "at some step before it crosses the rim or the time runs out, `capture.count` "
+            "pursuers whose start lies within the capture radius plus the top speed times "
+            "the time (`scripts/reach_bound.py`). Everything it ignores (acceleration, "
+            "turns, the initial velocity, one pursuer for two evaders, the episode ending "
+            "at the first escape) only makes capture harder: no policy captures more often "
+            "on these episodes. The dash is the zigzag evader at 0 degrees (the learned "
+            "evader's section).",
+            "",
+            "| scenario | " + " | ".join(OPEN_LOOP) + " |",
+            "|---|" + "---:|" * len(OPEN_LOOP),
+            *rows,
+            "",
+            verdict + f" Flown in {time.perf_counter() - t0:.0f} s.",
+            "",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", action="append", help="only these (printed, not saved)")
+    ap.add_argument("--evader", action="append", choices=OPEN_LOOP, help="only these")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy", help="print this policy's success on the same episodes too")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args(argv)
+    if not 1 <= args.episodes <= 2048:
+        ap.error(f"--episodes {args.episodes}: expected 1 to 2048 (one world, as evaluate flies)")
+    torch.set_num_threads(1)
+    if not (args.scenario or args.evader or args.policy):
+        args.out.write_text(section(args.episodes, args.seed), encoding="utf-8")
+        print(f"wrote {args.out}")
+        return 0
+    names = args.scenario or builtin_scenarios()
+    try:
+        scenarios = [load_scenario(n) for n in names]
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print("| scenario | evader | reach bound |" + (f" {args.policy} |" if args.policy else ""))
+    print("|---|---|---:|" + ("---:|" if args.policy else ""))
+    for name, base in zip(names, scenarios, strict=True):
+        for evader in args.evader or OPEN_LOOP:
+            sc = evader_scenario(base, evader)
+            bound = catchable(sc, args.episodes, args.seed).float().mean().item()
+            cell = f"| {name} | {evader} | {100 * bound:.1f} % |"
+            if args.policy:
+                try:
+                    pol = resolve_policy(args.policy, sc)
+                except PolicySpecError as exc:
+                    print(f"error: {exc}", file=sys.stderr)
+                    return 2
+                (r,) = evaluate(sc, [pol], episodes=args.episodes, seed=args.seed)
+                cell += f" {100 * r.success_rate:.1f} % |"
+            print(cell, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
