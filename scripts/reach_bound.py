@@ -19,10 +19,11 @@ target above it is out of the frozen geometry's reach.
 
 The episodes are the evaluation's (``policy.evaluate`` flies ``--episodes`` up to 2048
 in one world of seed ``--seed``), so the bound stands beside the robustness matrix's
-cells (200 episodes, seed 0, the point mass). Without ``--scenario`` / ``--evader`` it
-writes that table, every built-in against every evader above, as a section of
-RESULTS.md (``docs/results/reach-bound.md``, put in by ``make_results.py --assemble``);
-``--policy P`` prints P's success on the same episodes beside the bound instead.
+cells (200 episodes, seed 0, the point mass and the randomized dynamics). Without
+``--scenario`` / ``--evader`` it writes that table, every built-in against every evader
+above, as a section of RESULTS.md (``docs/results/reach-bound.md``, put in by
+``make_results.py --assemble``); ``--policy P`` prints P's success on the same episodes
+beside the bound instead.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from policy.registry import PolicySpecError, resolve_policy  # noqa: E402
 from swarmcore import builtin_scenarios, load_scenario  # noqa: E402
 from swarmcore.errors import ScenarioError  # noqa: E402
 from swarmcore.evader import with_evader  # noqa: E402
+from swarmcore.randomization import RandomizationConfig  # noqa: E402
 from swarmcore.scenario import Scenario  # noqa: E402
 from swarmcore.world import BatchedWorld  # noqa: E402
 
@@ -52,6 +54,11 @@ OPEN_LOOP = ("straight", "hover", "zigzag", "dash")
 OUT = ROOT / "docs" / "results" / "reach-bound.md"
 #: Issue 12's target against every scripted evader.
 TARGET = 0.95
+#: The section's dynamics: the robustness matrix's two point-mass worlds.
+DYNAMICS: dict[str, RandomizationConfig | None] = {
+    "point mass": None,
+    "randomized": RandomizationConfig(),
+}
 
 
 def evader_scenario(scenario: Scenario, evader: str) -> Scenario:
@@ -65,10 +72,15 @@ def evader_scenario(scenario: Scenario, evader: str) -> Scenario:
     return Scenario.model_validate(data)
 
 
-def catchable(scenario: Scenario, episodes: int, seed: int) -> torch.Tensor:
-    """Per episode ``(B,)``: could every evader be caught, by the reach bound?"""
+def catchable(
+    scenario: Scenario, episodes: int, seed: int, randomization: RandomizationConfig | None = None
+) -> torch.Tensor:
+    """Per episode ``(B,)``: could every evader be caught, by the reach bound?
+    ``randomization``: the randomized dynamics' world (each episode's pursuers then have
+    their own top speed, ``BatchedWorld.rz_v_max_m_s``; the evaders' course is still
+    theirs alone)."""
     sc = scenario
-    world = BatchedWorld(sc, episodes, seed=seed)
+    world = BatchedWorld(sc, episodes, seed=seed, randomization=randomization)
     # The same world with no capture and no escape: the evaders fly their whole course.
     world.scenario = sc.model_copy(
         update={
@@ -82,12 +94,17 @@ def catchable(scenario: Scenario, episodes: int, seed: int) -> torch.Tensor:
     n_e = sc.n_evaders
     escaped = torch.zeros(episodes, n_e, dtype=torch.bool)
     caught = torch.zeros(episodes, n_e, dtype=torch.bool)
-    v = sc.pursuer.v_max_m_s
+    # Each episode's top speed: the point mass's cap (the randomized draw), or faster if a
+    # pursuer step of this flight ever was (B, 1).
+    v = torch.full((episodes, 1), sc.pursuer.v_max_m_s, dtype=world.p_pos.dtype)
+    if randomization is not None:
+        v = world.rz_v_max_m_s.reshape(episodes, 1).clone()
     with torch.inference_mode():
         for step in range(1, sc.timing.max_steps + 1):
             before = world.p_pos.clone()
             world.step(pursuer.act(world.team_state()))
-            v = max(v, float((world.p_pos - before).norm(dim=-1).max()) / sc.timing.dt_s)
+            moved = (world.p_pos - before).norm(dim=-1).amax(dim=-1, keepdim=True)
+            v = torch.maximum(v, moved / sc.timing.dt_s)
             t = step * sc.timing.dt_s
             d = torch.linalg.vector_norm(world.e_pos.unsqueeze(2) - p0.unsqueeze(1), dim=-1)
             kth = d.topk(k, dim=-1, largest=False).values[..., -1]  # (B, Ne)
@@ -102,15 +119,23 @@ def section(episodes: int, seed: int) -> str:
     t0 = time.perf_counter()
     names = builtin_scenarios()
     cells = {
-        (n, e): catchable(evader_scenario(load_scenario(n), e), episodes, seed).float().mean()
+        (n, e, dyn): catchable(evader_scenario(load_scenario(n), e), episodes, seed, rz)
+        .float()
+        .mean()
+        for dyn, rz in DYNAMICS.items()
         for n in names
         for e in OPEN_LOOP
     }
     rows = [
-        f"| {n} | " + " | ".join(f"{100 * float(cells[n, e]):.1f} %" for e in OPEN_LOOP) + " |"
+        f"| {n}, {dyn} | "
+        + " | ".join(f"{100 * float(cells[n, e, dyn]):.1f} %" for e in OPEN_LOOP)
+        + " |"
+        for dyn in DYNAMICS
         for n in names
     ]
-    below = [f"{n} {e}" for (n, e), b in cells.items() if e != "dash" and float(b) < TARGET]
+    below = [
+        f"{n} {e} ({dyn})" for (n, e, dyn), b in cells.items() if e != "dash" and float(b) < TARGET
+    ]
     verdict = (
         "Against the scripted evaders the 95 % target is above the bound in: "
         + ", ".join(below)
@@ -125,8 +150,9 @@ def section(episodes: int, seed: int) -> str:
         [
             "## How often could any pursuer catch them? (the reach bound)",
             "",
-            f"{episodes} episodes per cell, seed {seed}, point mass: the robustness matrix's "
-            "episodes. The evaders here ignore the pursuers, so each episode's course is "
+            f"{episodes} episodes per cell, seed {seed}, the point mass and the randomized "
+            "dynamics (each episode's pursuers at their own top speed): the robustness "
+            "matrix's episodes. The evaders here ignore the pursuers, so each episode's course is "
             "fixed by its seed; a cell is the share of episodes in which every evader has, "
             "at some step before it crosses the rim or the time runs out, `capture.count` "
             "pursuers whose start lies within the capture radius plus the top speed times "
@@ -153,12 +179,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", help="print this policy's success on the same episodes too")
+    ap.add_argument(
+        "--dynamics", choices=("pointmass", "randomized"), default="pointmass", help="the world"
+    )
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     if not 1 <= args.episodes <= 2048:
         ap.error(f"--episodes {args.episodes}: expected 1 to 2048 (one world, as evaluate flies)")
     torch.set_num_threads(1)
-    if not (args.scenario or args.evader or args.policy):
+    if not (args.scenario or args.evader or args.policy or args.dynamics != "pointmass"):
         args.out.write_text(section(args.episodes, args.seed), encoding="utf-8")
         print(f"wrote {args.out}")
         return 0
@@ -173,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, base in zip(names, scenarios, strict=True):
         for evader in args.evader or OPEN_LOOP:
             sc = evader_scenario(base, evader)
-            bound = catchable(sc, args.episodes, args.seed).float().mean().item()
+            rz = RandomizationConfig() if args.dynamics == "randomized" else None
+            bound = catchable(sc, args.episodes, args.seed, rz).float().mean().item()
             cell = f"| {name} | {evader} | {100 * bound:.1f} % |"
             if args.policy:
                 try:
@@ -181,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
                 except PolicySpecError as exc:
                     print(f"error: {exc}", file=sys.stderr)
                     return 2
-                (r,) = evaluate(sc, [pol], episodes=args.episodes, seed=args.seed)
+                (r,) = evaluate(sc, [pol], episodes=args.episodes, seed=args.seed, randomization=rz)
                 cell += f" {100 * r.success_rate:.1f} % |"
             print(cell, flush=True)
     return 0

@@ -15,6 +15,7 @@ from conftest import load_script
 
 from policy.heuristic import HeuristicPursuer, InterceptPursuer
 from swarmcore import load_scenario
+from swarmcore.randomization import RandomizationConfig
 from swarmcore.world import BatchedWorld, Outcome
 
 reach_bound = load_script("reach_bound")
@@ -22,8 +23,10 @@ reach_bound = load_script("reach_bound")
 torch.set_num_threads(1)
 
 
-def _captured(policy_cls: type, sc: object, episodes: int, seed: int) -> torch.Tensor:
-    world = BatchedWorld(sc, episodes, seed=seed)  # type: ignore[arg-type]
+def _captured(
+    policy_cls: type, sc: object, episodes: int, seed: int, rz: RandomizationConfig | None
+) -> torch.Tensor:
+    world = BatchedWorld(sc, episodes, seed=seed, randomization=rz)  # type: ignore[arg-type]
     pol = policy_cls(sc)
     with torch.inference_mode():
         while bool(world.running.any()):
@@ -31,12 +34,15 @@ def _captured(policy_cls: type, sc: object, episodes: int, seed: int) -> torch.T
     return world.outcome == int(Outcome.CAPTURED)
 
 
-@pytest.mark.parametrize("evader", ["zigzag", "dash"])
-def test_every_captured_episode_is_within_the_bound(evader: str) -> None:
+@pytest.mark.parametrize(
+    ("evader", "randomized"), [("zigzag", False), ("dash", False), ("zigzag", True)]
+)
+def test_every_captured_episode_is_within_the_bound(evader: str, randomized: bool) -> None:
     sc = reach_bound.evader_scenario(load_scenario("3v1-triangle"), evader)
-    bound = reach_bound.catchable(sc, 24, 3)
+    rz = RandomizationConfig() if randomized else None
+    bound = reach_bound.catchable(sc, 24, 3, rz)
     for policy in (HeuristicPursuer, InterceptPursuer):
-        got = _captured(policy, sc, 24, 3)
+        got = _captured(policy, sc, 24, 3, rz)
         assert not bool((got & ~bound).any()), (policy.__name__, got, bound)
     if evader == "dash":
         assert not bool(bound.all())  # a full-speed dash leaves some out of any reach
@@ -64,6 +70,10 @@ def test_the_section_says_where_the_target_is_out_of_reach(
     assert reach_bound.main(["--episodes", "8", "--out", str(out)]) == 0
     text = out.read_text(encoding="utf-8")
     assert "| scenario | hover | dash |" in text
-    (row,) = [ln for ln in text.splitlines() if ln.startswith("| 3v1-triangle |")]
-    assert row.startswith("| 3v1-triangle | 100.0 % |")  # a hovering evader: always reachable
+    rows = [ln for ln in text.splitlines() if ln.startswith("| 3v1-triangle, ")]
+    assert [r.split(" | ")[0] for r in rows] == [
+        "| 3v1-triangle, point mass",
+        "| 3v1-triangle, randomized",
+    ]
+    assert all(" | 100.0 % |" in r for r in rows)  # a hovering evader: always reachable
     assert "the geometry does not rule the target out anywhere" in text  # the dash is not scripted
