@@ -52,8 +52,9 @@ from swarmcore.world import BatchedWorld  # noqa: E402
 #: The evaders whose course does not depend on the pursuers.
 OPEN_LOOP = ("straight", "hover", "zigzag", "dash")
 OUT = ROOT / "docs" / "results" / "reach-bound.md"
-#: Issue 12's target against every scripted evader.
+#: Issue 12's targets: against every scripted evader, and the BRNN against the learned one.
 TARGET = 0.95
+LEARNED_TARGET = 0.90
 #: The section's dynamics: the robustness matrix's two point-mass worlds.
 DYNAMICS: dict[str, RandomizationConfig | None] = {
     "point mass": None,
@@ -146,6 +147,15 @@ def section(episodes: int, seed: int) -> str:
         "below it is the policies' (the matrix's cells); where the bound is near 95 % the "
         "target asks for nearly a clairvoyant pursuer."
     )
+    dashes = [n for n in names if float(cells[n, "dash", "point mass"]) < LEARNED_TARGET]
+    dash_verdict = (
+        "An evader trained as the best response to a pursuer can always dash, so the "
+        "learned evader's target (the BRNN capturing it in 90 %) is out of any policy's "
+        f"reach against a strong one where the dash's bound is below 90 %: {', '.join(dashes)}."
+        if dashes
+        else "The dash's bound is above 90 % everywhere: a strong learned evader does not "
+        "rule out the learned evader's target (the BRNN capturing it in 90 %)."
+    )
     return "\n".join(
         [
             "## How often could any pursuer catch them? (the reach bound)",
@@ -166,7 +176,7 @@ def section(episodes: int, seed: int) -> str:
             "|---|" + "---:|" * len(OPEN_LOOP),
             *rows,
             "",
-            verdict + f" Flown in {time.perf_counter() - t0:.0f} s.",
+            verdict + " " + dash_verdict + f" Flown in {time.perf_counter() - t0:.0f} s.",
             "",
         ]
     )

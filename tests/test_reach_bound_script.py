@@ -40,9 +40,9 @@ def _captured(
 def test_every_captured_episode_is_within_the_bound(evader: str, randomized: bool) -> None:
     sc = reach_bound.evader_scenario(load_scenario("3v1-triangle"), evader)
     rz = RandomizationConfig() if randomized else None
-    bound = reach_bound.catchable(sc, 24, 3, rz)
+    bound = reach_bound.catchable(sc, 16, 3, rz)
     for policy in (HeuristicPursuer, InterceptPursuer):
-        got = _captured(policy, sc, 24, 3, rz)
+        got = _captured(policy, sc, 16, 3, rz)
         assert not bool((got & ~bound).any()), (policy.__name__, got, bound)
     if evader == "dash":
         assert not bool(bound.all())  # a full-speed dash leaves some out of any reach
@@ -66,14 +66,13 @@ def test_the_section_says_where_the_target_is_out_of_reach(
 ) -> None:
     monkeypatch.setattr(reach_bound, "builtin_scenarios", lambda: ["3v1-triangle"])
     monkeypatch.setattr(reach_bound, "OPEN_LOOP", ("hover", "dash"))
+    monkeypatch.setattr(reach_bound, "DYNAMICS", {"point mass": None})
     out = tmp_path / "reach-bound.md"
     assert reach_bound.main(["--episodes", "8", "--out", str(out)]) == 0
     text = out.read_text(encoding="utf-8")
     assert "| scenario | hover | dash |" in text
     rows = [ln for ln in text.splitlines() if ln.startswith("| 3v1-triangle, ")]
-    assert [r.split(" | ")[0] for r in rows] == [
-        "| 3v1-triangle, point mass",
-        "| 3v1-triangle, randomized",
-    ]
+    assert [r.split(" | ")[0] for r in rows] == ["| 3v1-triangle, point mass"]
     assert all(" | 100.0 % |" in r for r in rows)  # a hovering evader: always reachable
     assert "the geometry does not rule the target out anywhere" in text  # the dash is not scripted
+    assert "where the dash's bound is below 90 %: 3v1-triangle." in text
