@@ -61,8 +61,8 @@ calibration: install
 
 # RESULTS.md whole, from the shipped checkpoints: the paper's tables and figures, the
 # robustness matrix and transfer table, team loss by time and the learned evader, then a
-# check that every saved row flew the checkpoints shipped now. 950 s (16 minutes) of this
-# 2-core machine, the matrix 9.3 of them (BENCHMARKS); each part has its own target below.
+# check that every saved row flew the checkpoints shipped now. 1045 s (17.4 minutes) of
+# this 2-core machine, the matrix 9.3 of them (BENCHMARKS); each part has its own target below.
 results: tables robustness learned-evader
 	$(PY) scripts/check_results.py
 

@@ -563,7 +563,7 @@ def main() -> None:
     lines = [
         "# Results",
         "",
-        "Regenerate everything: `make results` (16 minutes on this 2-core machine, 9 of "
+        "Regenerate everything: `make results` (17 minutes on this 2-core machine, 9 of "
         "them the robustness matrix; it ends with `scripts/check_results.py`, `make "
         "check-results`, which says whether every saved table flew the checkpoints shipped "
         "now). The "
