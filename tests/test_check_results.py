@@ -8,9 +8,12 @@ the repository's own: a checkpoint shipped without re-flying the tables fails it
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import subprocess
 from pathlib import Path
 
+import pytest
 import torch
 from conftest import load_script
 
@@ -93,3 +96,26 @@ def test_the_parts_and_their_sources(tmp_path: Path) -> None:
 def test_every_saved_table_flew_the_shipped_checkpoints() -> None:
     """RESULTS.md's parts are the checkpoints shipped now (re-fly what this names)."""
     assert check_results.main([]) == 0, "\n".join(check_results.check())
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+def test_make_results_flies_every_section_then_checks() -> None:
+    """Every script that writes a part of RESULTS.md is in `make results`, the check last."""
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run(
+        ["make", "-n", "results"], cwd=root, capture_output=True, text=True, check=True
+    ).stdout
+    ran = [ln.split()[1] for ln in out.splitlines() if ln.startswith(".venv/bin/python scripts/")]
+    writers = {
+        "scripts/make_results.py",
+        "scripts/robustness.py",
+        "scripts/team_loss_results.py",
+        "scripts/reach_bound.py",
+        "scripts/learned_evader_results.py",
+    }
+    assert writers <= set(ran), writers - set(ran)
+    assert ran[-1] == "scripts/check_results.py"
+    # Every section make_results.py puts in (each named beside the script that writes it).
+    assembled = (root / "scripts" / "make_results.py").read_text(encoding="utf-8")
+    sections = re.findall(r'SECTIONS / "[\w-]+\.md"  # (scripts/\w+\.py)', assembled)
+    assert len(sections) >= 4 and set(sections) <= set(ran), sections
