@@ -86,3 +86,22 @@ def test_scenarios_command_lists_builtins() -> None:
     )
     names = [json.loads(line)["name"] for line in out.stdout.splitlines()]
     assert names == ["3v1-fan", "3v1-triangle", "5v2"]
+
+
+def test_eval_table_names_the_checkpoints_it_flew() -> None:
+    """A learned row's checkpoint, by the id the control plane gives it (its sha256)."""
+    import hashlib
+
+    from typer.testing import CliRunner
+
+    from policy.learned import shipped_checkpoint
+    from swarmctl.cli import app
+
+    argv = ["eval", "-s", "3v1-triangle", "-p", "heuristic,brnn", "--episodes", "2"]
+    r = CliRunner().invoke(app, argv, env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    path = shipped_checkpoint("brnn", "3v1-triangle")
+    assert path is not None
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    caption = " ".join(r.output.split()[-5:])
+    assert caption == f"checkpoints (sha256): 3v1-triangle brnn {digest[:12]}", r.output

@@ -238,6 +238,12 @@ def eval_cmd(
             _pct(r.escape_rate),
             _pct(r.timeout_rate),
         )
+    # Which checkpoint each learned row flew: the id `swarmctl policy` and the control
+    # plane give an uploaded policy (its sha256), shortened.
+    flown = {f"{r.scenario} {r.policy}": r.checkpoint_sha256 for r in all_results}
+    named = [f"{k} {v[:12]}" for k, v in flown.items() if v is not None]
+    if named:
+        table.caption = "checkpoints (sha256): " + ", ".join(named)
     Console().print(table)
 
 
