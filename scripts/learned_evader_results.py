@@ -35,8 +35,7 @@ from policy.evader_net import resolve_evader, shipped_evader  # noqa: E402
 from policy.evaluate import evaluate  # noqa: E402
 from policy.registry import PolicySpecError, resolve_policy  # noqa: E402
 from swarmcore import builtin_scenarios, load_scenario  # noqa: E402
-from swarmcore.evader import with_evader  # noqa: E402
-from swarmcore.scenario import Scenario  # noqa: E402
+from swarmcore.evader import with_dash, with_evader  # noqa: E402
 
 OUT = ROOT / "docs" / "results" / "learned-evader.md"
 PARTS = ROOT / "docs" / "results" / "learned-evader"
@@ -59,11 +58,8 @@ def _cell(r: Row) -> str:
     )
 
 
-def dash(scenario: Scenario) -> Scenario:
-    """``scenario`` with evaders that fly full speed straight to their exits (zigzag at 0 deg)."""
-    data = with_evader(scenario, "zigzag").model_dump()
-    data["evader"]["zigzag_angle_deg"] = 0.0
-    return Scenario.model_validate(data)
+#: ``scenario`` with evaders that fly full speed straight to their exits.
+dash = with_dash
 
 
 def fly(name: str, episodes: int, seed: int) -> dict[str, Any]:

@@ -44,7 +44,7 @@ from policy.heuristic import HeuristicPursuer  # noqa: E402
 from policy.registry import PolicySpecError, resolve_policy  # noqa: E402
 from swarmcore import builtin_scenarios, load_scenario  # noqa: E402
 from swarmcore.errors import ScenarioError  # noqa: E402
-from swarmcore.evader import with_evader  # noqa: E402
+from swarmcore.evader import with_dash, with_evader  # noqa: E402
 from swarmcore.randomization import RandomizationConfig  # noqa: E402
 from swarmcore.scenario import Scenario  # noqa: E402
 from swarmcore.world import BatchedWorld  # noqa: E402
@@ -66,11 +66,7 @@ def evader_scenario(scenario: Scenario, evader: str) -> Scenario:
     """``scenario`` with ``evader`` (the dash: the zigzag evader at 0 degrees)."""
     if evader not in OPEN_LOOP:
         raise ValueError(f"evader {evader!r} reacts to the pursuers; expected one of {OPEN_LOOP}")
-    if evader != "dash":
-        return with_evader(scenario, evader)
-    data = with_evader(scenario, "zigzag").model_dump()
-    data["evader"]["zigzag_angle_deg"] = 0.0
-    return Scenario.model_validate(data)
+    return with_dash(scenario) if evader == "dash" else with_evader(scenario, evader)
 
 
 def catchable(

@@ -57,6 +57,7 @@ __all__ = [
     "learned_actions",
     "learned_evader",
     "threat_level",
+    "with_dash",
     "with_evader",
 ]
 
@@ -94,6 +95,15 @@ def with_evader(scenario: Scenario, strategy: str) -> Scenario:
         return scenario
     data = scenario.model_dump()
     data["evader"]["strategy"] = strategy
+    return Scenario.model_validate(data)
+
+
+def with_dash(scenario: Scenario) -> Scenario:
+    """``scenario`` with evaders that fly full speed straight to their exits: the zigzag
+    evader at 0 degrees, the simplest strategy a learned evader can find (the results'
+    reference for it)."""
+    data = with_evader(scenario, "zigzag").model_dump()
+    data["evader"]["zigzag_angle_deg"] = 0.0
     return Scenario.model_validate(data)
 
 
