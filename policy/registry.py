@@ -1,5 +1,6 @@
-"""Policy specs as users write them (``heuristic``, ``brnn``, ``maddpg``, a file path)
-resolved to :class:`~policy.base.Policy` objects for one scenario."""
+"""Policy specs as users write them (``heuristic``, ``intercept``, ``course``, ``brnn``,
+``maddpg``, a file path) resolved to :class:`~policy.base.Policy` objects for one
+scenario."""
 
 from __future__ import annotations
 
@@ -20,6 +21,10 @@ def resolve_policy(spec: str, scenario: Scenario) -> Policy:
         return HeuristicPursuer(scenario)
     if spec == "intercept":
         return InterceptPursuer(scenario)
+    if spec == "course":
+        from policy.course import CoursePursuer
+
+        return CoursePursuer(scenario)
     # Learned policies: the checkpoint shipped for the scenario, or a checkpoint path.
     from pathlib import Path
 
@@ -36,7 +41,7 @@ def resolve_policy(spec: str, scenario: Scenario) -> Policy:
         path = Path(spec)
     else:
         raise PolicySpecError(
-            f"unknown policy {spec!r}: expected heuristic, intercept, brnn, maddpg "
+            f"unknown policy {spec!r}: expected heuristic, intercept, course, brnn, maddpg "
             "or a .safetensors path"
         )
     try:

@@ -33,6 +33,7 @@ _COMMANDS = (
     "eval",
     "train",
     "finetune",
+    "distill",
     "engage",
     "sitl",
     "serve",

@@ -296,7 +296,7 @@ class EngagementSpec(_Model):
     scenario: str = Field(default="5v2", description="built-in scenario name or TOML path")
     policy: str | None = Field(
         default=None,
-        description="heuristic, intercept, brnn, maddpg or a .safetensors path (default: "
+        description="heuristic, intercept, course, brnn, maddpg or a .safetensors path (default: "
         "brnn where a checkpoint ships for the scenario, else heuristic)",
     )
     seed: int = Field(default=0, ge=0, description="deployment seed (and the mock's)")

@@ -169,7 +169,7 @@ def engage(
         None,
         "--policy",
         "-p",
-        help="heuristic, intercept, brnn, maddpg or a .safetensors checkpoint "
+        help="heuristic, intercept, course, brnn, maddpg or a .safetensors checkpoint "
         "(default: brnn when shipped for the scenario, else heuristic).",
     ),
     connect: Annotated[

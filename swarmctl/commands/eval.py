@@ -61,7 +61,9 @@ def eval_cmd(
         "--policy",
         "-p",
         help="Comma-separated policies, all run on the same seeds: heuristic (the paper's "
-        "rule-based pursuer), intercept (scripted lead pursuit), brnn, maddpg (the shipped "
+        "rule-based pursuer), intercept (scripted lead pursuit), course (lead pursuit on "
+        "each evader's averaged course, the capture count of pursuers assigned to each: the "
+        "zigzag evader's teacher of swarmctl distill), brnn, maddpg (the shipped "
         "checkpoints for the scenario) or the path of a checkpoint file.",
     ),
     episodes: int = typer.Option(1000, "--episodes", "-n", min=1, help="Episodes per policy."),
