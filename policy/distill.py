@@ -12,8 +12,8 @@ the init and learns by DAgger (Ross et al., 2011):
 
 1. every round, the student flies ``envs`` fresh episodes against each evader, with
    Gaussian noise ``noise`` on its unit actions (``[randomization]``: on randomised
-   dynamics); that evader's teacher labels every ``sample_every``-th step of every
-   running episode (what it would command there);
+   dynamics, the probes too, as in ES); that evader's teacher labels every
+   ``sample_every``-th step of every running episode (what it would command there);
 2. the student regresses on the labels of the last ``keep_rounds`` rounds (the mean
    squared error of the unit actions over active pursuers, each evader's loss weighted by
    ``[evaders]``), ``updates`` Adam steps of ``batch_size`` samples per evader;
@@ -101,9 +101,7 @@ class DistillConfig(BaseModel):
         "one second of capture time of round 0's, against the scenario's own evader",
     )
     randomization: RandomizationConfig | None = Field(
-        None,
-        description="[randomization] of the rounds' episodes (the probes fly the frozen "
-        "world, where the shipping bar is)",
+        None, description="[randomization] of the rounds' episodes and the probes (as ES's)"
     )
     evaders: dict[str, float] = Field(
         default_factory=lambda: {"threat": 1.0, "zigzag": 1.0},
@@ -283,6 +281,7 @@ def distill(
                 cfg.probe_episodes,
                 seed=10_000_000 + cfg.seed + EVADER_SEED_STRIDE * i,
                 device=torch.device("cpu"),
+                randomization=cfg.randomization,
             )
         sr = min(s for s, _t in last_probe.values())
         ct = sum(weights[k] * last_probe[k][1] for k in names)

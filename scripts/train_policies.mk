@@ -27,6 +27,7 @@ FAN_EVADERS2_GENERATIONS := 20
 V52_MEMORY_GENERATIONS := 72
 TRI_MEMORY_GENERATIONS := 219
 MEMORY_EXTRA := --population 16 --episodes 16
+DISTILL_EXTRA :=
 ES_POPULATION := 32
 FAN_ES_EPISODES := 64
 V52_ES_EPISODES := 32
@@ -51,6 +52,7 @@ FAN_EVADERS2_GENERATIONS := 1
 V52_MEMORY_GENERATIONS := 1
 TRI_MEMORY_GENERATIONS := 1
 MEMORY_EXTRA := --population 2 --episodes 2
+DISTILL_EXTRA := --rounds 1 --envs 2 --updates 3 --probe-episodes 2
 ES_POPULATION := 2
 FAN_ES_EPISODES := 2
 V52_ES_EPISODES := 2
@@ -82,8 +84,8 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # MADDPG 5v2 18.6, 3v1-triangle 20.8, 3v1-fan 10.3) the lanes are now balanced at about
 # 64.9 and 65.4 (MADDPG's 3v1-triangle and 3v1-fan chains swapped since); not timed so.
 all: lane-a lane-b
-lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-5v2-memory) $(call BEST,$(R)/maddpg-3v1-triangle-memory)
-lane-b: $(call BEST,$(R)/brnn-5v2-memory) $(call BEST,$(R)/brnn-3v1-triangle-memory) $(call BEST,$(R)/maddpg-3v1-fan-es)
+lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-5v2-distill-randomized) $(call BEST,$(R)/maddpg-3v1-triangle-memory)
+lane-b: $(call BEST,$(R)/brnn-5v2-distill-randomized) $(call BEST,$(R)/brnn-3v1-triangle-memory) $(call BEST,$(R)/maddpg-3v1-fan-es)
 # Write the configs first (`make configs`): with -j2, while one that every chain reads is
 # being written, make moved on to later goals (MADDPG's stage 1 took both job slots).
 
@@ -144,6 +146,17 @@ $(R)/%-5v2-es/best.safetensors: $(R)/%-5v2-dagger/best.safetensors $(ES_CFG_DEP)
 # files are named for the BRNN, whose runs they were written for; MADDPG flies the same.
 $(R)/%-5v2-memory/best.safetensors: $(R)/%-5v2-es/best.safetensors
 	$(call ES,5v2,$<,$(R)/$*-5v2-memory) --config docs/training/brnn-5v2-memory-es.toml --generations $(V52_MEMORY_GENERATIONS) --seed 42 --sigma 0.02 --lr 0.005 $(MEMORY_EXTRA) > $(R)/$*-5v2-memory.log 2>&1
+
+# Then (issue 12): DAgger from privileged teachers (policy/distill.py): the threat evader
+# taught by the memory stage's actor itself (frozen), the zigzag evader by the
+# course-reading scripted pursuer (policy/course.py), 32 rounds; both algorithms, the
+# BRNN's config (docs/training/brnn-5v2-distill.toml).
+$(R)/%-5v2-distill/best.safetensors: $(R)/%-5v2-memory/best.safetensors
+	$(SWARMCTL) distill --scenario 5v2 --init $< --out $(R)/$*-5v2-distill --config docs/training/brnn-5v2-distill.toml --seed 0 --quiet $(DISTILL_EXTRA) > $(R)/$*-5v2-distill.log 2>&1
+# And a second distillation, every episode and probe on randomised dynamics, 16 rounds
+# (docs/training/brnn-5v2-distill-randomized.toml).
+$(R)/%-5v2-distill-randomized/best.safetensors: $(R)/%-5v2-distill/best.safetensors
+	$(SWARMCTL) distill --scenario 5v2 --init $< --out $(R)/$*-5v2-distill-randomized --config docs/training/brnn-5v2-distill-randomized.toml --seed 1 --quiet $(DISTILL_EXTRA) > $(R)/$*-5v2-distill-randomized.log 2>&1
 
 # Keep every stage's result: they are the pipeline's products, not intermediates.
 .SECONDARY:

@@ -148,8 +148,8 @@ def test_a_short_run_writes_checkpoints_with_their_provenance(tmp_path: Path) ->
 
 
 def test_randomized_rounds_fly_other_dynamics(tmp_path: Path) -> None:
-    """[randomization] reaches the rounds' worlds: the noisy student's labels differ from
-    the frozen world's on the same seeds; the probes stay on the frozen world."""
+    """[randomization] reaches the rounds' worlds and the probes: on the same seeds the
+    student's episodes (their labels) and its probes differ from the frozen world's."""
     sc = load_scenario("3v1-fan")
     runs = {}
     for name, extra in (("frozen", {}), ("randomized", {"randomization": {}})):
@@ -157,11 +157,12 @@ def test_randomized_rounds_fly_other_dynamics(tmp_path: Path) -> None:
         distill(cfg, sc, tmp_path / name)
         runs[name] = next(csv.DictReader((tmp_path / name / "metrics.csv").open()))
     assert runs["frozen"]["samples"] != runs["randomized"]["samples"]
-    assert runs["frozen"]["threat_probe_success"] == runs["randomized"]["threat_probe_success"]
     assert (
         runs["frozen"]["threat_probe_capture_time_s"]
-        == runs["randomized"]["threat_probe_capture_time_s"]
+        != runs["randomized"]["threat_probe_capture_time_s"]
     )
+    meta = read_checkpoint(tmp_path / "randomized" / "final.safetensors").meta
+    assert meta["training"]["config"]["randomization"] is not None
 
 
 def test_run_errors_name_the_problem(tmp_path: Path) -> None:

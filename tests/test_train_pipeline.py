@@ -26,6 +26,7 @@ STAGES = [
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("3v1-triangle", "3v1-triangle-es")),
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("5v2-dagger", "5v2-es")),
     *(f"{a}-{s}-memory" for a in ("brnn", "maddpg") for s in ("5v2", "3v1-triangle")),
+    *(f"{a}-5v2-distill{s}" for a in ("brnn", "maddpg") for s in ("", "-randomized")),
 ]
 #: What each stage reads: the stages before it.
 NEEDS = {
@@ -35,6 +36,8 @@ NEEDS = {
     "-3v1-triangle-memory": ("-3v1-triangle-es",),
     "-5v2-es": ("-5v2-dagger",),
     "-5v2-memory": ("-5v2-es",),
+    "-5v2-distill": ("-5v2-memory",),
+    "-5v2-distill-randomized": ("-5v2-distill",),
 }
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
@@ -123,8 +126,12 @@ def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
     assert "--population 16 --episodes 16" in memory
     tri = full["brnn-3v1-triangle-memory"]
     assert "brnn-3v1-triangle-memory-es.toml --generations 219 --seed 44 --sigma 0.01" in tri
-    # The same recipe for both algorithms: MADDPG's memory stages are the BRNN's commands.
-    for stage in ("5v2-memory", "3v1-triangle-memory"):
+    distill = full["brnn-5v2-distill"]
+    assert "--init " + str(tmp_path / "full" / "brnn-5v2-memory" / "best.safetensors") in distill
+    assert "--config docs/training/brnn-5v2-distill.toml --seed 0" in distill
+    # The same recipe for both algorithms: MADDPG's later stages are the BRNN's commands.
+    assert "distill-randomized.toml --seed 1" in full["brnn-5v2-distill-randomized"]
+    for stage in ("5v2-memory", "3v1-triangle-memory", "5v2-distill", "5v2-distill-randomized"):
         assert full[f"maddpg-{stage}"] == full[f"brnn-{stage}"].replace("brnn-", "maddpg-").replace(
             "docs/training/maddpg-", "docs/training/brnn-"
         )
@@ -133,6 +140,7 @@ def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
     assert smoke.keys() == full.keys()
     assert "--generations 1 --population 2 --episodes 2" in smoke["brnn-3v1-fan-es"]
     assert "--episodes 4 --seed 1" in smoke["maddpg-3v1-fan-s1"]
+    assert "--rounds 1 --envs 2 --updates 3 --probe-episodes 2" in smoke["brnn-5v2-distill"]
 
 
 def test_the_pick_is_the_run_whose_best_probe_succeeded_most(tmp_path: Path) -> None:

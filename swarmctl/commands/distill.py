@@ -29,6 +29,9 @@ def distill_cmd(
     ),
     updates: int | None = typer.Option(None, "--updates", help="Adam steps per round (400)."),
     lr: float | None = typer.Option(None, "--lr", help="Adam step size (1e-4)."),
+    probe_episodes: int | None = typer.Option(
+        None, "--probe-episodes", help="Episodes per evader per probe (default 100)."
+    ),
     threads: int | None = typer.Option(None, "--threads", help="torch CPU threads (default 1)."),
     config: Path | None = typer.Option(
         None, "--config", help="TOML file of further DistillConfig fields (the options win)."
@@ -68,6 +71,7 @@ def distill_cmd(
         ("envs", envs),
         ("updates", updates),
         ("lr", lr),
+        ("probe_episodes", probe_episodes),
         ("threads", threads),
     ):
         if value is not None:
