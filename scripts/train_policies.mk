@@ -81,11 +81,12 @@ ES = $(SWARMCTL) finetune --scenario $(1) --init $(2) --out $(3) --quiet
 # Timed end to end at 644b1ec with every stage of both algorithms, the memory stages
 # included: 75.9 minutes, lane a ending at 54.3 and lane b at 75.9 (BENCHMARKS, session
 # 26). By that run's chain walls (minutes: BRNN 3v1-fan 25.5, 5v2 33.3, 3v1-triangle 21.8;
-# MADDPG 5v2 18.6, 3v1-triangle 20.8, 3v1-fan 10.3) the lanes are now balanced at about
-# 64.9 and 65.4 (MADDPG's 3v1-triangle and 3v1-fan chains swapped since); not timed so.
+# MADDPG 5v2 18.6, 3v1-triangle 20.8, 3v1-fan 10.3) and the distillation stages' walls of
+# session 28 (BRNN 5v2 21.9, 3v1-triangle 15.3; MADDPG 8.7 and 7.4), the lanes are balanced
+# at about 91.3 and 92.3 (MADDPG's 3v1-fan chain moved to lane a); not timed so.
 all: lane-a lane-b
-lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-5v2-distill-randomized) $(call BEST,$(R)/maddpg-3v1-triangle-memory)
-lane-b: $(call BEST,$(R)/brnn-5v2-distill-randomized) $(call BEST,$(R)/brnn-3v1-triangle-memory) $(call BEST,$(R)/maddpg-3v1-fan-es)
+lane-a: $(call BEST,$(R)/brnn-3v1-fan-evaders2) $(call BEST,$(R)/maddpg-5v2-distill) $(call BEST,$(R)/maddpg-3v1-triangle-distill) $(call BEST,$(R)/maddpg-3v1-fan-es)
+lane-b: $(call BEST,$(R)/brnn-5v2-distill) $(call BEST,$(R)/brnn-3v1-triangle-distill)
 # Write the configs first (`make configs`): with -j2, while one that every chain reads is
 # being written, make moved on to later goals (MADDPG's stage 1 took both job slots).
 
@@ -147,16 +148,14 @@ $(R)/%-5v2-es/best.safetensors: $(R)/%-5v2-dagger/best.safetensors $(ES_CFG_DEP)
 $(R)/%-5v2-memory/best.safetensors: $(R)/%-5v2-es/best.safetensors
 	$(call ES,5v2,$<,$(R)/$*-5v2-memory) --config docs/training/brnn-5v2-memory-es.toml --generations $(V52_MEMORY_GENERATIONS) --seed 42 --sigma 0.02 --lr 0.005 $(MEMORY_EXTRA) > $(R)/$*-5v2-memory.log 2>&1
 
-# Then (issue 12): DAgger from privileged teachers (policy/distill.py): the threat evader
-# taught by the memory stage's actor itself (frozen), the zigzag evader by the
-# course-reading scripted pursuer (policy/course.py), 32 rounds; both algorithms, the
-# BRNN's config (docs/training/brnn-5v2-distill.toml).
+# Then (issue 12), on 5v2 and 3v1-triangle: DAgger from privileged teachers
+# (policy/distill.py): the threat evader taught by the memory stage's actor itself
+# (frozen), the zigzag evader by the course-reading scripted pursuer (policy/course.py),
+# 32 rounds; both algorithms, the BRNN's configs (docs/training/brnn-<scenario>-distill.toml).
+$(R)/%-3v1-triangle-distill/best.safetensors: $(R)/%-3v1-triangle-memory/best.safetensors
+	$(SWARMCTL) distill --scenario 3v1-triangle --init $< --out $(R)/$*-3v1-triangle-distill --config docs/training/brnn-3v1-triangle-distill.toml --seed 0 --quiet $(DISTILL_EXTRA) > $(R)/$*-3v1-triangle-distill.log 2>&1
 $(R)/%-5v2-distill/best.safetensors: $(R)/%-5v2-memory/best.safetensors
 	$(SWARMCTL) distill --scenario 5v2 --init $< --out $(R)/$*-5v2-distill --config docs/training/brnn-5v2-distill.toml --seed 0 --quiet $(DISTILL_EXTRA) > $(R)/$*-5v2-distill.log 2>&1
-# And a second distillation, every episode and probe on randomised dynamics, 16 rounds
-# (docs/training/brnn-5v2-distill-randomized.toml).
-$(R)/%-5v2-distill-randomized/best.safetensors: $(R)/%-5v2-distill/best.safetensors
-	$(SWARMCTL) distill --scenario 5v2 --init $< --out $(R)/$*-5v2-distill-randomized --config docs/training/brnn-5v2-distill-randomized.toml --seed 1 --quiet $(DISTILL_EXTRA) > $(R)/$*-5v2-distill-randomized.log 2>&1
 
 # Keep every stage's result: they are the pipeline's products, not intermediates.
 .SECONDARY:

@@ -21,13 +21,13 @@
 # - 3v1-triangle: demonstrator lead pursuit (intercept), 1400 episodes, seed 0, with a
 #   longer cloning phase (1200 demonstration steps, 5000 cloning updates); then
 #   evolution strategies as on 3v1-fan, TRI_ES_GENERATIONS generations; then a
-#   velocity-memory stage as on 5v2 (below);
+#   velocity-memory stage and a distillation stage as on 5v2 (below);
 # - 5v2: demonstrator intercept, seed 0: cloning on 1800 demonstration steps (5000
 #   updates), then 4 DAgger rounds (the clone flies 900 steps, intercept labels them,
 #   3000 updates), no DDPG; then evolution strategies, V52_ES_GENERATIONS generations of
 #   32 candidates x 32 episodes (sigma 0.02, Adam 0.005); then a stage with the evaders'
 #   velocity memory against the threat and zigzag evaders, then DAgger from privileged
-#   teachers (below).
+#   teachers (below), as on 3v1-triangle.
 # The demonstrator is the better of the two scripted references in
 # docs/calibration-table.md. The stages run as a dependency graph (train_policies.mk), in
 # two lanes, one a core (JOBS=N: make -jN of the whole graph instead). Timed end to end at
@@ -108,18 +108,15 @@ for algo in brnn maddpg; do
     cp "$RUNS/$algo-$sc-memory/metrics.csv" "docs/training/$algo-$sc-memory-es.csv"
   done
 done
-# 5v2, the stage after the memory (issue 12), both algorithms: DAgger from privileged
-# teachers (policy/distill.py, docs/training/brnn-5v2-distill.toml): the threat evader
-# taught by the memory stage's actor itself, the zigzag evader by the course-reading
-# scripted pursuer (policy/course.py), 32 rounds of 32 episodes per evader; then a second
-# distillation from its best probe with every episode and probe on randomised dynamics, 16
-# rounds (docs/training/brnn-5v2-distill-randomized.toml), whose best probe within the
-# shipping bar ships. The shipped ones were these runs from the shipped memory actors
-# (RESULTS.md, training section).
+# 5v2 and 3v1-triangle, the stage after the memory (issue 12), both algorithms: DAgger from
+# privileged teachers (policy/distill.py, docs/training/brnn-<scenario>-distill.toml): the
+# threat evader taught by the memory stage's actor itself, the zigzag evader by the
+# course-reading scripted pursuer (policy/course.py), 32 rounds of 32 episodes per evader;
+# its best probe within the shipping bar ships. The shipped ones were these runs from the
+# shipped memory actors (RESULTS.md, training section).
 for algo in brnn maddpg; do
-  cp "$RUNS/$algo-5v2-distill-randomized/best.safetensors" \
-    "policy/checkpoints/$algo-5v2.safetensors"
-  for stage in distill distill-randomized; do
-    cp "$RUNS/$algo-5v2-$stage/metrics.csv" "docs/training/$algo-5v2-$stage.csv"
+  for sc in 5v2 3v1-triangle; do
+    cp "$RUNS/$algo-$sc-distill/best.safetensors" "policy/checkpoints/$algo-$sc.safetensors"
+    cp "$RUNS/$algo-$sc-distill/metrics.csv" "docs/training/$algo-$sc-distill.csv"
   done
 done

@@ -26,7 +26,7 @@ STAGES = [
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("3v1-triangle", "3v1-triangle-es")),
     *(f"{a}-{s}" for a in ("brnn", "maddpg") for s in ("5v2-dagger", "5v2-es")),
     *(f"{a}-{s}-memory" for a in ("brnn", "maddpg") for s in ("5v2", "3v1-triangle")),
-    *(f"{a}-5v2-distill{s}" for a in ("brnn", "maddpg") for s in ("", "-randomized")),
+    *(f"{a}-{s}-distill" for a in ("brnn", "maddpg") for s in ("5v2", "3v1-triangle")),
 ]
 #: What each stage reads: the stages before it.
 NEEDS = {
@@ -37,7 +37,7 @@ NEEDS = {
     "-5v2-es": ("-5v2-dagger",),
     "-5v2-memory": ("-5v2-es",),
     "-5v2-distill": ("-5v2-memory",),
-    "-5v2-distill-randomized": ("-5v2-distill",),
+    "-3v1-triangle-distill": ("-3v1-triangle-memory",),
 }
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
@@ -130,8 +130,8 @@ def test_the_recipe_and_the_smoke_budgets(tmp_path: Path) -> None:
     assert "--init " + str(tmp_path / "full" / "brnn-5v2-memory" / "best.safetensors") in distill
     assert "--config docs/training/brnn-5v2-distill.toml --seed 0" in distill
     # The same recipe for both algorithms: MADDPG's later stages are the BRNN's commands.
-    assert "distill-randomized.toml --seed 1" in full["brnn-5v2-distill-randomized"]
-    for stage in ("5v2-memory", "3v1-triangle-memory", "5v2-distill", "5v2-distill-randomized"):
+    assert "brnn-3v1-triangle-distill.toml --seed 0" in full["brnn-3v1-triangle-distill"]
+    for stage in ("5v2-memory", "3v1-triangle-memory", "5v2-distill", "3v1-triangle-distill"):
         assert full[f"maddpg-{stage}"] == full[f"brnn-{stage}"].replace("brnn-", "maddpg-").replace(
             "docs/training/maddpg-", "docs/training/brnn-"
         )
