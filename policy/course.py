@@ -25,8 +25,8 @@ the rule-based pursuer captures 83.5 %, lead pursuit 81 %). Each pursuer of
 It is the privileged teacher of :mod:`policy.distill` on the zigzag evader, not a
 competitor of the learned policies against the threat evader: on 5v2 (200 episodes of the
 matrix, seed 0) it captures 96 % of the zigzag evaders at 52.5 s (the BRNN shipped before
-it 79.5 %, lead pursuit 81 %; the reach bound 100 %), 91.5 % on 3v1-triangle (bound
-96.5 %), and (at 8 s) every threat evader of 5v2 at 63.4 s, where the BRNN flies 51.8 s.
+it 79.5 %, lead pursuit 81 %; the reach bound 100 %) and 91.5 % on 3v1-triangle (bound
+96.5 %), but 98 % of 5v2's threat evaders at 63.1 s, where the BRNN catches all at 52 s.
 Batched, no Python branch per episode; like ``intercept`` it has no drag feed-forward
 (``policy.drag_comp`` compensates it).
 """

@@ -60,8 +60,9 @@ METHOD = """## How the learned policies were trained
   the training record of the actor it started from).
 - Recipe: the same for both algorithms in a scenario, with the same budget
   (`scripts/train_policies.sh` runs it all: 75.9 minutes timed end to end here with every
-  stage of both algorithms, BENCHMARKS; the host's speed varies about 2x between sessions;
-  MADDPG has no 3v1-fan evader stage, the item on it below):
+  stage of both algorithms before the distillation stages, an estimated 92 with them,
+  BENCHMARKS; the host's speed varies about 2x between sessions; MADDPG has no 3v1-fan
+  evader stage, the item on it below):
   - 3v1-fan: (1) demonstrations by pure pursuit, behaviour cloning, critic warm-up and
     DDPG (lr 1e-3, γ 0.95, κ 0.01, batch 256, one update per step of 128 episodes,
     actor every 2nd update, noise 0.2 → 0.03, actor loss
@@ -80,7 +81,8 @@ METHOD = """## How the learned policies were trained
     0.05, `intercept` labels every state it visits, 3000 cloning updates on all labels
     so far; about 900 episodes in all, no DDPG), then 60 generations of evolution
     strategies from the best DAgger round; then a velocity-memory stage against the
-    threat and zigzag evaders (below), as on 3v1-triangle, for both algorithms.
+    threat and zigzag evaders (below), as on 3v1-triangle, for both algorithms; then, on
+    both scenarios, distillation from privileged teachers (below).
   - The shipped actor of every stage is chosen by greedy probes on 200 episodes of seeds
     disjoint from the evaluation seeds: the most successful, or, in the second DDPG
     stage and the ES stage, the fastest with at least 97 % success.
@@ -350,6 +352,42 @@ METHOD = """## How the learned policies were trained
   frozen table and in every cell of the 5v2 and 3v1-triangle matrices (more successes, or
   as many and faster; on 3v1-triangle's straight and hover by 0.3-0.6 s on the point mass
   and randomized dynamics).
+- Distillation from privileged teachers (issue 12, session 28), **shipped** for 5v2 and
+  3v1-triangle, both algorithms (the ones before them:
+  `policy/checkpoints/candidates/<algo>-<scenario>-before-distill.safetensors`). ES against
+  the threat and zigzag mixture had stalled near 88 % of its 5v2 zigzag probes and paid for
+  every zigzag point in threat capture time, while a scripted pursuer that reads each
+  evader's course and gives each evader its capture count of pursuers (`course`,
+  `policy/course.py`) catches 96 % of the matrix's 5v2 zigzag episodes and 91.5 % of
+  3v1-triangle's (the reach bound: 100 % and 96.5 %). `swarmctl distill`
+  (`policy/distill.py`, DAgger): each evader has a teacher that knows which evader it faces,
+  the threat evader the starting actor itself (frozen), the zigzag evader `course`; every
+  round the student flies 32 fresh episodes against each with noise 0.05, the teachers label
+  every second step, and it regresses (400 Adam steps of 512 samples per evader, lr 1e-4) on
+  the labels of the last 6 rounds; it must tell the evaders apart from its own observation
+  (the 8 s velocity memory). 32 rounds; the best probe (100 episodes per evader) within the
+  shipping bar of round 0 on the threat evader ships (`docs/training/<algo>-<scenario>-distill.csv`,
+  configs `docs/training/brnn-<scenario>-distill.toml`; walls here, two runs side by side:
+  BRNN 5v2 21.9 minutes, MADDPG 5v2 8.7, BRNN 3v1-triangle 15.3, MADDPG 7.4; picks: rounds
+  30, 30, 32 and 22). On the evaluation seeds, the frozen tables: BRNN 5v2 100.0 % and
+  52.0 s (before: 100.0 % and 52.2 s), 3v1-triangle 100.0 % and 30.6 s (30.6 s); MADDPG 5v2
+  98.9 % and 60.4 s (98.3 %, 62.2 s), 3v1-triangle 99.7 % and 32.2 s (99.6 %, 32.3 s): all
+  within the bar. Zigzag on the point mass: BRNN 5v2 79.5 % -> 88.0 %, 3v1-triangle
+  81.5 % -> 90.0 %; MADDPG 76.5 % -> 87.5 % and 77.0 % -> 87.5 %; randomized: BRNN 5v2
+  66.0 % -> 82.0 %, 3v1-triangle 68.5 % -> 79.0 %, and the BRNN's 5v2 threat evader on
+  randomized dynamics 93.5 % -> 95.5 % (the matrix above has every cell). The student
+  stays some 6-8 points below its zigzag teacher. What it cost: on the multirotor without
+  drag feed-forward the zigzag collapsed (BRNN 5v2 54.5 % -> 22.0 %, 3v1-triangle 43.0 % ->
+  2.5 %; the teacher's labels are a drag-free velocity loop's), while with the feed-forward,
+  as `swarmctl engage` flies an airframe with drag, it rose (57.5 % -> 85.5 %, 66.5 % ->
+  84.5 %); team loss fell a few points, within the intervals (5v2 lost at 10 s 41.5 % ->
+  38.0 %, from the start 33.5 % -> 26.0 %); on 3v1-triangle the dash and the learned evader
+  fell (11.8 % -> 6.6 %, 9.3 % -> 2.5 %: the learned evader was trained against the BRNN
+  before it). Tried and not shipped: a second 5v2
+  distillation with every episode and probe on randomized dynamics
+  (`docs/training/brnn-5v2-distill-randomized.toml`, both algorithms, 16 rounds): no
+  probe gained beyond the probes' noise, and the BRNN's pick flew zigzag randomized 83.0 %
+  against 82.0 %, threat randomized 94.0 % against 95.5 %.
 """
 
 

@@ -60,10 +60,12 @@ def _np(state: TeamState) -> list[np.ndarray]:
 
 def _close_actions(got: np.ndarray, want: np.ndarray) -> None:
     """Elevation and load factor to float32 tolerance; the azimuth on the circle (an
-    output on the ±π seam may land on either end)."""
+    output on the ±π seam may land on either end), to the same tolerance of the network's
+    unit output, which the head scales by π for the azimuth (a 3v1-triangle actor's
+    float32 rounding reached 1.04e-5 rad there)."""
     np.testing.assert_allclose(got[..., [0, 2]], want[..., [0, 2]], rtol=RTOL, atol=ATOL)
     dpsi = np.angle(np.exp(1j * (got[..., 1] - want[..., 1])))
-    np.testing.assert_allclose(dpsi, 0.0, atol=ATOL)
+    np.testing.assert_allclose(dpsi, 0.0, atol=math.pi * ATOL)
 
 
 def _shipped(name: str) -> LearnedPolicy:
