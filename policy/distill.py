@@ -46,7 +46,7 @@ from torch import nn
 from policy.action_head import action_to_unit, unit_to_action
 from policy.checkpoint import git_commit, read_checkpoint, write_checkpoint
 from policy.errors import TrainingError
-from policy.es import EVADER_SEED_STRIDE, _within_bar
+from policy.es import EVADER_SEED_STRIDE, _within_bar, check_evader_weights
 from policy.learned import LearnedPolicy
 from policy.memory import VelocityMemory
 from policy.obs import build_observations
@@ -128,18 +128,7 @@ class DistillConfig(BaseModel):
     @field_validator("evaders")
     @classmethod
     def _check_evaders(cls, v: dict[str, float]) -> dict[str, float]:
-        known = ", ".join(EVADER_STRATEGIES)
-        if not v:
-            raise ValueError(f"no evader named: give at least one of {known}")
-        bad = [k for k in v if k not in EVADER_STRATEGIES]
-        if bad:
-            raise ValueError(
-                f"unknown evader(s) {', '.join(map(repr, bad))}: expected some of {known}"
-            )
-        for k, w in v.items():
-            if not (math.isfinite(w) and w > 0):
-                raise ValueError(f"the weight of {k!r} must be a positive number, got {w}")
-        return v
+        return check_evader_weights(v)
 
     @model_validator(mode="after")
     def _check(self) -> DistillConfig:

@@ -75,13 +75,42 @@ from swarmcore.scenario import Scenario
 from swarmcore.team_loss import TeamDropout
 from swarmcore.world import BatchedWorld, Outcome
 
-__all__ = ["ESConfig", "ESProgress", "distance_left_m", "es_finetune", "es_gradient"]
+__all__ = [
+    "ESConfig",
+    "ESProgress",
+    "check_evader_weights",
+    "distance_left_m",
+    "es_finetune",
+    "es_gradient",
+]
 
 #: How an episode not captured is scored (``ESConfig.fail_score``).
 FailScore = Literal["constant", "distance"]
 
 #: Seed offset of the ``k``-th evader of a mixture (its episodes are not the others').
 EVADER_SEED_STRIDE = 100_000
+
+
+def check_evader_weights(v: dict[str, float]) -> dict[str, float]:
+    """An ``[evaders]`` table (scripted strategy -> positive weight), or a ValueError that
+    names what is wrong (for ESConfig and policy.distill's DistillConfig)."""
+    known = ", ".join(EVADER_STRATEGIES)
+    if not v:
+        raise ValueError(f"no evader named: give at least one of {known}")
+    bad = [k for k in v if k not in EVADER_STRATEGIES]
+    if bad:
+        raise ValueError(
+            f"unknown evader(s) {', '.join(map(repr, bad))}: expected some of {known}"
+            + (
+                " (the learned evader needs its network: scripts/train_evader.py)"
+                if "learned" in bad
+                else ""
+            )
+        )
+    for k, w in v.items():
+        if not (math.isfinite(w) and w > 0):
+            raise ValueError(f"the weight of {k!r} must be a positive number, got {w}")
+    return v
 
 
 class ESConfig(BaseModel):
@@ -143,25 +172,7 @@ class ESConfig(BaseModel):
     @field_validator("evaders")
     @classmethod
     def _check_evaders(cls, v: dict[str, float] | None) -> dict[str, float] | None:
-        if v is None:
-            return v
-        known = ", ".join(EVADER_STRATEGIES)
-        if not v:
-            raise ValueError(f"no evader named: give at least one of {known}")
-        bad = [k for k in v if k not in EVADER_STRATEGIES]
-        if bad:
-            raise ValueError(
-                f"unknown evader(s) {', '.join(map(repr, bad))}: expected some of {known}"
-                + (
-                    " (the learned evader needs its network: scripts/train_evader.py)"
-                    if "learned" in bad
-                    else ""
-                )
-            )
-        for k, w in v.items():
-            if not (math.isfinite(w) and w > 0):
-                raise ValueError(f"the weight of {k!r} must be a positive number, got {w}")
-        return v
+        return None if v is None else check_evader_weights(v)
 
     @model_validator(mode="after")
     def _check(self) -> ESConfig:

@@ -102,21 +102,16 @@ cp "$RUNS/brnn-3v1-fan-evaders2/best.safetensors" policy/checkpoints/brnn-3v1-fa
 # generations, seed 44 (docs/training/brnn-3v1-triangle-memory-es.toml): the shipped BRNN
 # was that run's generation-219 probe (a --budget run of 582 generations), the shipped
 # MADDPG its best probe (generation 168). Not re-run end to end.
-for algo in brnn maddpg; do
-  for sc in 5v2 3v1-triangle; do
-    cp "$RUNS/$algo-$sc-memory/best.safetensors" "policy/checkpoints/$algo-$sc.safetensors"
-    cp "$RUNS/$algo-$sc-memory/metrics.csv" "docs/training/$algo-$sc-memory-es.csv"
-  done
-done
-# 5v2 and 3v1-triangle, the stage after the memory (issue 12), both algorithms: DAgger from
-# privileged teachers (policy/distill.py, docs/training/brnn-<scenario>-distill.toml): the
-# threat evader taught by the memory stage's actor itself, the zigzag evader by the
+# Then, on both scenarios, the stage after the memory (issue 12), both algorithms: DAgger
+# from privileged teachers (policy/distill.py, docs/training/brnn-<scenario>-distill.toml):
+# the threat evader taught by the memory stage's actor itself, the zigzag evader by the
 # course-reading scripted pursuer (policy/course.py), 32 rounds of 32 episodes per evader;
 # its best probe within the shipping bar ships. The shipped ones were these runs from the
 # shipped memory actors (RESULTS.md, training section).
 for algo in brnn maddpg; do
   for sc in 5v2 3v1-triangle; do
-    cp "$RUNS/$algo-$sc-distill/best.safetensors" "policy/checkpoints/$algo-$sc.safetensors"
+    cp "$RUNS/$algo-$sc-memory/metrics.csv" "docs/training/$algo-$sc-memory-es.csv"
     cp "$RUNS/$algo-$sc-distill/metrics.csv" "docs/training/$algo-$sc-distill.csv"
+    cp "$RUNS/$algo-$sc-distill/best.safetensors" "policy/checkpoints/$algo-$sc.safetensors"
   done
 done

@@ -76,6 +76,14 @@ def toml_options_or_exit(path: Path | None) -> dict[str, Any]:
         fail(f"--config {path}: {exc}")
 
 
+def options_or_exit(path: Path | None, **given: object) -> dict[str, Any]:
+    """The fields of a ``--config`` TOML file with the options the user gave on top (an
+    option left out, None, keeps the file's value or the model's default)."""
+    fields = toml_options_or_exit(path)
+    fields.update({k: v for k, v in given.items() if v is not None})
+    return fields
+
+
 def invalid_options(what: str, exc: Any) -> NoReturn:
     """Fail with one line per field of a pydantic ``ValidationError``."""
     fail(

@@ -11,8 +11,8 @@ from swarmctl.commands._common import (
     SCENARIO_HELP,
     fail,
     invalid_options,
+    options_or_exit,
     scenario_or_exit,
-    toml_options_or_exit,
 )
 
 
@@ -64,18 +64,16 @@ def distill_cmd(
     sc = scenario_or_exit(scenario)
     if not init.is_file():
         fail(f"--init {init}: no such checkpoint file")
-    overrides: dict[str, object] = toml_options_or_exit(config)
-    for key, value in (
-        ("seed", seed),
-        ("rounds", rounds),
-        ("envs", envs),
-        ("updates", updates),
-        ("lr", lr),
-        ("probe_episodes", probe_episodes),
-        ("threads", threads),
-    ):
-        if value is not None:
-            overrides[key] = value
+    overrides = options_or_exit(
+        config,
+        seed=seed,
+        rounds=rounds,
+        envs=envs,
+        updates=updates,
+        lr=lr,
+        probe_episodes=probe_episodes,
+        threads=threads,
+    )
     try:
         cfg = DistillConfig(init=str(init), **overrides)
     except ValidationError as exc:

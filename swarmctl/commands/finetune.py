@@ -14,8 +14,8 @@ from swarmctl.commands._common import (
     executor_or_exit,
     fail,
     invalid_options,
+    options_or_exit,
     scenario_or_exit,
-    toml_options_or_exit,
 )
 
 
@@ -76,19 +76,17 @@ def finetune_cmd(
     sc = scenario_or_exit(scenario)
     if not init.is_file():
         fail(f"--init {init}: no such checkpoint file")
-    overrides: dict[str, object] = toml_options_or_exit(config)
-    for key, value in (
-        ("seed", seed),
-        ("budget_minutes", budget),
-        ("generations", generations),
-        ("population", population),
-        ("episodes", episodes),
-        ("sigma", sigma),
-        ("lr", lr),
-        ("threads", threads),
-    ):
-        if value is not None:
-            overrides[key] = value
+    overrides = options_or_exit(
+        config,
+        seed=seed,
+        budget_minutes=budget,
+        generations=generations,
+        population=population,
+        episodes=episodes,
+        sigma=sigma,
+        lr=lr,
+        threads=threads,
+    )
     try:
         cfg = ESConfig(init=str(init), **overrides)
     except ValidationError as exc:

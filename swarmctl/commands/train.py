@@ -13,8 +13,8 @@ from swarmctl.commands._common import (
     device_or_exit,
     fail,
     invalid_options,
+    options_or_exit,
     scenario_or_exit,
-    toml_options_or_exit,
 )
 
 
@@ -58,17 +58,15 @@ def train_cmd(
         fail(f"--algo must be brnn or maddpg, got {algo!r}")
     device_or_exit(device)
     sc = scenario_or_exit(scenario)
-    overrides: dict[str, object] = toml_options_or_exit(config)
-    if lr is not None:
-        overrides.update(lr_actor=lr, lr_critic=lr)
-    for key, value in (
-        ("gamma", gamma),
-        ("n_envs", n_envs),
-        ("hidden", hidden),
-        ("threads", threads),
-    ):
-        if value is not None:
-            overrides[key] = value
+    overrides = options_or_exit(
+        config,
+        lr_actor=lr,
+        lr_critic=lr,
+        gamma=gamma,
+        n_envs=n_envs,
+        hidden=hidden,
+        threads=threads,
+    )
     if demo is not None:
         overrides["demo_policy"] = None if demo == "none" else demo
     try:
