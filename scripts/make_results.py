@@ -113,11 +113,11 @@ METHOD = """## How the learned policies were trained
   3v1-triangle: ES took the BRNN clone from 95.7 % and 32.5 s (0.69 x) to 100 % and
   30.4 s (0.64 x), MADDPG's from 94.1 % and 33.6 s to 99.3 % and 31.8 s (0.67 x); the
   BRNN's velocity-memory stage cost 0.2 s (100 % and 30.6 s) for 13.5 zigzag points.
-- BRNN against MADDPG, same recipe and budget: on 5v2 BRNN leads on both counts
-  (100 % against 98.8 %, the intervals apart; 52.2 s against 61.3 s); on 3v1-fan
-  MADDPG reaches BRNN's success (99.9 % against 100 %: one episode) and flies a second
-  faster; on 3v1-triangle BRNN leads on both counts, by 0.7 points within (barely)
-  overlapping intervals and by 1.2 s. The paper's wide gap on 3v1-fan (80.2 % against
+- BRNN against MADDPG, same recipe and budget, the shipped actors (the tables above): on
+  5v2 BRNN leads on both counts (100 % against 98.9 %, the intervals apart; 52.0 s against
+  60.4 s); on 3v1-fan MADDPG reaches BRNN's success (99.9 % against 100 %: one episode)
+  and flies 1.9 s faster; on 3v1-triangle BRNN leads on both counts, by 0.3 points within
+  overlapping intervals and by 1.6 s. The paper's wide gap on 3v1-fan (80.2 % against
   94.8 %) appears here only before the ES stage.
 - Tried and not shipped (earlier sessions): plain DDPG from the clone (75 % → 6 % probe
   within 3000 updates; the anchor weight 0.2 keeps it flying, 1.0 keeps it at the clone);
