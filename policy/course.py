@@ -38,31 +38,18 @@ import math
 
 import torch
 
-from policy.heuristic import HEURISTIC_GAIN_1_S
+from policy.heuristic import HEURISTIC_GAIN_1_S, lead_time_s
 from policy.memory import VelocityMemory
 from swarmcore.kinematics import velocity_to_action
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 
-__all__ = ["MAX_ASSIGNMENTS", "CoursePursuer", "lead_time_s"]
+__all__ = ["MAX_ASSIGNMENTS", "CoursePursuer"]
 
 #: Assignments enumerated at most (``Ne ** Np``): 3^7 = 2187 for a 7v3 team; larger
 #: teams fall back to each pursuer's soonest evader.
 MAX_ASSIGNMENTS = 4096
 _BIG_S = 1.0e5
-
-
-def lead_time_s(r: torch.Tensor, v_e: torch.Tensor, v_p: float, horizon_s: float) -> torch.Tensor:
-    """Time to go ``(...)`` of lead pursuit: the positive root of ``|r + v_e t| = v_p t``
-    (``r``: evader minus pursuer), the straight-line time where there is none, at most
-    ``horizon_s``."""
-    a = (v_e * v_e).sum(-1) - v_p * v_p
-    b = 2.0 * (r * v_e).sum(-1)
-    c = (r * r).sum(-1)
-    disc = (b * b - 4.0 * a * c).clamp_min(0.0)
-    # a < 0 when the pursuer is faster: the positive root is (-b - sqrt(disc)) / (2a).
-    t = torch.where(a < -1e-6, (-b - disc.sqrt()) / (2.0 * a).clamp(max=-1e-6), c.sqrt() / v_p)
-    return t.clamp(0.0, horizon_s)
 
 
 class CoursePursuer:

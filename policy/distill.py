@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import copy
 import csv
-import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -46,13 +45,13 @@ from torch import nn
 from policy.action_head import action_to_unit, unit_to_action
 from policy.checkpoint import git_commit, read_checkpoint, write_checkpoint
 from policy.errors import TrainingError
-from policy.es import EVADER_SEED_STRIDE, _within_bar, check_evader_weights
+from policy.es import EVADER_SEED_STRIDE, _mixture, _within_bar, check_evader_weights
 from policy.learned import LearnedPolicy
 from policy.memory import VelocityMemory
 from policy.obs import build_observations
 from policy.probe import _probe_key, probe
 from policy.registry import resolve_policy
-from swarmcore.evader import EVADER_STRATEGIES, with_evader
+from swarmcore.evader import with_evader
 from swarmcore.randomization import RandomizationConfig
 from swarmcore.scenario import Scenario
 from swarmcore.world import BatchedWorld, Outcome, limits_of
@@ -157,10 +156,6 @@ class DistillProgress:
     probe: dict[str, tuple[float, float]]
 
 
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
 def check_teachers(cfg: DistillConfig, scenario: Scenario) -> None:
     """Resolve every teacher of ``cfg`` for ``scenario`` (a bad spec fails before any work)."""
     for k, spec in cfg.teachers.items():
@@ -186,14 +181,15 @@ def distill(
         raise TrainingError(f"{out} holds a distillation run already: choose another --out")
     init_bytes = Path(cfg.init).read_bytes()
     init = LearnedPolicy(read_checkpoint(init_bytes, source=str(cfg.init)), scenario)
-    names = [k for k in EVADER_STRATEGIES if k in cfg.evaders]
+    mixture = _mixture(scenario, cfg.evaders)
+    names = [k for k, _w, _sc in mixture]
     own = scenario.evader.strategy
     if cfg.shipping_bar and own not in names:
         raise TrainingError(
             f"shipping_bar compares the probes against the scenario's own evader ({own!r}), "
             "which [evaders] leaves out: add it"
         )
-    scenarios = {k: with_evader(scenario, k) for k in names}
+    scenarios = {k: sc for k, _w, sc in mixture}
     check_teachers(cfg, scenario)
     out.mkdir(parents=True, exist_ok=True)
     spec, head, limits = init.spec, init.head, limits_of(scenario.pursuer)
@@ -201,8 +197,7 @@ def distill(
     student = copy.deepcopy(frozen).train().requires_grad_(True)
     opt = torch.optim.Adam(student.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
-    total_w = sum(cfg.evaders[k] for k in names)
-    weights = {k: cfg.evaders[k] / total_w for k in names}
+    weights = {k: w for k, w, _sc in mixture}
     data: dict[str, list[tuple[torch.Tensor, ...]]] = {k: [] for k in names}
     t0 = time.monotonic()
 
@@ -247,7 +242,7 @@ def distill(
         meta["training"] = {
             "stage": "distill",
             "init": str(cfg.init),
-            "init_sha256": _sha256(init_bytes),
+            "init_sha256": init.sha256,
             "init_training": init.meta.get("training", {}),
             "config": cfg.model_dump(),
             "rounds": rnd,

@@ -31,7 +31,14 @@ from swarmcore.kinematics import GRAVITY_M_S2, VehicleLimits, body_z_of, velocit
 from swarmcore.scenario import Scenario
 from swarmcore.world import TeamState, limits_of
 
-__all__ = ["DragObserver", "HeuristicPursuer", "InterceptPursuer", "body_z_of", "nearest_evader"]
+__all__ = [
+    "DragObserver",
+    "HeuristicPursuer",
+    "InterceptPursuer",
+    "body_z_of",
+    "lead_time_s",
+    "nearest_evader",
+]
 
 #: Velocity-loop gain of the rule-based pursuer [1/s]; the evaders fly with theirs.
 HEURISTIC_GAIN_1_S = 1.5
@@ -190,12 +197,25 @@ class HeuristicPursuer:
         return action
 
 
+def lead_time_s(r: torch.Tensor, v_e: torch.Tensor, v_p: float, horizon_s: float) -> torch.Tensor:
+    """Time to go ``(...)`` of lead pursuit: the positive root of ``|r + v_e t| = v_p t``
+    (``r``: evader minus pursuer), the straight-line time where there is none, at most
+    ``horizon_s``."""
+    a = (v_e * v_e).sum(-1) - v_p * v_p
+    b = 2.0 * (r * v_e).sum(-1)
+    c = (r * r).sum(-1)
+    disc = (b * b - 4.0 * a * c).clamp_min(0.0)
+    # a < 0 when the pursuer is faster: the positive root is (-b - sqrt(disc)) / (2a).
+    t = torch.where(a < -1e-6, (-b - disc.sqrt()) / (2.0 * a).clamp(max=-1e-6), c.sqrt() / v_p)
+    return t.clamp(0.0, horizon_s)
+
+
 class InterceptPursuer:
     """A stronger scripted reference: lead pursuit of the nearest evader.
 
     Each pursuer flies at full speed toward the point where it would meet its nearest
-    evader if that evader kept its velocity (the positive root of
-    ``|r + v_e τ| = v_max τ``, time-to-go capped at ``horizon_s``). Not the paper's
+    evader if that evader kept its velocity (:func:`lead_time_s`, time-to-go capped at
+    ``horizon_s``). Not the paper's
     baseline: it is shipped to show how much a policy that uses the evaders' velocities
     can gain over pure pursuit in the frozen world, before any learning.
     """
@@ -216,15 +236,7 @@ class InterceptPursuer:
         e_vel = torch.gather(state.e_vel, 1, gather)
         r = e_pos - state.p_pos
         v_p = self.limits.v_max_m_s
-        a = (e_vel * e_vel).sum(-1) - v_p * v_p
-        b = 2.0 * (r * e_vel).sum(-1)
-        c = (r * r).sum(-1)
-        disc = (b * b - 4.0 * a * c).clamp_min(0.0)
-        # a < 0 when the pursuer is faster: the positive root is (-b - sqrt(disc)) / (2a).
-        tau = torch.where(
-            a < -1e-6, (-b - disc.sqrt()) / (2.0 * a).clamp(max=-1e-6), c.sqrt() / v_p
-        )
-        tau = tau.clamp(0.0, self.horizon_s)
+        tau = lead_time_s(r, e_vel, v_p, self.horizon_s)
         aim = r + e_vel * tau.unsqueeze(-1)
         aim = aim / torch.linalg.vector_norm(aim, dim=-1, keepdim=True).clamp_min(1e-9)
         return velocity_to_action(

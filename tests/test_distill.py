@@ -15,11 +15,11 @@ from pydantic import ValidationError
 from typer.testing import CliRunner
 
 from policy.checkpoint import read_checkpoint
-from policy.course import CoursePursuer, lead_time_s
+from policy.course import CoursePursuer
 from policy.distill import DistillConfig, distill
 from policy.errors import TrainingError
 from policy.evaluate import evaluate
-from policy.heuristic import InterceptPursuer
+from policy.heuristic import InterceptPursuer, lead_time_s
 from policy.learned import load_policy, shipped_checkpoint
 from policy.registry import resolve_policy
 from swarmcore import load_scenario
